@@ -1,0 +1,31 @@
+# Two commands for a fresh machine: `make run` and `make test`.
+# Each creates the virtual environment in .venv and installs what it needs.
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: run test lint bench clean
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	$(BIN)/pip install --quiet -e '.[dev]'
+	touch $(STAMP)
+
+# The main job: a headless run of the default scene with its summary
+# (becomes the live viewer once it exists).
+run: $(STAMP)
+	$(BIN)/hybridfluid run dam_break --seconds 1 --out runs/dam_break
+
+# Every test of the default suite, after the linter.
+test: $(STAMP)
+	$(BIN)/ruff check src tests benchmarks
+	$(BIN)/ruff format --check src tests benchmarks
+	$(BIN)/python -m pytest
+
+bench: $(STAMP)
+	$(BIN)/hybridfluid bench
+
+clean:
+	rm -rf $(VENV) runs .pytest_cache .ruff_cache
