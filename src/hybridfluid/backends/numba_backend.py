@@ -1,0 +1,176 @@
+"""The Numba CPU backend: work buffers and the stages of one step, by name.
+
+Inside a step the particles live in sorted work buffers (sorted by grid cell for memory
+locality, re-sorted every substep); :meth:`NumbaBackend.finish` writes them back, in stable
+particle order, into the :class:`~hybridfluid.state.ParticleState` the user sees.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..grid import GridSpec, make_grid
+from ..state import ParticleState
+from . import numba_kernels as k
+
+__all__ = ["NumbaBackend"]
+
+
+class _Buffers:
+    """One set of sorted particle arrays."""
+
+    def __init__(self, n: int, dtype: np.dtype) -> None:
+        self.pos = np.zeros((3, n), dtype=dtype)
+        self.vel = np.zeros((3, n), dtype=dtype)
+        self.ids = np.zeros(n, dtype=np.int64)
+
+
+class NumbaBackend:
+    """Stages ``bin``, ``density``, ``pressure``, ``forces``, ``integrate`` on the CPU.
+
+    One instance serves one particle count and precision (the simulation makes a new one on
+    reset). Call :meth:`begin` before the substeps of a step and :meth:`finish` after them.
+    """
+
+    name = "numba"
+
+    def __init__(self, n: int, dtype: np.dtype) -> None:
+        self.n = n
+        self.dtype = np.dtype(dtype)
+        self._a = _Buffers(n, self.dtype)
+        self._b = _Buffers(n, self.dtype)
+        self._identity = np.arange(n, dtype=np.int64)
+        self.rho = np.zeros(n, dtype=self.dtype)
+        self.inv_rho = np.zeros(n, dtype=self.dtype)
+        self.p = np.zeros(n, dtype=self.dtype)
+        self.acc = np.zeros((3, n), dtype=self.dtype)
+        self.perm = np.zeros(n, dtype=np.int64)
+        self.cell = np.zeros(n, dtype=np.int64)
+        self._cell_of = np.zeros(n, dtype=np.int64)
+        self._grid_key: tuple | None = None
+        self.grid: GridSpec | None = None
+        self.start = np.zeros(1, dtype=np.uint32)
+        self._fill = np.zeros(1, dtype=np.uint32)
+        self.cur: _Buffers | None = None
+        self._state: ParticleState | None = None
+
+    def f(self, value: float) -> np.floating:
+        """A scalar in the state's float type (keeps float32 loops in float32)."""
+        return self.dtype.type(value)
+
+    # --- the stages ------------------------------------------------------------------------
+
+    def begin(self, state: ParticleState) -> None:
+        """Start a step from the user-visible state."""
+        self._state = state
+        self.cur = None
+
+    def bin(self, h: float, lo: np.ndarray, hi: np.ndarray) -> None:
+        """Counting-sort the particles into cells of edge >= h and reorder every array by
+        cell. The grid follows h and the box: it is rebuilt whenever either changed."""
+        key = (float(h), *map(float, lo), *map(float, hi))
+        if key != self._grid_key:
+            self.grid = make_grid(lo, hi, h)
+            self._grid_key = key
+            if self.start.shape[0] != self.grid.n_cells + 1:
+                self.start = np.zeros(self.grid.n_cells + 1, dtype=np.uint32)
+                self._fill = np.zeros(self.grid.n_cells, dtype=np.uint32)
+        if self.cur is None:
+            src_pos, src_vel, src_ids = self._state.pos, self._state.vel, self._identity
+            dst = self._a
+        else:
+            src_pos, src_vel, src_ids = self.cur.pos, self.cur.vel, self.cur.ids
+            dst = self._b if self.cur is self._a else self._a
+        k.counting_sort(
+            src_pos, self.grid, self.start, self.perm, self.cell, self._cell_of, self._fill
+        )
+        k.gather(self.perm, src_pos, src_vel, src_ids, dst.pos, dst.vel, dst.ids)
+        self.cur = dst
+
+    def density(self, c: k.DensityConsts) -> None:
+        """Density summation (and 1/rho) of the sorted particles."""
+        k.density_summation(
+            self.cur.pos, self.start, self.cell, self.grid, c, self.rho, self.inv_rho
+        )
+
+    def pressure(self, eos: str, rest_density: float, stiffness: float, clamp: bool) -> None:
+        """Pressure from density by the named equation of state; ``stiffness`` is k for
+        'ideal' and B = rho0 c0^2 / 7 for 'tait'."""
+        fn = {"ideal": k.pressure_ideal, "tait": k.pressure_tait}[eos]
+        fn(self.rho, self.f(rest_density), self.f(stiffness), bool(clamp), self.p)
+
+    def forces(self, c: k.ForceConsts) -> None:
+        """Pressure, viscosity and gravity accelerations into ``acc``."""
+        k.forces(
+            self.cur.pos,
+            self.cur.vel,
+            self.inv_rho,
+            self.p,
+            self.start,
+            self.cell,
+            self.grid,
+            c,
+            self.acc,
+        )
+
+    def max_speed2(self) -> float:
+        """Largest |v|^2 of the current particles."""
+        vel = self._state.vel if self.cur is None else self.cur.vel
+        return float(k.max_norm2(vel))
+
+    def max_accel2(self) -> float:
+        """Largest |a|^2 from the last force stage."""
+        return float(k.max_norm2(self.acc))
+
+    def integrate(self, dt: float, w: k.WallConsts, limit: float) -> tuple[float, int]:
+        """Advance velocities and positions by dt with the wall force; returns (largest
+        |v|^2, count of particles non-finite or faster than ``limit``)."""
+        vmax2, bad = k.integrate(
+            self.cur.pos, self.cur.vel, self.acc, self.f(dt), w, self.f(limit * limit)
+        )
+        return float(vmax2), int(bad)
+
+    def finish(self) -> None:
+        """Write the sorted arrays back into the state, in stable particle order."""
+        st = self._state
+        if self.cur is not None:
+            k.scatter_back(
+                self.cur.ids,
+                self.cur.pos,
+                self.cur.vel,
+                self.rho,
+                self.p,
+                st.pos,
+                st.vel,
+                st.rho,
+                st.p,
+            )
+        self.cur = None
+
+    def abandon(self) -> None:
+        """Drop the work of the current step (after a blow-up): the state keeps the last
+        good values."""
+        self.cur = None
+
+    # --- pointer forcing (on the user-visible state, between steps) ---------------------------
+
+    def pointer_hit(self, state: ParticleState, origin, direction, radius: float) -> float:
+        """Ray parameter of the nearest particle within radius of the ray (inf if none)."""
+        return float(k.pointer_hit(state.pos, origin, direction, self.f(radius)))
+
+    def pointer_push(
+        self, state: ParticleState, origin, direction, radius, t_lo, t_hi, velocity
+    ) -> int:
+        """Set the velocity of the particles near the ray segment; returns their count."""
+        return int(
+            k.pointer_push(
+                state.pos,
+                state.vel,
+                origin,
+                direction,
+                self.f(radius),
+                self.f(t_lo),
+                self.f(t_hi),
+                velocity,
+            )
+        )

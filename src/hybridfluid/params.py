@@ -1,0 +1,438 @@
+"""Every tunable of the simulation, declared once.
+
+Each field of :class:`FluidParams` carries a :class:`ParamSpec` (unit, range, group, live
+flag, help text). That one declaration drives validation (:func:`validate_value`), the
+command line's ``--set key=value`` (:func:`parse_value`), the docs table
+(:func:`markdown_table`) and the viewer's sliders (:func:`spec_dicts`).
+
+A field whose spec has ``derived`` set has no fixed default: when a scene leaves it out it
+is computed from the scene (see :mod:`hybridfluid.scenes`), never written back into the
+scene file.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+__all__ = [
+    "FluidParams",
+    "ParamError",
+    "ParamSpec",
+    "PARAM_SPECS",
+    "markdown_table",
+    "parse_value",
+    "spec_dicts",
+    "validate_value",
+]
+
+
+class ParamError(ValueError):
+    """A parameter value or name that cannot be accepted; the message names key and range."""
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    """The declaration of one parameter.
+
+    ``kind`` is one of ``"float"``, ``"int"``, ``"bool"``, ``"choice"``, ``"vec3"``.
+    ``low``/``high`` bound numbers (each component of a vec3); ``choices`` lists the names a
+    choice accepts. ``live`` parameters may change while the simulation runs
+    (:meth:`hybridfluid.Simulation.set_params`); the others need a reset.
+    """
+
+    name: str
+    kind: str
+    unit: str
+    group: str
+    live: bool
+    help: str
+    default: Any = None
+    low: float | None = None
+    high: float | None = None
+    choices: tuple[str, ...] = ()
+    derived: str = ""
+    log: bool = False  # a slider on a log scale suits ranges over several decades
+
+    def range_text(self) -> str:
+        """The allowed values in words, for error messages and docs."""
+        if self.kind == "choice":
+            return "one of " + ", ".join(repr(c) for c in self.choices)
+        if self.kind == "bool":
+            return "true or false"
+        lo = "-inf" if self.low is None else f"{self.low:g}"
+        hi = "inf" if self.high is None else f"{self.high:g}"
+        each = "each component " if self.kind == "vec3" else ""
+        return f"{each}in [{lo}, {hi}]"
+
+
+def _param(
+    default: Any = None,
+    *,
+    kind: str = "float",
+    unit: str = "",
+    group: str,
+    live: bool,
+    help: str,
+    low: float | None = None,
+    high: float | None = None,
+    choices: tuple[str, ...] = (),
+    derived: str = "",
+    log: bool = False,
+) -> Any:
+    spec = dict(
+        kind=kind,
+        unit=unit,
+        group=group,
+        live=live,
+        help=help,
+        default=default,
+        low=low,
+        high=high,
+        choices=choices,
+        derived=derived,
+        log=log,
+    )
+    if derived:
+        # No default: a derived value is always computed from the scene and passed in.
+        return field(metadata={"spec": spec})
+    return field(default=default, metadata={"spec": spec})
+
+
+@dataclass(frozen=True, kw_only=True)
+class FluidParams:
+    """The resolved parameters of one simulation (SI units). Frozen: change with
+    :meth:`replace`, which validates."""
+
+    # --- solver -------------------------------------------------------------------------
+    solver: str = _param(
+        "wcsph",
+        kind="choice",
+        choices=("wcsph",),
+        group="solver",
+        live=False,
+        help="Time integration scheme: weakly-compressible SPH (Müller et al. 2003 forces).",
+    )
+    eos: str = _param(
+        "tait",
+        kind="choice",
+        choices=("ideal", "tait"),
+        group="fluid",
+        live=True,
+        help="Equation of state: 'ideal' p = k (rho - rho0) (the deck), "
+        "'tait' p = B ((rho/rho0)^7 - 1), B = rho0 c0^2 / 7 (Becker & Teschner 2007).",
+    )
+    rest_density: float = _param(
+        1000.0,
+        unit="kg/m^3",
+        low=1.0,
+        high=1e5,
+        group="fluid",
+        live=True,
+        log=True,
+        help="Density the fluid tries to keep (rho0). Higher: a heavier fluid.",
+    )
+    gas_constant: float = _param(
+        20.0,
+        unit="m^2/s^2",
+        low=0.01,
+        high=1e6,
+        group="fluid",
+        live=True,
+        log=True,
+        help="Stiffness k of the 'ideal' equation of state; higher resists compression "
+        "more (a more rigid fluid) and needs a smaller time step.",
+    )
+    sound_speed: float = _param(
+        unit="m/s",
+        low=0.01,
+        high=1e4,
+        group="fluid",
+        live=True,
+        log=True,
+        derived="10 sqrt(2 g H), H the initial height of the fluid's top above the floor",
+        help="Speed of sound c0 of the 'tait' equation of state; ten times the top flow "
+        "speed keeps density errors near 1 %.",
+    )
+    clamp_pressure: bool = _param(
+        True,
+        kind="bool",
+        group="fluid",
+        live=True,
+        help="Clamp negative pressure to 0. On (the default), free-surface and wall particles, "
+        "which read low density for want of neighbours, are not pulled together (tensile "
+        "instability); off, the fluid is cohesive, as in the deck.",
+    )
+    viscosity: float = _param(
+        0.1,
+        unit="Pa s",
+        low=0.0,
+        high=1e4,
+        group="fluid",
+        live=True,
+        help="Dynamic viscosity mu of the Laplacian viscosity force "
+        "mu sum_j m_j (v_j - v_i)/rho_j lapW_ij. Higher: a thicker fluid.",
+    )
+    smoothing_length: float = _param(
+        unit="m",
+        low=1e-4,
+        high=10.0,
+        group="fluid",
+        live=True,
+        derived="2 x particle spacing (about 30 neighbours)",
+        help="Kernel support radius h: particles closer than h interact.",
+    )
+    particle_mass: float = _param(
+        unit="kg",
+        low=1e-12,
+        high=1e6,
+        group="fluid",
+        live=True,
+        log=True,
+        derived="rest_density / (kernel sum of an interior lattice particle)",
+        help="Mass of each particle. The derived value gives rest density in the "
+        "interior of the initial lattice.",
+    )
+    gravity: tuple[float, float, float] = _param(
+        (0.0, -9.81, 0.0),
+        kind="vec3",
+        unit="m/s^2",
+        low=-100.0,
+        high=100.0,
+        group="forces",
+        live=True,
+        help="Gravitational acceleration; y is up.",
+    )
+    # --- walls ---------------------------------------------------------------------------
+    wall_stiffness: float = _param(
+        0.5,
+        low=0.0,
+        high=10.0,
+        group="walls",
+        live=True,
+        help="Wall penalty stiffness as a multiple of the fluid's own c^2/h^2: a particle "
+        "closer than h/4 to a wall is pushed back with wall_stiffness c^2/h^2 (h/4 - d).",
+    )
+    wall_damping: float = _param(
+        0.5,
+        low=0.0,
+        high=4.0,
+        group="walls",
+        live=True,
+        help="Damping of the wall contact as a fraction of critical damping.",
+    )
+    # --- pointer -------------------------------------------------------------------------
+    pointer_radius: float = _param(
+        unit="m",
+        low=1e-4,
+        high=10.0,
+        group="pointer",
+        live=True,
+        derived="4 x smoothing length",
+        help="Particles within this distance of the pointer ray get the forced velocity.",
+    )
+    pointer_strength: float = _param(
+        1.0,
+        low=0.0,
+        high=20.0,
+        group="pointer",
+        live=True,
+        help="Forced velocity per unit pointer velocity (1: the fluid follows the pointer).",
+    )
+    # --- time stepping ------------------------------------------------------------------
+    time_stepping: str = _param(
+        "cfl",
+        kind="choice",
+        choices=("cfl", "fixed"),
+        group="time",
+        live=True,
+        help="'cfl': the largest stable step each step (at most time_step); "
+        "'fixed': always time_step.",
+    )
+    time_step: float = _param(
+        2e-3,
+        unit="s",
+        low=1e-7,
+        high=0.1,
+        group="time",
+        live=True,
+        log=True,
+        help="The fixed step, or the upper bound of the CFL step.",
+    )
+    cfl_number: float = _param(
+        0.4,
+        low=0.01,
+        high=1.0,
+        group="time",
+        live=True,
+        help="Courant number: dt = cfl_number h / (c + |v|max), with force and "
+        "viscosity limits alongside.",
+    )
+    substeps: int = _param(
+        4,
+        kind="int",
+        low=1,
+        high=1000,
+        group="time",
+        live=True,
+        help="Simulation steps per displayed frame in the viewer.",
+    )
+    max_speed: float = _param(
+        unit="m/s",
+        low=1e-3,
+        high=1e6,
+        group="time",
+        live=True,
+        log=True,
+        derived="max(100 sqrt(2 g L), 20 c), L the box height",
+        help="A particle faster than this stops the run as a blow-up.",
+    )
+    precision: str = _param(
+        "f32",
+        kind="choice",
+        choices=("f32", "f64"),
+        group="numerics",
+        live=False,
+        help="Floating-point precision of the particle arrays.",
+    )
+
+    def replace(self, **changes: Any) -> FluidParams:
+        """A copy with ``changes`` applied, each validated; raises :class:`ParamError`."""
+        clean = {name: validate_value(name, value) for name, value in changes.items()}
+        return dataclasses.replace(self, **clean)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain values (vectors as lists) keyed by parameter name."""
+        out = dataclasses.asdict(self)
+        out["gravity"] = list(self.gravity)
+        return out
+
+
+PARAM_SPECS: dict[str, ParamSpec] = {
+    f.name: ParamSpec(name=f.name, **f.metadata["spec"]) for f in dataclasses.fields(FluidParams)
+}
+
+
+def unknown_key_message(key: str, known: list[str] | tuple[str, ...], where: str) -> str:
+    """An 'unknown key' message with the closest known names suggested."""
+    close = difflib.get_close_matches(key, known, n=3)
+    hint = f" Did you mean {', '.join(repr(c) for c in close)}?" if close else ""
+    return f"unknown {where} {key!r}.{hint} Known: {', '.join(sorted(known))}."
+
+
+def _spec(name: str) -> ParamSpec:
+    try:
+        return PARAM_SPECS[name]
+    except KeyError:
+        raise ParamError(unknown_key_message(name, list(PARAM_SPECS), "parameter")) from None
+
+
+def _number(spec: ParamSpec, value: Any, shown: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ParamError(
+            f"{spec.name} = {shown!r}: expected a number ({spec.unit or 'no unit'}), "
+            f"{spec.range_text()}"
+        )
+    x = float(value)
+    if (
+        not math.isfinite(x)
+        or (spec.low is not None and x < spec.low)
+        or (spec.high is not None and x > spec.high)
+    ):
+        unit = f" {spec.unit}" if spec.unit else ""
+        raise ParamError(f"{spec.name} = {shown!r} is out of range: {spec.range_text()}{unit}")
+    return x
+
+
+def validate_value(name: str, value: Any) -> Any:
+    """The value, checked and coerced to the parameter's kind; raises :class:`ParamError`
+    naming the key, the value and the allowed range."""
+    spec = _spec(name)
+    if spec.kind == "float":
+        return _number(spec, value, value)
+    if spec.kind == "int":
+        if isinstance(value, float) and value.is_integer():
+            value = int(value)
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ParamError(f"{name} = {value!r}: expected a whole number, {spec.range_text()}")
+        return int(_number(spec, value, value))
+    if spec.kind == "bool":
+        if not isinstance(value, bool):
+            raise ParamError(f"{name} = {value!r}: expected true or false")
+        return value
+    if spec.kind == "choice":
+        if value not in spec.choices:
+            raise ParamError(f"{name} = {value!r}: expected {spec.range_text()}")
+        return value
+    if spec.kind == "vec3":
+        if not isinstance(value, (list, tuple)) or len(value) != 3:
+            raise ParamError(f"{name} = {value!r}: expected three numbers [x, y, z]")
+        return tuple(_number(spec, c, value) for c in value)
+    raise AssertionError(f"unhandled parameter kind {spec.kind!r}")  # a declaration bug
+
+
+def parse_value(name: str, text: str) -> Any:
+    """Parse ``text`` (as typed after ``--set name=``) into a validated value."""
+    spec = _spec(name)
+    text = text.strip()
+    value: Any
+    if spec.kind in ("float", "int"):
+        try:
+            value = float(text)
+        except ValueError:
+            raise ParamError(f"{name} = {text!r}: expected a number, {spec.range_text()}") from None
+    elif spec.kind == "bool":
+        low = text.lower()
+        if low not in ("true", "false", "1", "0", "yes", "no", "on", "off"):
+            raise ParamError(f"{name} = {text!r}: expected true or false")
+        value = low in ("true", "1", "yes", "on")
+    elif spec.kind == "vec3":
+        parts = text.strip("[]()").replace(",", " ").split()
+        try:
+            value = [float(p) for p in parts]
+        except ValueError:
+            raise ParamError(f"{name} = {text!r}: expected three numbers like 0,-9.81,0") from None
+    else:
+        value = text
+    return validate_value(name, value)
+
+
+def spec_dicts() -> list[dict[str, Any]]:
+    """Every declaration as a JSON-ready dict (for the viewer's panel)."""
+    out = []
+    for spec in PARAM_SPECS.values():
+        d = dataclasses.asdict(spec)
+        d["choices"] = list(spec.choices)
+        if isinstance(d["default"], tuple):
+            d["default"] = list(d["default"])
+        out.append(d)
+    return out
+
+
+def _default_text(spec: ParamSpec) -> str:
+    if spec.derived:
+        return f"derived: {spec.derived}"
+    if spec.kind == "bool":
+        return "true" if spec.default else "false"
+    if spec.kind == "choice":
+        return repr(spec.default)
+    if spec.kind == "vec3":
+        return "[" + ", ".join(f"{c:g}" for c in spec.default) + "]"
+    return f"{spec.default:g}"
+
+
+def markdown_table() -> str:
+    """The parameter reference as a Markdown table (docs/parameters.md is made from it)."""
+    rows = [
+        "| name | group | unit | default | allowed | live | help |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for s in PARAM_SPECS.values():
+        rows.append(
+            f"| `{s.name}` | {s.group} | {s.unit or '-'} | {_default_text(s)} | "
+            f"{s.range_text()} | {'yes' if s.live else 'no'} | {s.help} |"
+        )
+    return "\n".join(rows) + "\n"

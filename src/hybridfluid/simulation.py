@@ -1,0 +1,364 @@
+"""`Simulation`: parameters + particle state + solver + time, behind a small API that the
+command line, the viewer and user scripts all drive."""
+
+from __future__ import annotations
+
+import math
+import threading
+import time as _time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from .backends import make_backend
+from .params import PARAM_SPECS, FluidParams, ParamError, unknown_key_message
+from .scenes import Scene, load_scene, resolve
+from .solver import SOLVERS, StepLimits
+from .solver.timestep import sound_speed
+from .state import ParticleState
+
+__all__ = ["BlowUpError", "Simulation"]
+
+# h / (initial spacing) outside this range cannot give a working fluid: below it a particle
+# has (almost) no neighbours; above it the neighbour count, and the cost, explodes.
+H_OVER_SPACING = (1.2, 5.0)
+
+
+class BlowUpError(RuntimeError):
+    """The simulation became unstable: a NaN/inf or a runaway speed. The message names the
+    step, the time and the likely cause. The state is left at the last good step."""
+
+    def __init__(self, message: str, *, step: int, time: float, cause: str) -> None:
+        super().__init__(message)
+        self.step = step
+        self.time = time
+        self.cause = cause
+
+
+@dataclass(frozen=True)
+class _Push:
+    origin: np.ndarray
+    direction: np.ndarray
+    velocity: np.ndarray
+    radius: float
+    depth: float
+
+
+class Simulation:
+    """An SPH simulation of one scene.
+
+    ``Simulation(scene, backend="numba", precision=None)``: ``scene`` is a
+    :class:`~hybridfluid.scenes.Scene`, or a built-in scene name or file path (loaded with
+    :func:`hybridfluid.load_scene`). ``precision`` ('f32' or 'f64') overrides the scene's.
+
+    Thread safety: :meth:`step`, :meth:`run`, :meth:`set_params`, :meth:`push` and
+    :meth:`reset` may be called from different threads (the viewer steps in a worker
+    thread); each takes the simulation's lock, and the compiled kernels release the GIL.
+    """
+
+    def __init__(
+        self, scene: Scene | str | Path, backend: str = "numba", *, precision: str | None = None
+    ) -> None:
+        if not isinstance(scene, Scene):
+            scene = load_scene(scene)
+        if precision is not None:
+            scene = scene.with_overrides(precision=precision)
+        self.scene = scene
+        self.backend_name = backend
+        self._lock = threading.RLock()
+        self._resolved = resolve(scene)
+        self.spacing = self._resolved.spacing
+        """Initial particle spacing, m."""
+        _check_combination(self._resolved.params, self.spacing)
+        self._initial_params = self._resolved.params
+        self.reset()
+
+    # --- read-only views ---------------------------------------------------------------------
+
+    @property
+    def params(self) -> FluidParams:
+        """The parameters in force (frozen; change them with :meth:`set_params`)."""
+        return self._params
+
+    @property
+    def state(self) -> ParticleState:
+        """The particles: ``state.x`` (N,3), ``state.v`` (N,3), ``state.rho``, ``state.p``;
+        NumPy views, in stable particle order, valid across steps."""
+        return self._state
+
+    @property
+    def time(self) -> float:
+        """Simulated time, s."""
+        return self._time
+
+    @property
+    def steps(self) -> int:
+        """Substeps taken since the last reset."""
+        return self._steps
+
+    @property
+    def n(self) -> int:
+        """Number of particles."""
+        return self._state.n
+
+    @property
+    def domain(self) -> tuple[np.ndarray, np.ndarray]:
+        """The box: (low corner, high corner), m."""
+        return self._lo.copy(), self._hi.copy()
+
+    @property
+    def derived(self) -> dict[str, Any]:
+        """The parameter values derived from the scene (not set by it), and the spacing."""
+        return dict(self._resolved.derived)
+
+    @property
+    def last_limits(self) -> StepLimits | None:
+        """Stability limits of the last substep (None before the first)."""
+        return self._limits
+
+    # --- control -------------------------------------------------------------------------
+
+    def reset(self) -> None:
+        """Back to the scene's initial state, time 0; parameters back to the scene's."""
+        with self._lock:
+            self._params = self._initial_params
+            dtype = np.float32 if self._params.precision == "f32" else np.float64
+            r = self._resolved
+            self._state = ParticleState.from_positions(
+                r.positions, dtype=dtype, rest_density=self._params.rest_density
+            )
+            self._state.vel[:] = r.velocities.T
+            self._lo = np.array(self.scene.domain_lo, dtype=np.float64)
+            self._hi = np.array(self.scene.domain_hi, dtype=np.float64)
+            self._backend = make_backend(self.backend_name, self._state.n, dtype)
+            self._solver = SOLVERS[self._params.solver](self._backend)
+            self._time = 0.0
+            self._steps = 0
+            self._limits: StepLimits | None = None
+            self._pushes: list[_Push] = []
+            self._changes: list[tuple[float, str, Any, Any]] = []
+            self.wall_seconds = 0.0
+            """Wall-clock time spent stepping since the reset, s."""
+
+    def set_params(self, **live: Any) -> FluidParams:
+        """Change live parameters; they take effect at the next step. Each value is
+        validated first: a bad name or value raises :class:`ParamError` and changes nothing.
+        Returns the parameters now in force."""
+        for name in live:
+            if name not in PARAM_SPECS:
+                raise ParamError(unknown_key_message(name, list(PARAM_SPECS), "parameter"))
+            if not PARAM_SPECS[name].live:
+                raise ParamError(
+                    f"{name} cannot change while the simulation runs; set it in the scene "
+                    f"(e.g. --set {name}=...) and reset"
+                )
+        with self._lock:
+            new = self._params.replace(**live)
+            _check_combination(new, self.spacing)
+            for name in live:
+                old = getattr(self._params, name)
+                if getattr(new, name) != old:
+                    self._changes.append((self._time, name, old, getattr(new, name)))
+            del self._changes[:-20]
+            self._params = new
+            return new
+
+    def push(
+        self,
+        ray_origin,
+        ray_dir,
+        velocity,
+        radius: float | None = None,
+        *,
+        depth: float | None = None,
+    ) -> int:
+        """Pointer forcing: at the next step, particles within ``radius`` (m; default
+        ``pointer_radius``) of the ray get the forced ``velocity`` (m/s, 3-vector).
+
+        The ray starts at ``ray_origin`` along ``ray_dir``; only the stretch from where the
+        ray first meets the fluid to ``depth`` beyond it (default 2 x radius) is affected,
+        so the push acts where the pointer touches the fluid, not through the whole body;
+        ``depth=math.inf`` takes the whole ray. Returns how many particles the ray touches
+        now (0: it misses the fluid).
+        """
+        origin = np.asarray(ray_origin, dtype=np.float64).reshape(3)
+        direction = np.asarray(ray_dir, dtype=np.float64).reshape(3)
+        vel = np.asarray(velocity, dtype=np.float64).reshape(3)
+        norm = float(np.linalg.norm(direction))
+        if not (norm > 0 and math.isfinite(norm)):
+            raise ValueError(f"ray_dir {direction.tolist()} must be a finite non-zero vector")
+        if not (np.all(np.isfinite(origin)) and np.all(np.isfinite(vel))):
+            raise ValueError("ray_origin and velocity must be finite")
+        radius = self._params.pointer_radius if radius is None else float(radius)
+        if not radius > 0:
+            raise ValueError(f"radius {radius} must be > 0 (m)")
+        depth = 2.0 * radius if depth is None else float(depth)
+        with self._lock:
+            self._pushes.append(_Push(origin, direction / norm, vel, radius, depth))
+            return int(self.pointer_hit(origin, direction, radius) < math.inf)
+
+    def pointer_hit(self, ray_origin, ray_dir, radius: float | None = None) -> float:
+        """Distance along the (normalised) ray to the first particle within ``radius`` of
+        it; ``math.inf`` when the ray misses the fluid. The viewer's marker sits there."""
+        origin = np.asarray(ray_origin, dtype=np.float64).reshape(3)
+        direction = np.asarray(ray_dir, dtype=np.float64).reshape(3)
+        direction = direction / np.linalg.norm(direction)
+        radius = self._params.pointer_radius if radius is None else float(radius)
+        return self._backend.pointer_hit(self._state, origin, direction, radius)
+
+    def step(self, n: int = 1) -> None:
+        """Advance ``n`` substeps. Raises :class:`BlowUpError` (state left at the last good
+        step before this call) if the simulation becomes unstable."""
+        self._advance(n_steps=int(n), until=math.inf)
+
+    def run(self, seconds: float, *, on_step: Callable[[Simulation], None] | None = None) -> None:
+        """Advance by ``seconds`` of simulated time, landing on it exactly (the last substep
+        is shortened). ``on_step(sim)`` is called after each batch of substeps."""
+        end = self._time + float(seconds)
+        while self._time < end:
+            self._advance(n_steps=64, until=end)
+            if on_step is not None:
+                on_step(self)
+
+    def advance_to(self, t: float, *, max_steps: int = 1 << 62) -> None:
+        """Advance until simulated time ``t`` (or ``max_steps`` substeps)."""
+        self._advance(n_steps=max_steps, until=float(t))
+
+    def _advance(self, *, n_steps: int, until: float) -> None:
+        with self._lock:
+            params = self._params
+            lo, hi = self._lo, self._hi
+            b = self._backend
+            t0 = _time.perf_counter()
+            self._apply_pushes()
+            b.begin(self._state)
+            time, steps = self._time, self._steps
+            # from the state itself: the user or a push may have changed velocities
+            vmax = math.sqrt(b.max_speed2())
+            done = 0
+            try:
+                while done < n_steps and time < until:
+                    # the last substep lands on `until` exactly
+                    res = self._solver.substep(params, lo, hi, vmax=vmax, max_dt=until - time)
+                    if res.bad:
+                        b.abandon()
+                        raise self._blow_up(res, steps + 1, time + res.dt)
+                    time += res.dt
+                    steps += 1
+                    done += 1
+                    vmax = res.vmax
+                    self._limits = res.limits
+                    if until - time < 1e-12 * max(1.0, until):
+                        time = until
+            finally:
+                b.finish()
+                self.wall_seconds += _time.perf_counter() - t0
+            self._time, self._steps = time, steps
+
+    def _apply_pushes(self) -> None:
+        for push in self._pushes:
+            t_hit = self._backend.pointer_hit(self._state, push.origin, push.direction, push.radius)
+            if t_hit < math.inf:
+                self._backend.pointer_push(
+                    self._state,
+                    push.origin,
+                    push.direction,
+                    push.radius,
+                    t_hit - push.radius,
+                    t_hit + push.depth,
+                    push.velocity,
+                )
+        self._pushes.clear()
+
+    # --- diagnostics ---------------------------------------------------------------------
+
+    def density_error(self) -> tuple[float, float]:
+        """Compression error (mean, max) of max(rho/rho0 - 1, 0) over the particles, as a
+        fraction (0.01 = 1 %). Only compression counts: particles at a free surface have
+        fewer neighbours and read low density without any error in the flow."""
+        ratio = self._state.rho.astype(np.float64) / self._params.rest_density - 1.0
+        err = np.clip(ratio, 0.0, None)
+        return float(err.mean()), float(err.max())
+
+    def neighbour_count(self) -> float:
+        """Mean number of neighbours (within h, self excluded) of the current particles."""
+        from .grid import counting_sort, make_grid, neighbour_pairs
+
+        g = make_grid(self._lo, self._hi, self._params.smoothing_length)
+        n = self.n
+        start = np.zeros(g.n_cells + 1, dtype=np.uint32)
+        perm, cell, tmp = (np.zeros(n, dtype=np.int64) for _ in range(3))
+        counting_sort(self._state.pos, g, start, perm, cell, tmp, np.zeros(g.n_cells, np.uint32))
+        pos = np.ascontiguousarray(self._state.pos[:, perm])
+        pi, _ = neighbour_pairs(pos, g, start, cell, self._params.smoothing_length**2)
+        return len(pi) / n
+
+    def _blow_up(self, res, step: int, time: float) -> BlowUpError:
+        cause = _likely_cause(
+            self._params, res.dt, self._limits or res.limits, self._changes, time, self.spacing
+        )
+        kind = "a particle's speed became NaN/inf or passed max_speed"
+        msg = (
+            f"simulation blew up at step {step}, t = {time:.4g} s ({res.bad} particle(s): "
+            f"{kind} = {self._params.max_speed:.3g} m/s). Likely cause: {cause}. "
+            f"The state is left at t = {self._time:.4g} s, the last good step."
+        )
+        return BlowUpError(msg, step=step, time=time, cause=cause)
+
+
+def _check_combination(params: FluidParams, spacing: float) -> None:
+    """Refuse parameter combinations that cannot give a working fluid."""
+    ratio = params.smoothing_length / spacing
+    lo, hi = H_OVER_SPACING
+    if not lo <= ratio <= hi:
+        raise ParamError(
+            f"smoothing_length = {params.smoothing_length:.4g} m is {ratio:.2f} x the particle "
+            f"spacing {spacing:.4g} m; it must be {lo:g} to {hi:g} x the spacing "
+            f"({lo * spacing:.4g} to {hi * spacing:.4g} m)"
+        )
+
+
+def _likely_cause(
+    params: FluidParams,
+    dt: float,
+    limits: StepLimits,
+    changes: list[tuple[float, str, Any, Any]],
+    time: float,
+    spacing: float,
+) -> str:
+    """Name what most likely made the step unstable."""
+    reasons = []
+    cfl = params.cfl_number
+    c = sound_speed(params)
+    stiff_name = "sound_speed" if params.eos == "tait" else "gas_constant"
+    ratios = {
+        "acoustic": dt / (limits.acoustic / cfl),
+        "viscous": dt / (limits.viscous / cfl),
+        "wall": dt / (limits.wall / cfl),
+    }
+    worst = max(ratios, key=ratios.get)
+    if ratios[worst] > 1.0:
+        advice = {
+            "acoustic": f"time step too large for the fluid's stiffness (c = {c:.3g} m/s): "
+            f"lower time_step or {stiff_name}",
+            "viscous": "viscosity too high for the time step: lower viscosity or time_step",
+            "wall": "wall_stiffness too high for the time step: lower wall_stiffness or time_step",
+        }[worst]
+        mode = "" if params.time_stepping == "cfl" else ", or use time_stepping = 'cfl'"
+        reasons.append(
+            f"{advice}{mode} (dt = {dt:.3g} s is {ratios[worst]:.1f} x the {worst} limit)"
+        )
+    recent = [ch for ch in changes if time - ch[0] < 0.5]
+    if recent:
+        t, name, old, new = recent[-1]
+        reasons.append(f"{name} changed from {old!r} to {new!r} at t = {t:.3g} s")
+    if cfl > 0.6:
+        reasons.append(f"cfl_number = {cfl:g} is high: try 0.4 or less")
+    if not reasons:
+        reasons.append(
+            f"{stiff_name} too high or time step too large for this flow: lower cfl_number "
+            f"(now {cfl:g}) or time_step"
+        )
+    return "; ".join(reasons)

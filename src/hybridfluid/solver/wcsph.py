@@ -1,0 +1,103 @@
+"""Weakly-compressible SPH with the forces of Müller et al. 2003: the deck's model, done
+right. One substep is ``bin -> density -> pressure -> forces -> time_step -> integrate``."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..backends import numba_kernels as k
+from ..kernels import poly6_coefficient, spiky_gradient_coefficient, viscosity_laplacian_coefficient
+from ..params import FluidParams
+from .timestep import StepLimits, sound_speed, step_limits, wall_stiffness
+
+__all__ = ["SubstepResult", "WCSPH"]
+
+
+@dataclass(frozen=True)
+class SubstepResult:
+    """What one substep did: its time step and limits, the top speed after it, and how many
+    particles went non-finite or past the speed limit (0 unless it blew up)."""
+
+    dt: float
+    limits: StepLimits
+    vmax: float
+    bad: int
+
+
+class WCSPH:
+    """The weakly-compressible solver over one backend."""
+
+    name = "wcsph"
+
+    def __init__(self, backend) -> None:
+        self.backend = backend
+        self._consts_key: tuple | None = None
+        self._consts: tuple | None = None
+
+    def _constants(self, params: FluidParams, lo: np.ndarray, hi: np.ndarray):
+        key = (params, tuple(lo), tuple(hi))
+        if key == self._consts_key:
+            return self._consts
+        f = self.backend.f
+        h = params.smoothing_length
+        m = params.particle_mass
+        dens = k.DensityConsts(inv_h2=f(1.0 / (h * h)), m_poly6=f(m * poly6_coefficient(h) * h**6))
+        gx, gy, gz = params.gravity
+        force = k.ForceConsts(
+            inv_h2=f(1.0 / (h * h)),
+            r_min2=f(1e-12),
+            m_spiky_half=f(0.5 * m * spiky_gradient_coefficient(h) * h),
+            mu_m_visc=f(params.viscosity * m * viscosity_laplacian_coefficient(h) * h),
+            gx=f(gx),
+            gy=f(gy),
+            gz=f(gz),
+        )
+        k_wall = wall_stiffness(params)
+        reach = 0.25 * h
+        walls = k.WallConsts(
+            lo_x=f(lo[0]),
+            lo_y=f(lo[1]),
+            lo_z=f(lo[2]),
+            hi_x=f(hi[0]),
+            hi_y=f(hi[1]),
+            hi_z=f(hi[2]),
+            reach=f(reach),
+            stiffness=f(k_wall),
+            damping=f(2.0 * params.wall_damping * math.sqrt(k_wall)),
+            # a sliver inside the walls: float rounding of lo + margin stays in the box
+            margin=f(1e-4 * reach),
+        )
+        if params.eos == "tait":
+            stiffness = params.rest_density * params.sound_speed**2 / 7.0
+        else:
+            stiffness = params.gas_constant
+        self._consts = (dens, force, walls, stiffness)
+        self._consts_key = key
+        return self._consts
+
+    def substep(
+        self, params: FluidParams, lo: np.ndarray, hi: np.ndarray, *, vmax: float, max_dt: float
+    ) -> SubstepResult:
+        """One substep; ``vmax`` is the top speed before it, ``max_dt`` caps its step (to land
+        on an output time)."""
+        b = self.backend
+        dens, force, walls, stiffness = self._constants(params, lo, hi)
+        b.bin(params.smoothing_length, lo, hi)
+        b.density(dens)
+        b.pressure(params.eos, params.rest_density, stiffness, params.clamp_pressure)
+        b.forces(force)
+        limits = step_limits(params, vmax, math.sqrt(b.max_accel2()))
+        dt = min(limits.dt, max_dt)
+        vmax2, bad = b.integrate(dt, walls, params.max_speed)
+        return SubstepResult(dt=dt, limits=limits, vmax=math.sqrt(vmax2), bad=bad)
+
+    @staticmethod
+    def describe(params: FluidParams) -> str:
+        """One line on the model in use."""
+        return (
+            f"WCSPH, {params.eos} EOS (c = {sound_speed(params):.3g} m/s), "
+            f"h = {params.smoothing_length:.4g} m, mu = {params.viscosity:g} Pa s"
+        )
