@@ -6,9 +6,10 @@ from __future__ import annotations
 import math
 import threading
 import time as _time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
