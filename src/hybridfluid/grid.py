@@ -51,7 +51,8 @@ def make_grid(lo: np.ndarray, hi: np.ndarray, h: float) -> GridSpec:
     cell = float(h)
     while True:
         counts = [max(1, int(math.floor(s / cell))) for s in size]
-        edge = max(s / c for s, c in zip(size, counts, strict=True))  # >= h, fills the box
+        # >= h (a box smaller than h is one cell), and the cells fill the box exactly
+        edge = max(cell, *(s / c for s, c in zip(size, counts, strict=True)))
         dims = [c + 2 for c in counts]
         if dims[0] * dims[1] * dims[2] <= MAX_CELLS:
             break
