@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import binned_backend, brute_pairs
 
+from conftest import binned_backend, brute_pairs
 from hybridfluid.grid import MAX_CELLS, make_grid, neighbour_pairs
 
 

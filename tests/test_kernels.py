@@ -6,10 +6,10 @@ import math
 
 import numpy as np
 import pytest
-from conftest import binned_backend
 from scipy import integrate
 
-from hybridfluid import kernels as K
+from conftest import binned_backend
+from hybridfluid import kernels as K  # noqa: N812 (K for kernel, as in the papers)
 from hybridfluid.backends import numba_kernels as nk
 
 H = 0.1
@@ -111,7 +111,7 @@ def test_compiled_forces_equal_reference_formula(rng):
     c = nk.ForceConsts(
         inv_h2=1 / h**2,
         r_min2=1e-12,
-        m_spiky_half=0.5 * m * K.spiky_gradient_coefficient(h) * h,
+        m_spiky=m * K.spiky_gradient_coefficient(h) * h,
         mu_m_visc=mu * m * K.viscosity_laplacian_coefficient(h) * h,
         gx=g[0],
         gy=g[1],
@@ -122,7 +122,7 @@ def test_compiled_forces_equal_reference_formula(rng):
     x_ij = xs[:, None, :] - xs[None, :, :]
     grad = K.grad_w_spiky(x_ij, h)
     lap = K.lap_w_viscosity(np.linalg.norm(x_ij, axis=-1), h)
-    f_p = -(m * (p[:, None] + p[None, :]) / (2 * rho[None, :]))[..., None] * grad
+    a_p = -(m * (p[:, None] / rho[:, None] ** 2 + p[None, :] / rho[None, :] ** 2))[..., None] * grad
     f_v = mu * (m / rho[None, :] * lap)[..., None] * (vs[None, :, :] - vs[:, None, :])
-    ref = (f_p.sum(1) + f_v.sum(1)) / rho[:, None] + np.array(g)
+    ref = a_p.sum(1) + f_v.sum(1) / rho[:, None] + np.array(g)
     np.testing.assert_allclose(b.acc.T, ref, rtol=1e-8, atol=1e-8 * np.abs(ref).max())

@@ -152,7 +152,7 @@ def test_params_replace_validates_and_keeps_the_old():
     with pytest.raises(ParamError, match="gas_constant"):
         p.replace(gas_constant=-5)
     q = p.replace(viscosity=1.5, gravity=[0, -1, 0])
-    assert q.viscosity == 1.5 and q.gravity == (0.0, -1.0, 0.0) and p.viscosity == 0.05
+    assert q.viscosity == 1.5 and q.gravity == (0.0, -1.0, 0.0) and p.viscosity == 2.0
 
 
 @pytest.mark.parametrize(

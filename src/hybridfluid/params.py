@@ -167,14 +167,16 @@ class FluidParams:
         "instability); off, the fluid is cohesive, as in the deck.",
     )
     viscosity: float = _param(
-        0.1,
+        2.0,
         unit="Pa s",
         low=0.0,
         high=1e4,
         group="fluid",
         live=True,
         help="Dynamic viscosity mu of the Laplacian viscosity force "
-        "mu sum_j m_j (v_j - v_i)/rho_j lapW_ij. Higher: a thicker fluid.",
+        "mu sum_j m_j (v_j - v_i)/rho_j lapW_ij. Higher: a thicker fluid. The default damps "
+        "the acoustic noise of explicit WCSPH at ~1e4-1e5 particles (a resting pool at 0.5 "
+        "Pa s grew unstable); finer resolutions need less.",
     )
     smoothing_length: float = _param(
         unit="m",

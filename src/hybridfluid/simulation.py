@@ -235,28 +235,35 @@ class Simulation:
             t0 = _time.perf_counter()
             self._apply_pushes()
             b.begin(self._state)
-            time, steps = self._time, self._steps
+            start_time, start_steps = self._time, self._steps
+            time = start_time
             # from the state itself: the user or a push may have changed velocities
             vmax = math.sqrt(b.max_speed2())
             done = 0
             try:
                 while done < n_steps and time < until:
                     # the last substep lands on `until` exactly
-                    res = self._solver.substep(params, lo, hi, vmax=vmax, max_dt=until - time)
+                    res = self._solver.substep(
+                        params, lo, hi, vmax=vmax, max_dt=until - time, spacing=self.spacing
+                    )
                     if res.bad:
+                        # drop the whole call's work: the state stays at its start, the last
+                        # state known to be good, and time and step count with it
                         b.abandon()
-                        raise self._blow_up(res, steps + 1, time + res.dt)
+                        self._time, self._steps = start_time, start_steps
+                        raise self._blow_up(res, self._steps + done + 1, time + res.dt)
                     time += res.dt
-                    steps += 1
+                    if until - time < 1e-12 * max(1.0, until):
+                        time = until
                     done += 1
                     vmax = res.vmax
                     self._limits = res.limits
-                    if until - time < 1e-12 * max(1.0, until):
-                        time = until
+                    # kept current at every substep, so that an interruption (Ctrl-C)
+                    # leaves time and step count matching the state written back below
+                    self._time, self._steps = time, start_steps + done
             finally:
                 b.finish()
                 self.wall_seconds += _time.perf_counter() - t0
-            self._time, self._steps = time, steps
 
     def _apply_pushes(self) -> None:
         for push in self._pushes:

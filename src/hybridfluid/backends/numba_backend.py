@@ -12,6 +12,7 @@ import numpy as np
 from ..grid import GridSpec, make_grid
 from ..state import ParticleState
 from . import numba_kernels as k
+from . import numba_walls
 
 __all__ = ["NumbaBackend"]
 
@@ -43,6 +44,7 @@ class NumbaBackend:
         self.rho = np.zeros(n, dtype=self.dtype)
         self.inv_rho = np.zeros(n, dtype=self.dtype)
         self.p = np.zeros(n, dtype=self.dtype)
+        self.p_rho2 = np.zeros(n, dtype=self.dtype)
         self.acc = np.zeros((3, n), dtype=self.dtype)
         self.perm = np.zeros(n, dtype=np.int64)
         self.cell = np.zeros(n, dtype=np.int64)
@@ -97,7 +99,15 @@ class NumbaBackend:
         """Pressure from density by the named equation of state; ``stiffness`` is k for
         'ideal' and B = rho0 c0^2 / 7 for 'tait'."""
         fn = {"ideal": k.pressure_ideal, "tait": k.pressure_tait}[eos]
-        fn(self.rho, self.f(rest_density), self.f(stiffness), bool(clamp), self.p)
+        fn(
+            self.rho,
+            self.inv_rho,
+            self.f(rest_density),
+            self.f(stiffness),
+            bool(clamp),
+            self.p,
+            self.p_rho2,
+        )
 
     def forces(self, c: k.ForceConsts) -> None:
         """Pressure, viscosity and gravity accelerations into ``acc``."""
@@ -105,12 +115,30 @@ class NumbaBackend:
             self.cur.pos,
             self.cur.vel,
             self.inv_rho,
-            self.p,
+            self.p_rho2,
             self.start,
             self.cell,
             self.grid,
             c,
             self.acc,
+        )
+
+    def wall_density(
+        self, lo: np.ndarray, hi: np.ndarray, h: float, rest_density: float, spacing: float
+    ) -> None:
+        """Add the density of the regions beyond the walls (see :mod:`.numba_walls`)."""
+        F, _ = numba_walls.wall_tables(round(spacing / h, 6))
+        numba_walls.wall_density(
+            self.cur.pos, lo, hi, 1.0 / h, rest_density, F, self.rho, self.inv_rho
+        )
+
+    def wall_pressure(
+        self, lo: np.ndarray, hi: np.ndarray, h: float, rest_density: float, spacing: float
+    ) -> None:
+        """Add the walls' pressure force, mirrored from each particle's own pressure."""
+        F, G = numba_walls.wall_tables(round(spacing / h, 6))
+        numba_walls.wall_pressure_force(
+            self.cur.pos, lo, hi, 1.0 / h, rest_density, F, G, self.p, self.inv_rho, self.acc
         )
 
     def max_speed2(self) -> float:

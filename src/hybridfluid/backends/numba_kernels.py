@@ -62,9 +62,9 @@ class ForceConsts(NamedTuple):
     inv_h2: float
     r_min2: float
     """Floor of r^2/h^2 so that a particle's own term divides by no zero (its x_ij is 0)."""
-    m_spiky_half: float
-    """particle mass x 45/(pi h^6) x h / 2 (the symmetric pressure term's 1/2; the other h
-    of h^2 cancels against x_ij/r = x_ij/(h s))."""
+    m_spiky: float
+    """particle mass x 45/(pi h^6) x h (the other h of h^2 cancels against
+    x_ij/r = x_ij/(h s))."""
     mu_m_visc: float
     """viscosity x particle mass x 45/(pi h^6) x h."""
     gx: float
@@ -149,17 +149,21 @@ def density_summation(pos, start, cell, g, c, rho, inv_rho):
 
 
 @njit(cache=True, nogil=True, parallel=True, fastmath=FASTMATH)
-def pressure_ideal(rho, rest_density, k, clamp, p):
-    """p = k (rho - rho0), the deck's ideal-gas equation of state; optionally clamped at 0."""
+def pressure_ideal(rho, inv_rho, rest_density, k, clamp, p, p_rho2):
+    """p = k (rho - rho0), the deck's ideal-gas equation of state; optionally clamped at 0.
+    Also writes p / rho^2, the form the pressure force uses."""
     zero = k - k
     for i in prange(rho.shape[0]):
         val = k * (rho[i] - rest_density)
-        p[i] = max(val, zero) if clamp else val
+        val = max(val, zero) if clamp else val
+        p[i] = val
+        p_rho2[i] = val * inv_rho[i] * inv_rho[i]
 
 
 @njit(cache=True, nogil=True, parallel=True, fastmath=FASTMATH)
-def pressure_tait(rho, rest_density, B, clamp, p):
-    """p = B ((rho/rho0)^7 - 1), B = rho0 c0^2 / 7 (Tait; Becker & Teschner 2007)."""
+def pressure_tait(rho, inv_rho, rest_density, B, clamp, p, p_rho2):
+    """p = B ((rho/rho0)^7 - 1), B = rho0 c0^2 / 7 (Tait; Becker & Teschner 2007).
+    Also writes p / rho^2, the form the pressure force uses."""
     zero = B - B
     one = zero + 1
     inv = one / rest_density
@@ -168,18 +172,24 @@ def pressure_tait(rho, rest_density, B, clamp, p):
         r2 = r * r
         r7 = r2 * r2 * r2 * r
         val = B * (r7 - one)
-        p[i] = max(val, zero) if clamp else val
+        val = max(val, zero) if clamp else val
+        p[i] = val
+        p_rho2[i] = val * inv_rho[i] * inv_rho[i]
 
 
 @njit(cache=True, nogil=True, parallel=True, fastmath=FASTMATH)
-def forces(pos, vel, inv_rho, p, start, cell, g, c, acc):
+def forces(pos, vel, inv_rho, p_rho2, start, cell, g, c, acc):
     """Acceleration of each particle from pressure, viscosity and gravity:
 
-    a_i = -1/rho_i sum_j m (p_i + p_j)/(2 rho_j) gradW_spiky_ij
+    a_i = -sum_j m (p_i/rho_i^2 + p_j/rho_j^2) gradW_spiky_ij        (Becker & Teschner 2007)
           + mu/rho_i sum_j m (v_j - v_i)/rho_j lapW_visc_ij + g      (Müller et al. 2003)
 
     Both sums are antisymmetric in (i, j) once multiplied by m_i, so pair forces cancel and
-    momentum is conserved.
+    momentum is conserved. The pressure term is the symmetric p/rho^2 form rather than the
+    deck's m (p_i + p_j)/(2 rho_j): in a resting pool under gravity the latter was measured
+    to pump energy in (its velocity RMS grew from 0.1 to 0.6 m/s in 0.3 s, with or without
+    walls' help), the p/rho^2 form kept it bounded; it is also the form of the WCSPH paper
+    that the Tait equation comes from.
     """
     x = pos[0]
     y = pos[1]
@@ -199,7 +209,7 @@ def forces(pos, vel, inv_rho, p, start, cell, g, c, acc):
         vxi = vx[i]
         vyi = vy[i]
         vzi = vz[i]
-        pi = p[i]
+        pi = p_rho2[i]
         ci = cell[i]
         fpx = zero
         fpy = zero
@@ -219,7 +229,7 @@ def forces(pos, vel, inv_rho, p, start, cell, g, c, acc):
                     q = max(one - s2 * inv_s, zero)  # 1 - r/h, 0 outside the support
                     inv_rho_j = inv_rho[j]
                     # pressure: -gradW_spiky_ij ~ (1 - r/h)^2 x_ij / (r/h)
-                    sp = (pi + p[j]) * inv_rho_j * q * q * inv_s
+                    sp = (pi + p_rho2[j]) * q * q * inv_s
                     fpx += sp * x_ij
                     fpy += sp * y_ij
                     fpz += sp * z_ij
@@ -228,7 +238,7 @@ def forces(pos, vel, inv_rho, p, start, cell, g, c, acc):
                     fvx += sv * (vx[j] - vxi)
                     fvy += sv * (vy[j] - vyi)
                     fvz += sv * (vz[j] - vzi)
-        kp = c.m_spiky_half * inv_rho[i]
+        kp = c.m_spiky
         kv = c.mu_m_visc * inv_rho[i]
         acc[0, i] = kp * fpx + kv * fvx + c.gx
         acc[1, i] = kp * fpy + kv * fvy + c.gy

@@ -340,8 +340,11 @@ class Resolved:
 
 
 def _lattice_box(lo: np.ndarray, hi: np.ndarray, s: float) -> np.ndarray:
+    # the spacing along each axis is stretched (by at most half a spacing over the box) so
+    # that the lattice fills the box exactly: a box flush with a wall then starts and ends
+    # half a spacing from it, instead of crowding the last layer against the wall
     counts = [max(1, int(round((b - a) / s))) for a, b in zip(lo, hi, strict=True)]
-    axes = [a + (np.arange(c) + 0.5) * s for a, c in zip(lo, counts, strict=True)]
+    axes = [a + (np.arange(c) + 0.5) * (b - a) / c for a, b, c in zip(lo, hi, counts, strict=True)]
     grid = np.meshgrid(*axes, indexing="ij")
     return np.stack([g.ravel() for g in grid], axis=1)
 
@@ -359,25 +362,29 @@ def _fill_region(r: FluidRegion, s: float, count: int, rng: np.random.Generator)
         d /= np.linalg.norm(d, axis=1, keepdims=True)
         return c + d * (r.radius * rng.random((count, 1)) ** (1.0 / 3.0))
     n = int(math.ceil(r.radius / s))
-    pts = _lattice_box(c - n * s, c + n * s, s)
+    # an odd count per axis puts a lattice point on the centre, spacing exactly s
+    pts = _lattice_box(c - (n + 0.5) * s, c + (n + 0.5) * s, s)
     return pts[np.linalg.norm(pts - c, axis=1) <= r.radius]
 
 
 def resolve(scene: Scene) -> Resolved:
     """Particles and concrete parameters of a scene: a pure function of the scene."""
     volume = sum(r.volume for r in scene.regions)
-    s = (volume / scene.particles) ** (1.0 / 3.0)
+    nominal = (volume / scene.particles) ** (1.0 / 3.0)
     rng = np.random.default_rng(scene.seed)
     chunks, vels = [], []
     for r in scene.regions:
         count = max(1, int(round(scene.particles * r.volume / volume)))
-        pts = _fill_region(r, s, count, rng)
+        pts = _fill_region(r, nominal, count, rng)
         chunks.append(pts)
         vels.append(np.broadcast_to(np.array(r.velocity), pts.shape))
     positions = np.concatenate(chunks)
     velocities = np.concatenate(vels).astype(np.float64)
     if len(positions) == 0:
         raise SceneError(f"scene {scene.name!r}: the fluid regions hold no particle")
+    # the spacing of the particles actually placed (rounding the lattice counts moves it a
+    # little off the nominal one): the fluid's volume per particle, to the 1/3
+    s = (volume / len(positions)) ** (1.0 / 3.0)
     lo, hi = np.array(scene.domain_lo), np.array(scene.domain_hi)
     # keep lattice points that sit exactly on a wall inside the box
     positions = np.clip(positions, lo + 1e-6 * s, hi - 1e-6 * s)

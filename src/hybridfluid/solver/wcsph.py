@@ -1,5 +1,6 @@
 """Weakly-compressible SPH with the forces of Müller et al. 2003: the deck's model, done
-right. One substep is ``bin -> density -> pressure -> forces -> time_step -> integrate``."""
+right. One substep is ``bin -> density -> wall density -> pressure -> forces -> wall
+pressure -> time_step -> integrate``."""
 
 from __future__ import annotations
 
@@ -49,7 +50,7 @@ class WCSPH:
         force = k.ForceConsts(
             inv_h2=f(1.0 / (h * h)),
             r_min2=f(1e-12),
-            m_spiky_half=f(0.5 * m * spiky_gradient_coefficient(h) * h),
+            m_spiky=f(m * spiky_gradient_coefficient(h) * h),
             mu_m_visc=f(params.viscosity * m * viscosity_laplacian_coefficient(h) * h),
             gx=f(gx),
             gy=f(gy),
@@ -79,16 +80,27 @@ class WCSPH:
         return self._consts
 
     def substep(
-        self, params: FluidParams, lo: np.ndarray, hi: np.ndarray, *, vmax: float, max_dt: float
+        self,
+        params: FluidParams,
+        lo: np.ndarray,
+        hi: np.ndarray,
+        *,
+        vmax: float,
+        max_dt: float,
+        spacing: float,
     ) -> SubstepResult:
         """One substep; ``vmax`` is the top speed before it, ``max_dt`` caps its step (to land
-        on an output time)."""
+        on an output time), ``spacing`` is the initial particle spacing (the walls are summed
+        as a lattice of it)."""
         b = self.backend
         dens, force, walls, stiffness = self._constants(params, lo, hi)
         b.bin(params.smoothing_length, lo, hi)
+        h, rho0 = params.smoothing_length, params.rest_density
         b.density(dens)
-        b.pressure(params.eos, params.rest_density, stiffness, params.clamp_pressure)
+        b.wall_density(lo, hi, h, rho0, spacing)
+        b.pressure(params.eos, rho0, stiffness, params.clamp_pressure)
         b.forces(force)
+        b.wall_pressure(lo, hi, h, rho0, spacing)
         limits = step_limits(params, vmax, math.sqrt(b.max_accel2()))
         dt = min(limits.dt, max_dt)
         vmax2, bad = b.integrate(dt, walls, params.max_speed)

@@ -1,0 +1,837 @@
+"""The ``hybridfluid`` command line: headless runs, the scene and parameter references, the
+engine benchmark.
+
+Every command is a function ``_cmd_NAME(args, argv) -> int`` behind :func:`main`, which
+turns user mistakes into one ``hybridfluid: error: ...`` line and exit code 2. Exit codes:
+
+* 0: done;
+* 1: the run failed writing its output (disk full, folder removed, ...);
+* 2: a user mistake (bad command line, unknown scene, bad ``--set``, bad path);
+* 3: the simulation blew up;
+* 130: interrupted with Ctrl-C.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import math
+import os
+import platform
+import shlex
+import signal
+import sys
+import textwrap
+import threading
+import time
+from collections.abc import Callable, Sequence
+from datetime import datetime, timezone
+from importlib.metadata import PackageNotFoundError
+from importlib.metadata import version as _dist_version
+from pathlib import Path
+from types import FrameType
+from typing import Any, NoReturn
+
+from . import __version__
+from .params import PARAM_SPECS, ParamError, ParamSpec, markdown_table, parse_value
+from .params import unknown_key_message as _unknown_key_message
+from .scenes import SCENE_SPECS, SceneError, builtin_scene_names, load_scene
+
+__all__ = ["main"]
+
+PROG = "hybridfluid"
+
+# Exit codes (see the module docstring).
+EXIT_OK = 0
+EXIT_FAILED = 1
+EXIT_USAGE = 2
+EXIT_BLEW_UP = 3
+EXIT_INTERRUPTED = 130
+
+# Statuses written to manifest.json.
+STATUS_RUNNING = "running"
+STATUS_COMPLETE = "complete"
+STATUS_INTERRUPTED = "interrupted"
+STATUS_BLEW_UP = "blew up"
+STATUS_FAILED = "failed"
+
+# Aim for this much wall time per call into the engine: short enough that the progress bar
+# moves and Ctrl-C is answered quickly, long enough that the per-call overhead (copying the
+# state in and out of the solver's sorted buffers) stays negligible.
+_CHUNK_SECONDS = 0.2
+_MAX_CHUNK_STEPS = 100_000
+
+
+class UserError(Exception):
+    """A mistake on the command line or in its inputs: reported as one line, exit code 2."""
+
+
+# --- argument parsing ------------------------------------------------------------------------
+
+
+class _Parser(argparse.ArgumentParser):
+    """An ArgumentParser whose usage errors are one ``hybridfluid: error:`` line.
+
+    argparse would print the whole usage block before the message; a single line (with a
+    pointer to --help) is easier to read and to grep for in scripts and logs.
+    """
+
+    def error(self, message: str) -> NoReturn:
+        """Report a usage error on one line and exit with code 2."""
+        self.exit(EXIT_USAGE, f"{PROG}: error: {message} (see {self.prog} --help)\n")
+
+
+def _versions_text() -> str:
+    """The package version with those of its engine's dependencies."""
+    return (
+        f"{PROG} {__version__} (numpy {_dist('numpy')}, numba {_dist('numba')}, "
+        f"Python {platform.python_version()})"
+    )
+
+
+def _dist(name: str) -> str:
+    """The installed version of a distribution, from its metadata (no import needed)."""
+    try:
+        return _dist_version(name)
+    except PackageNotFoundError:
+        return "not installed"
+
+
+_RUN_EPILOG = """\
+frames:
+  With --out, a frame is written at t = 0, 1/fps, 2/fps, ... and one more at the end of the
+  run (when the end is not on that grid), so the final state is always on disk. --fps 0
+  writes the first and the last frame only. With --steps the same rule applies: frames at
+  multiples of 1/fps of simulated time, and one at the last step. The simulation lands on
+  each frame time exactly (the substep before it is shortened), with or without --out, so
+  a run gives the same numbers whether it writes frames or not.
+
+output folder (--out DIR):
+  scene.toml     the scene as run (with --set applied), its derived values under [derived];
+                 'hybridfluid run DIR/scene.toml' reruns it
+  manifest.json  versions, settings, counts, timings, status: running, complete,
+                 interrupted, blew up or failed
+  frames/        frame_NNNNNN.npz: time, x, v, rho, p (read with hybridfluid.io.read_frames)
+  vtk/           frame_NNNNNN.vtu and run.pvd for ParaView (not with --no-vtk)
+
+exit codes:
+  0 done, 1 writing the output failed, 2 usage error, 3 the simulation blew up,
+  130 interrupted (Ctrl-C: the run stops after the current batch of steps; the frames
+  written so far stay intact; a second Ctrl-C stops at once)
+
+examples:
+  hybridfluid run dam_break --seconds 2 --out runs/dam
+  hybridfluid run drop --set particles=50000 --set viscosity=0.2 --out runs/drop --fps 60
+  hybridfluid run runs/dam/scene.toml --steps 500 --precision f64
+"""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of every command."""
+    from .backends import BACKENDS  # light: the backends themselves are imported lazily
+
+    parser = _Parser(
+        prog=PROG,
+        description="Hybrid Fluid: an SPH fluid simulator. Run a scene headless, list the "
+        "scenes and parameters, or benchmark the engine.",
+        epilog="Run 'hybridfluid COMMAND --help' for the options of a command.",
+    )
+    parser.add_argument("--version", action="version", version=_versions_text())
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+
+    run = sub.add_parser(
+        "run",
+        help="run a scene headless, optionally writing frames",
+        description="Run a scene headless and print a summary; with --out, write the frames,\n"
+        "the scene and a manifest to a folder.",
+        epilog=_RUN_EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    run.add_argument(
+        "scene",
+        metavar="SCENE",
+        help="a built-in scene name (see 'hybridfluid scenes') or a scene file path (.toml)",
+    )
+    length = run.add_mutually_exclusive_group()
+    length.add_argument(
+        "--seconds",
+        type=float,
+        metavar="T",
+        help="simulated time to run, s (default 1)",
+    )
+    length.add_argument("--steps", type=int, metavar="N", help="number of substeps to run")
+    run.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        dest="overrides",
+        help="override a scene key (particles, seed) or any parameter (see 'hybridfluid "
+        "params'); repeatable, e.g. --set particles=50000 --set gravity=0,-9.81,0",
+    )
+    run.add_argument("--out", metavar="DIR", help="write frames, scene.toml, manifest.json here")
+    run.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace the run already in --out DIR (its frames, manifest and scene)",
+    )
+    run.add_argument(
+        "--fps",
+        type=float,
+        default=30.0,
+        metavar="F",
+        help="frames per simulated second written with --out (default 30; 0: first and "
+        "last frame only)",
+    )
+    run.add_argument(
+        "--backend", choices=BACKENDS, default="numba", help="compute backend (default numba)"
+    )
+    run.add_argument(
+        "--precision",
+        choices=("f32", "f64"),
+        help="floating-point precision (default: the scene's, f32 unless it says otherwise)",
+    )
+    run.add_argument(
+        "--no-vtk", action="store_true", help="write .npz frames only, no VTK files for ParaView"
+    )
+    run.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
+    run.set_defaults(func=_cmd_run)
+
+    scenes = sub.add_parser(
+        "scenes",
+        help="list the built-in scenes",
+        description="List the built-in scenes with their particle counts and descriptions.",
+    )
+    scenes.set_defaults(func=_cmd_scenes)
+
+    params = sub.add_parser(
+        "params",
+        help="list every parameter (name, unit, default, range, help)",
+        description="List every parameter that a scene's [params] table or --set accepts.",
+    )
+    params.add_argument(
+        "--markdown", action="store_true", help="print the reference as a Markdown table"
+    )
+    params.set_defaults(func=_cmd_params)
+
+    bench = sub.add_parser(
+        "bench",
+        help="benchmark the engine at several particle counts",
+        description="Time the engine (particle-steps per second) at several particle counts.",
+    )
+    bench.add_argument(
+        "--sizes",
+        default="10000,50000,100000",
+        metavar="N,N,...",
+        help="particle counts, comma-separated (default 10000,50000,100000)",
+    )
+    bench.add_argument(
+        "--seconds",
+        type=float,
+        default=3.0,
+        metavar="S",
+        help="wall-clock seconds to time each size (default 3)",
+    )
+    bench.add_argument(
+        "--precision", choices=("f32", "f64"), default="f32", help="precision (default f32)"
+    )
+    bench.add_argument("--scene", default="dam_break", help="scene to time (default dam_break)")
+    bench.add_argument("--quiet", "-q", action="store_true", help="no status lines on stderr")
+    bench.set_defaults(func=_cmd_bench)
+    return parser
+
+
+# --- main ------------------------------------------------------------------------------------
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the command line ``argv`` (default ``sys.argv[1:]``); return the exit code."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # --help, --version, or a usage error already reported
+        return _exit_code(exc.code)
+    if args.command is None:
+        _error(
+            "no command given: choose one of run, scenes, params, bench (see hybridfluid --help)"
+        )
+        return EXIT_USAGE
+    try:
+        return args.func(args, argv)
+    except (UserError, SceneError, ParamError) as exc:
+        # SceneError and ParamError are the library's own user-facing errors: their messages
+        # name the key and the allowed values, so they are shown as they are.
+        _error(str(exc))
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        # Ctrl-C outside a run's loop (while loading, compiling, listing): nothing to save.
+        print(f"{PROG}: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except BrokenPipeError:
+        # `hybridfluid params | head`: the reader left; stop quietly, and point stdout at
+        # /dev/null so that the interpreter's final flush does not complain either.
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return EXIT_OK
+
+
+def _exit_code(code: Any) -> int:
+    """The integer exit code of a SystemExit's ``code``."""
+    if code is None:
+        return EXIT_OK
+    return code if isinstance(code, int) else EXIT_USAGE
+
+
+def _error(message: str) -> None:
+    """Print one error line to stderr (newlines in a library message are folded)."""
+    one_line = " ".join(str(message).split())
+    print(f"{PROG}: error: {one_line}", file=sys.stderr)
+
+
+# --- run ------------------------------------------------------------------------------------
+
+
+def parse_overrides(items: Sequence[str]) -> dict[str, Any]:
+    """``--set KEY=VALUE`` items as typed, validated values (the last one of a key wins).
+
+    Scene keys (``particles``, ``seed``) are whole numbers (``1e5`` is accepted); parameters
+    are parsed by :func:`hybridfluid.params.parse_value`. Raises :class:`UserError`.
+    """
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise UserError(
+                f"--set {item!r}: expected KEY=VALUE, e.g. --set particles=50000 or "
+                f"--set viscosity=0.2"
+            )
+        if key in SCENE_SPECS:
+            out[key] = _parse_scene_key(key, text)
+        elif key in PARAM_SPECS:
+            try:
+                out[key] = parse_value(key, text)
+            except ParamError as exc:
+                raise UserError(f"--set {exc}") from None
+        else:
+            known = [*SCENE_SPECS, *PARAM_SPECS]
+            raise UserError("--set: " + _unknown_key_message(key, known, "scene key or parameter"))
+    return out
+
+
+def _parse_scene_key(key: str, text: str) -> int:
+    """A whole-number scene key, range-checked against its spec."""
+    spec = SCENE_SPECS[key]
+    try:
+        number = float(text)
+    except ValueError:
+        number = math.nan
+    if not (math.isfinite(number) and number.is_integer()):
+        raise UserError(
+            f"--set {key} = {text.strip()!r}: expected a whole number, {spec.range_text()}"
+        )
+    value = int(number)
+    if not spec.low <= value <= spec.high:
+        raise UserError(f"--set {key} = {value} is out of range: {spec.range_text()}")
+    return value
+
+
+def _check_run_args(args: argparse.Namespace) -> None:
+    """Refuse nonsensical lengths and frame rates before any work."""
+    if args.steps is not None and args.steps < 1:
+        raise UserError(f"--steps {args.steps}: expected a whole number >= 1")
+    if args.seconds is not None and not (math.isfinite(args.seconds) and args.seconds > 0):
+        raise UserError(f"--seconds {args.seconds:g}: expected a number of seconds > 0")
+    if not (math.isfinite(args.fps) and args.fps >= 0):
+        raise UserError(f"--fps {args.fps:g}: expected a frame rate >= 0 (0: first and last only)")
+
+
+def _prepare_out_dir(out: Path, overwrite: bool) -> None:
+    """Create the output folder; refuse one that holds a run unless ``overwrite``, in which
+    case that run's files (only those) are removed first."""
+    from .io.frames import FRAMES_DIR, PVD_NAME, VTK_DIR
+
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {str(out)!r} exists and is not a folder")
+    frames = sorted((out / FRAMES_DIR).glob("frame_*.npz")) if out.is_dir() else []
+    manifest = out / "manifest.json"
+    if (frames or manifest.exists()) and not overwrite:
+        what = f"{len(frames)} frame(s)" if frames else "manifest.json"
+        raise UserError(
+            f"--out {str(out)!r} already holds a run ({what}); choose another folder or pass "
+            f"--overwrite to replace it"
+        )
+    try:
+        if overwrite:
+            # Only the files a run writes: the folder may hold the user's own files too.
+            doomed = [*frames, manifest, out / "scene.toml", out / VTK_DIR / PVD_NAME]
+            if (out / VTK_DIR).is_dir():
+                doomed += (out / VTK_DIR).glob("frame_*.vtu")
+            for path in doomed:
+                path.unlink(missing_ok=True)
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UserError(f"--out {str(out)!r}: {exc.strerror or exc}") from None
+
+
+class _StopRequest:
+    """Turns the first Ctrl-C into a request to stop at the next batch boundary.
+
+    A KeyboardInterrupt raised in the middle of a substep would leave the particle arrays
+    half updated and the simulated time behind them; the run loop instead checks
+    :attr:`requested` between calls into the engine, so it stops on a whole step. A second
+    Ctrl-C raises KeyboardInterrupt at once, for when a batch takes too long. Only the main
+    thread may install signal handlers: elsewhere this does nothing (Ctrl-C then arrives as a
+    plain KeyboardInterrupt, which the run loop also handles).
+    """
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._previous: Any = None
+        self._installed = False
+
+    def _handle(self, signum: int, frame: FrameType | None) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+
+    def __enter__(self) -> _StopRequest:
+        # An ignored SIGINT stays ignored: shells ignore it for background jobs ('&' in a
+        # script) so that a Ctrl-C meant for the foreground does not stop them.
+        if (
+            threading.current_thread() is threading.main_thread()
+            and signal.getsignal(signal.SIGINT) is not signal.SIG_IGN
+        ):
+            self._previous = signal.signal(signal.SIGINT, self._handle)
+            self._installed = True
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._installed:
+            signal.signal(signal.SIGINT, self._previous)
+            self._installed = False
+
+
+class _StopRequestedError(Exception):
+    """Raised inside the run loop when a stop was requested."""
+
+
+class _NonFiniteFrameError(Exception):
+    """The state to write holds NaN/inf values although the engine did not report it."""
+
+    def __init__(self, sim: Any, message: str) -> None:
+        super().__init__(message)
+        self.step = sim.steps
+        self.time = sim.time
+
+
+def _now() -> str:
+    """The current time, ISO 8601 in UTC, to the second."""
+    return datetime.now(timezone.utc).isoformat(timespec="seconds")
+
+
+def _finite(x: float) -> float | None:
+    """``x``, or None when it is NaN/inf (JSON has no such numbers)."""
+    return x if math.isfinite(x) else None
+
+
+class _RunRecord:
+    """What a run reports: the manifest's fields and the summary's numbers."""
+
+    def __init__(self, sim: Any, args: argparse.Namespace, argv: Sequence[str]) -> None:
+        self.sim = sim
+        self.args = args
+        self.command_line = shlex.join([PROG, *argv])
+        self.started_at = _now()
+        self.finished_at: str | None = None
+        self.status = STATUS_RUNNING
+        self.error: str | None = None
+        self.blow_up: dict[str, Any] | None = None
+        self.frames = 0
+        self.wall_start = time.perf_counter()
+        self.wall_seconds = 0.0
+        # Engine counters after the first step, which includes compiling the kernels (seconds
+        # on a cold cache): the rates leave it out, so that they measure the engine.
+        self.warm: tuple[int, float] | None = None
+
+    def finish(self, status: str, error: str | None = None) -> None:
+        """Record the end of the run."""
+        self.status = status
+        self.error = error
+        self.finished_at = _now()
+        self.wall_seconds = time.perf_counter() - self.wall_start
+
+    def mark_warm(self) -> None:
+        """Note the engine's counters once the first step (with the compiling) is done."""
+        if self.warm is None and self.sim.steps > 0:
+            self.warm = (self.sim.steps, self.sim.wall_seconds)
+
+    def rates(self) -> tuple[float, float]:
+        """(steps/s, particle-steps/s) over the time spent stepping (not writing frames),
+        after the first step where there are more."""
+        sim = self.sim
+        steps, wall = sim.steps, sim.wall_seconds
+        if self.warm is not None and steps > self.warm[0] and wall > self.warm[1]:
+            steps, wall = steps - self.warm[0], wall - self.warm[1]
+        if wall <= 0:
+            return 0.0, 0.0
+        sps = steps / wall
+        return sps, sps * sim.n
+
+    def manifest(self) -> dict[str, Any]:
+        """The manifest.json contents."""
+        sim, args = self.sim, self.args
+        mean, peak = sim.density_error()
+        sps, psps = self.rates()
+        wall = self.wall_seconds if self.finished_at else time.perf_counter() - self.wall_start
+        requested = {"steps": args.steps} if args.steps is not None else {"seconds": args.seconds}
+        return {
+            "status": self.status,
+            "error": self.error,
+            "blow_up": self.blow_up,
+            "hybridfluid_version": __version__,
+            "numpy_version": _dist("numpy"),
+            "numba_version": _dist("numba"),
+            "python_version": platform.python_version(),
+            "platform": platform.platform(),
+            "command_line": self.command_line,
+            "started_at": self.started_at,
+            "finished_at": self.finished_at,
+            "scene": sim.scene.name,
+            "scene_source": sim.scene.source,
+            "backend": sim.backend_name,
+            "precision": sim.params.precision,
+            "particles": sim.n,
+            "requested": requested,
+            "fps": args.fps,
+            "vtk": not args.no_vtk,
+            "frames": self.frames,
+            "steps": sim.steps,
+            "simulated_seconds": sim.time,
+            "wall_seconds": wall,
+            "step_wall_seconds": sim.wall_seconds,
+            # both leave out the first step, which includes compiling the kernels
+            "steps_per_second": sps,
+            "particle_steps_per_second": psps,
+            "density_error_mean_percent": _finite(100.0 * mean),
+            "density_error_max_percent": _finite(100.0 * peak),
+        }
+
+    def summary(self, out: Path | None) -> str:
+        """The closing summary printed on stdout."""
+        sim = self.sim
+        mean, peak = sim.density_error()
+        _, psps = self.rates()
+        if out is None:
+            where = "nothing written (--out DIR writes frames, scene.toml and manifest.json)"
+        else:
+            where = f"{out} ({self.frames} frame(s))"
+        rows = [
+            ("particles", f"{sim.n:,}"),
+            ("steps", f"{sim.steps:,}"),
+            ("simulated time", f"{sim.time:.4g} s"),
+            ("wall time", f"{self.wall_seconds:.3g} s (stepping {sim.wall_seconds:.3g} s)"),
+            ("particle-steps/s", f"{psps:.3g} (first step left out: it may compile)"),
+            ("density error", f"mean {100 * mean:.3g} %, max {100 * peak:.3g} %"),
+            ("output", where),
+        ]
+        head = f"{PROG} run {sim.scene.name}: {self.status}"
+        return "\n".join([head, *(f"  {k:<17} {v}" for k, v in rows)])
+
+
+def _frame_times(fps: float) -> Callable[[int], float]:
+    """Time of frame ``k`` (k = 0, 1, ...): k / fps, computed afresh to avoid drift."""
+    if fps == 0:
+        return lambda k: 0.0 if k == 0 else math.inf
+    return lambda k: k / fps
+
+
+def _cmd_run(args: argparse.Namespace, argv: Sequence[str]) -> int:
+    """``hybridfluid run``."""
+    from .simulation import BlowUpError, Simulation
+
+    _check_run_args(args)
+    overrides = parse_overrides(args.overrides)
+    try:
+        scene = load_scene(args.scene, **overrides)
+        sim = Simulation(scene, backend=args.backend, precision=args.precision)
+    except (SceneError, ParamError, ValueError) as exc:
+        raise UserError(str(exc)) from None
+    if args.seconds is None and args.steps is None:
+        args.seconds = 1.0
+
+    out = Path(args.out) if args.out else None
+    record = _RunRecord(sim, args, argv)
+    writer = None
+    if out is not None:
+        _prepare_out_dir(out, args.overwrite)
+        from .io import FrameWriter, write_text
+
+        try:
+            write_text(out / "scene.toml", sim.scene.to_toml(derived=sim.derived))
+            _write_manifest(out, record)
+            writer = FrameWriter(out, vtk=not args.no_vtk)
+        except OSError as exc:
+            raise UserError(f"--out {str(out)!r}: {exc.strerror or exc}") from None
+
+    code = EXIT_OK
+    bar = _progress_bar(sim, args)
+    try:
+        with _StopRequest() as stop:
+            _run_loop(sim, args, writer, record, bar, stop)
+        record.finish(STATUS_COMPLETE)
+    except BlowUpError as exc:
+        record.blow_up = {"step": exc.step, "time": exc.time, "cause": exc.cause}
+        record.finish(STATUS_BLEW_UP, str(exc))
+        code = EXIT_BLEW_UP
+    except _NonFiniteFrameError as exc:
+        record.blow_up = {"step": exc.step, "time": exc.time, "cause": "non-finite values"}
+        record.finish(STATUS_BLEW_UP, f"simulation blew up: {exc}")
+        code = EXIT_BLEW_UP
+    except (_StopRequestedError, KeyboardInterrupt):
+        record.finish(STATUS_INTERRUPTED)
+        code = EXIT_INTERRUPTED
+    except OSError as exc:
+        # Writing a frame failed (disk full, folder gone): keep what is there, say why.
+        record.finish(STATUS_FAILED, f"writing the output failed: {exc}")
+        code = EXIT_FAILED
+    except Exception as exc:
+        # A bug: leave a manifest that says so rather than "running", then show the traceback.
+        record.finish(STATUS_FAILED, f"internal error: {exc!r}")
+        if out is not None:
+            with contextlib.suppress(Exception):
+                _write_manifest(out, record)
+        raise
+    finally:
+        if bar is not None:
+            bar.close()
+        if writer is not None:
+            writer.close()
+
+    if out is not None:
+        try:
+            _write_manifest(out, record)
+        except OSError as exc:
+            _error(f"cannot write {out / 'manifest.json'}: {exc}")
+            code = code or EXIT_FAILED
+    print(record.summary(out), flush=True)
+    if code in (EXIT_BLEW_UP, EXIT_FAILED):
+        _error(record.error or "")
+    elif code == EXIT_INTERRUPTED:
+        print(
+            f"{PROG}: interrupted at t = {sim.time:.4g} s (step {sim.steps}); "
+            f"{record.frames} frame(s) written",
+            file=sys.stderr,
+        )
+    return code
+
+
+def _write_manifest(out: Path, record: _RunRecord) -> None:
+    """(Re)write ``out/manifest.json`` atomically: a reader never sees half a file."""
+    from .io import write_json
+
+    write_json(out / "manifest.json", record.manifest())
+
+
+def _run_loop(
+    sim: Any,
+    args: argparse.Namespace,
+    writer: Any,
+    record: _RunRecord,
+    bar: Any,
+    stop: _StopRequest,
+) -> None:
+    """Step the simulation to the end of the run, writing frames on the way.
+
+    The engine is called in batches of about :data:`_CHUNK_SECONDS` of wall time, each
+    ending early on the next frame time, so that the progress bar moves and a stop request
+    is honoured promptly. Raises BlowUpError, _NonFiniteFrameError, _StopRequestedError or
+    OSError.
+    """
+    frame_time = _frame_times(args.fps)
+    end_time = args.seconds if args.steps is None else math.inf
+    end_steps = args.steps if args.steps is not None else math.inf
+    k = 0  # index of the next frame on the 1/fps grid
+    last_written = -math.inf  # time of the last frame written
+
+    def write_frame() -> None:
+        nonlocal last_written
+        if writer is not None:
+            st = sim.state
+            try:
+                writer.write(sim.time, st.x, st.v, st.rho, st.p)
+            except ValueError as exc:
+                # A NaN/inf the engine's speed check let through (in density or pressure,
+                # say): the writer refused the frame, so it is a blow-up all the same.
+                raise _NonFiniteFrameError(sim, str(exc)) from None
+            record.frames += 1
+        last_written = sim.time
+
+    write_frame()
+    k = 1
+    chunk = 1  # the first batch may include compiling the kernels: keep it to one step
+    while sim.time < end_time and sim.steps < end_steps:
+        target = min(frame_time(k), end_time)
+        max_steps = int(min(chunk, end_steps - sim.steps))
+        steps0, wall0 = sim.steps, time.perf_counter()
+        sim.advance_to(target, max_steps=max_steps)
+        done, took = sim.steps - steps0, time.perf_counter() - wall0
+        record.mark_warm()
+        if done and took > 0:
+            chunk = max(1, min(_MAX_CHUNK_STEPS, int(done / took * _CHUNK_SECONDS)))
+        if sim.time >= frame_time(k):
+            write_frame()
+            k += 1
+            # several grid times can fall inside one shortened step only if fps is huge;
+            # skip any the simulation has already passed
+            while frame_time(k) <= sim.time:
+                k += 1
+        if bar is not None:
+            _update_bar(bar, sim, record, args)
+        if stop.requested:
+            raise _StopRequestedError
+    if sim.time > last_written:
+        write_frame()  # the final state, when it is not on the 1/fps grid
+
+
+def _progress_bar(sim: Any, args: argparse.Namespace) -> Any:
+    """A tqdm bar on stderr over simulated time (or steps, with --steps); None if --quiet."""
+    if args.quiet:
+        return None
+    from tqdm import tqdm
+
+    tty = sys.stderr.isatty()
+    if args.steps is not None:
+        total, fmt = args.steps, "{desc} step {n}/{total} |{bar}| {elapsed}<{remaining}{postfix}"
+    else:
+        total = args.seconds
+        fmt = "{desc} t = {n:.3f}/{total:.3f} s |{bar}| {elapsed}<{remaining}{postfix}"
+    return tqdm(
+        total=total,
+        desc=sim.scene.name,
+        bar_format=fmt,
+        file=sys.stderr,
+        # On a terminal the bar redraws in place; into a log file every redraw is kept, so
+        # redraw rarely there.
+        mininterval=0.2 if tty else 10.0,
+        dynamic_ncols=tty,
+        leave=True,
+    )
+
+
+def _update_bar(bar: Any, sim: Any, record: _RunRecord, args: argparse.Namespace) -> None:
+    """Move the bar to the simulation's progress and show its rates."""
+    sps, psps = record.rates()
+    bar.set_postfix_str(
+        f"{sim.steps} steps, {sps:.0f} steps/s, {psps:.3g} particle-steps/s", refresh=False
+    )
+    position = sim.steps if args.steps is not None else min(sim.time, args.seconds)
+    bar.update(position - bar.n)
+
+
+# --- scenes, params, bench -----------------------------------------------------------------
+
+
+def _cmd_scenes(args: argparse.Namespace, argv: Sequence[str]) -> int:
+    """``hybridfluid scenes``: each built-in scene with its particle count."""
+    from .scenes import resolve
+
+    rows = []
+    for name in builtin_scene_names():
+        scene = load_scene(name)
+        n = resolve(scene).positions.shape[0]
+        rows.append((name, f"{n:,}", scene.description))
+    width = max(len(r[0]) for r in rows)
+    print("Built-in scenes (run one with 'hybridfluid run NAME'; --set particles=N to resize):")
+    for name, n, description in rows:
+        print(f"  {name:<{width}}  {n:>7} particles  {description}")
+    return EXIT_OK
+
+
+def _default_text(spec: ParamSpec) -> str:
+    """A spec's default (or how it is derived) in words."""
+    if spec.derived:
+        return f"derived: {spec.derived}"
+    if spec.kind == "bool":
+        return "true" if spec.default else "false"
+    if spec.kind == "choice":
+        return repr(spec.default)
+    if spec.kind == "vec3":
+        return ",".join(f"{c:g}" for c in spec.default)
+    return f"{spec.default:g}"
+
+
+def _cmd_params(args: argparse.Namespace, argv: Sequence[str]) -> int:
+    """``hybridfluid params``: the parameter reference, as text or Markdown."""
+    if args.markdown:
+        sys.stdout.write(markdown_table())
+        return EXIT_OK
+    wrap = textwrap.TextWrapper(width=96, initial_indent=" " * 6, subsequent_indent=" " * 6)
+    print("Scene keys and parameters, set in a scene file or with --set KEY=VALUE.")
+    print("live: can change while the simulation runs (the viewer's sliders); reset: cannot.")
+    groups: dict[str, list[ParamSpec]] = {"scene": list(SCENE_SPECS.values())}
+    for spec in PARAM_SPECS.values():
+        groups.setdefault(spec.group, []).append(spec)
+    for group, specs in groups.items():
+        print(f"\n[{group}]")
+        for spec in specs:
+            unit = f" ({spec.unit})" if spec.unit else ""
+            live = "live" if spec.live else "reset"
+            print(
+                f"  {spec.name}{unit}  default {_default_text(spec)}; {spec.range_text()}; {live}"
+            )
+            print(wrap.fill(spec.help))
+    return EXIT_OK
+
+
+def _parse_sizes(text: str) -> tuple[int, ...]:
+    """``10000,50000`` as particle counts; raises :class:`UserError`."""
+    sizes = []
+    for part in text.split(","):
+        part = part.strip().replace("_", "")
+        try:
+            number = float(part)
+        except ValueError:
+            number = math.nan
+        if not (math.isfinite(number) and number.is_integer() and number >= 1):
+            raise UserError(
+                f"--sizes {text!r}: expected whole particle counts >= 1 separated "
+                f"by commas, e.g. 10000,50000"
+            )
+        sizes.append(int(number))
+    return tuple(sizes)
+
+
+def _say(line: str) -> None:
+    """A status line on stderr (stdout is kept for the results)."""
+    print(line, file=sys.stderr, flush=True)
+
+
+def _cmd_bench(args: argparse.Namespace, argv: Sequence[str]) -> int:
+    """``hybridfluid bench``: the engine benchmark table."""
+    sizes = _parse_sizes(args.sizes)
+    if not (math.isfinite(args.seconds) and args.seconds > 0):
+        raise UserError(f"--seconds {args.seconds:g}: expected a number of seconds > 0")
+    load_scene(args.scene)  # a bad name fails here, not after the benchmark module loads
+    # Imported here: the benchmark module pulls in more than the other commands need.
+    from .bench import format_table, run_engine_bench
+
+    if not args.quiet:
+        counts = ", ".join(f"{n:,}" for n in sizes)
+        _say(
+            f"benchmarking {args.scene} ({args.precision}) at {counts} particles, "
+            f"about {args.seconds:g} s each..."
+        )
+    try:
+        rows = run_engine_bench(
+            sizes,
+            scene=args.scene,
+            precision=args.precision,
+            seconds=args.seconds,
+            progress=None if args.quiet else _say,
+        )
+    except (SceneError, ParamError) as exc:
+        raise UserError(str(exc)) from None
+    print(format_table(rows))
+    return EXIT_OK
