@@ -23,7 +23,7 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
-from numba import njit, prange
+from numba import get_num_threads, njit, prange
 
 from ..grid import counting_sort
 
@@ -116,36 +116,178 @@ def scatter_back(ids, pos, vel, rho, p, out_pos, out_vel, out_rho, out_p):
         out_p[i] = p[k]
 
 
+# --- neighbour windows -------------------------------------------------------------------------
+#
+# The neighbours of a particle in cell (ix, iy, iz) lie in the 27 cells around it: for each
+# of the 9 (dy, dz) rows the three x-adjacent cells form one contiguous slot range, but the 9
+# ranges are ~22 slots each, too short for a vector loop (LLVM's 8 x 2 = 16-wide loop body
+# left most of each range to its scalar remainder). So each thread copies the candidates
+# into a private, contiguous *window* buffer and every particle of the cell runs ONE long
+# loop over it, rounded up to a multiple of WINDOW_PAD over dummy candidates that contribute
+# exactly zero. Measured at 100k particles, 1 thread: forces 30 -> 17.5 ms.
+#
+# The window is built from *blocks*: block k is the 9 cells (k, iy + dy, iz + dz), and the
+# window of cell ix is blocks ix - 1, ix, ix + 1, stored in that order. Cells are visited in
+# slot order (x fastest), so the next cell's window is this one's minus its first block plus
+# one new block: the buffer slides along the row and each cell copies one block, not three
+# (measured: the copy 6.2 -> 2.5 ms, forces 17.5 -> 14 ms at 100k, 1 thread).
+
+WINDOW_PAD = 16
+"""Loop length multiple: LLVM vectorises the window loop 8 lanes x 2 interleaved (AVX2
+registers), so a multiple of 16 never enters the scalar remainder."""
+WINDOW_CAP = 4096
+"""Initial window buffer length per thread (grown when a cell's neighbourhood needs more)."""
+BLOCKS_PER_THREAD = 4
+"""Particle blocks per thread: prange splits them statically, so equal counts balance."""
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _copy_chunks(dst, d, src, s, count):
+    """dst[d : d + count] = src[s : s + count] for ``count`` a multiple of 8 (indices uint64).
+
+    All eight loads of a chunk come before its eight stores: Numba cannot tell LLVM that
+    dst and src do not overlap, and only in this order may LLVM's SLP vectoriser merge them
+    into one vector load and one store (an element-wise loop stayed scalar; the window
+    fill ran 2.2x faster). Unsigned indices: no negative-index wraparound code.
+    """
+    one = np.uint64(1)
+    for t in range(np.uint64(0), count, np.uint64(8)):
+        k = s + t
+        a0, a1, a2, a3 = src[k], src[k + one], src[k + 2 * one], src[k + 3 * one]
+        a4, a5, a6, a7 = src[k + 4 * one], src[k + 5 * one], src[k + 6 * one], src[k + 7 * one]
+        k = d + t
+        dst[k], dst[k + one], dst[k + 2 * one], dst[k + 3 * one] = a0, a1, a2, a3
+        dst[k + 4 * one], dst[k + 5 * one], dst[k + 6 * one], dst[k + 7 * one] = a4, a5, a6, a7
+
+
+@njit(cache=True, nogil=True)
+def _append_block(buf, m, cb, nx, nxy, start, src):
+    """Copy the 9 cells ``cb + dz nxy + dy nx`` (the block of x-cell ``cb``) of every array
+    in ``src`` to ``buf[:, m:]``; returns the new end. Whole chunks of 8 are copied (the
+    overshoot is overwritten by the next cell or the dummies), except at the very end of
+    the particle arrays, which cannot be over-read."""
+    n = np.uint64(src[0].shape[0])
+    seven = np.uint64(7)
+    mu = np.uint64(m)
+    for dz in range(-1, 2):
+        for dy in range(-1, 2):
+            cc = cb + dz * nxy + dy * nx
+            lo = np.uint64(start[cc])
+            count = np.uint64(start[cc + 1]) - lo
+            count8 = (count + seven) & ~seven
+            if lo + count8 <= n:
+                for a in range(len(src)):
+                    _copy_chunks(buf[a], mu, src[a], lo, count8)
+            else:
+                for a in range(len(src)):
+                    for t in range(count):
+                        buf[a, mu + t] = src[a][lo + t]
+            mu += count
+    return np.int64(mu)
+
+
+@njit(cache=True, nogil=True)
+def _slide_window(buf, boff, state, ci, nx, nxy, start, src, far_x):
+    """Make ``buf[:, boff[ix - 1] : boff[ix + 2]]`` the window of cell ``ci`` (x-cell ix),
+    followed by WINDOW_PAD dummies; returns the buffer (a new one if it had to grow).
+
+    ``state`` = [row of the loaded blocks, first loaded block, end block]; ``boff[k]`` is
+    where block k starts. Blocks still loaded are kept; the missing ones are appended. When
+    the buffer is full the kept blocks move to its front. Dummies sit at x = ``far_x``
+    (1000 h away) with zero p, 1/rho and velocity: every kernel term is exactly 0 there.
+    """
+    ix = ci % nx
+    row = ci - ix
+    k_lo = ix - 1
+    k_hi = ix + 2
+    if row != state[0] or k_lo > state[2]:  # another row, or past the loaded blocks: restart
+        state[0] = row
+        state[1] = k_lo
+        state[2] = k_lo
+        boff[k_lo] = 0
+    xb = state[2]
+    if k_hi <= xb:
+        return buf
+    need = WINDOW_PAD
+    for k in range(xb, k_hi):
+        for dz in range(-1, 2):
+            for dy in range(-1, 2):
+                cc = row + k + dz * nxy + dy * nx
+                need += np.int64(start[cc + 1]) - np.int64(start[cc]) + 7
+    m = boff[xb]
+    if m + need > buf.shape[1]:
+        keep0 = boff[k_lo]
+        keep = m - keep0
+        out = buf
+        if keep + need > buf.shape[1]:
+            out = np.empty((buf.shape[0], 2 * (keep + need)), dtype=buf.dtype)
+        for a in range(buf.shape[0]):
+            for t in range(keep):  # forward copy: safe within the same buffer
+                out[a, t] = buf[a, keep0 + t]
+        for k in range(k_lo, xb + 1):
+            boff[k] -= keep0
+        state[1] = k_lo
+        buf = out
+        m = keep
+    for k in range(xb, k_hi):
+        m = _append_block(buf, m, row + k, nx, nxy, start, src)
+        boff[k + 1] = m
+    state[2] = k_hi
+    zero = buf.dtype.type(0)
+    for t in range(m, m + WINDOW_PAD):
+        buf[0, t] = far_x
+        for a in range(1, buf.shape[0]):
+            buf[a, t] = zero
+    return buf
+
+
+@njit(cache=True, nogil=True, fastmath=FASTMATH, error_model="numpy")
+def _density_window(bx, by, bz, w0, w1, xi, yi, zi, inv_h2):
+    """sum_j (1 - |x_i - x_j|^2 / h^2)_+^3 over window slots [w0, w1)."""
+    zero = bx.dtype.type(0)
+    one = bx.dtype.type(1)
+    acc = zero
+    for j in range(np.uint64(w0), np.uint64(w1)):
+        x_ij = xi - bx[j]
+        y_ij = yi - by[j]
+        z_ij = zi - bz[j]
+        q = max(one - (x_ij * x_ij + y_ij * y_ij + z_ij * z_ij) * inv_h2, zero)
+        acc += q * q * q
+    return acc
+
+
 @njit(cache=True, nogil=True, parallel=True, fastmath=FASTMATH)
 def density_summation(pos, start, cell, g, c, rho, inv_rho):
     """rho_i = sum_j m W_poly6(|x_i - x_j|, h), the particle's own term included
     (Müller et al. 2003, eq. 3 with the poly6 kernel, eq. 20); also writes 1/rho_i."""
     x = pos[0]
-    y = pos[1]
-    z = pos[2]
     n = x.shape[0]
+    src = (pos[0], pos[1], pos[2])
     nx = g.nx
     nxy = g.nx * g.ny
-    zero = c.inv_h2 - c.inv_h2
-    one = zero + 1
-    for i in prange(n):
-        xi = x[i]
-        yi = y[i]
-        zi = z[i]
-        ci = cell[i]
-        acc = zero
-        for dz in range(-1, 2):
-            for dy in range(-1, 2):
-                row = ci + dz * nxy + dy * nx
-                for j in range(start[row - 1], start[row + 2]):
-                    x_ij = xi - x[j]
-                    y_ij = yi - y[j]
-                    z_ij = zi - z[j]
-                    q = max(one - (x_ij * x_ij + y_ij * y_ij + z_ij * z_ij) * c.inv_h2, zero)
-                    acc += q * q * q
-        r = c.m_poly6 * acc
-        rho[i] = r
-        inv_rho[i] = one / r
+    one = x.dtype.type(1)  # not `zero + 1`: an int literal promotes float32 to float64
+    far = x.dtype.type(1000) / np.sqrt(c.inv_h2)
+    n_blocks = BLOCKS_PER_THREAD * get_num_threads()
+    for blk in prange(n_blocks):
+        i = blk * n // n_blocks
+        i_hi = (blk + 1) * n // n_blocks
+        buf = np.empty((3, WINDOW_CAP), dtype=x.dtype)
+        boff = np.zeros(nx + 1, dtype=np.int64)
+        state = np.full(3, -1, dtype=np.int64)
+        while i < i_hi:
+            ci = cell[i]
+            i_end = min(np.int64(start[ci + 1]), i_hi)
+            buf = _slide_window(buf, boff, state, ci, nx, nxy, start, src, x[i] + far)
+            w0 = boff[ci % nx - 1]
+            w1 = w0 + (boff[ci % nx + 2] - w0 + WINDOW_PAD - 1) // WINDOW_PAD * WINDOW_PAD
+            for k in range(i, i_end):
+                s = _density_window(
+                    buf[0], buf[1], buf[2], w0, w1, x[k], pos[1, k], pos[2, k], c.inv_h2
+                )
+                r = c.m_poly6 * s
+                rho[k] = r
+                inv_rho[k] = one / r
+            i = i_end
 
 
 @njit(cache=True, nogil=True, parallel=True, fastmath=FASTMATH)
@@ -177,6 +319,41 @@ def pressure_tait(rho, inv_rho, rest_density, B, clamp, p, p_rho2):
         p_rho2[i] = val * inv_rho[i] * inv_rho[i]
 
 
+@njit(cache=True, nogil=True, fastmath=FASTMATH, error_model="numpy")
+def _force_window(b, w0, w1, xi, yi, zi, vxi, vyi, vzi, pi, r_min2_m2, inv_h2):
+    """The pressure and viscosity sums of one particle over window slots [w0, w1); rows of
+    ``b``: x, y, z, vx, vy, vz, p/rho^2, 1/rho. Returns (sum sp x_ij, sum sv (v_j - v_i))."""
+    bx, by, bz, bvx, bvy, bvz, bp, bir = b[0], b[1], b[2], b[3], b[4], b[5], b[6], b[7]
+    zero = bx.dtype.type(0)
+    one = bx.dtype.type(1)
+    fpx = zero
+    fpy = zero
+    fpz = zero
+    fvx = zero
+    fvy = zero
+    fvz = zero
+    for j in range(np.uint64(w0), np.uint64(w1)):
+        x_ij = xi - bx[j]
+        y_ij = yi - by[j]
+        z_ij = zi - bz[j]
+        # r^2/h^2 + r_min2: the offset keeps the own term (x_ij = 0) finite; added inside the
+        # sum it fuses into an FMA, where a max() floor cost a vector op (measured 4 %)
+        s2 = (x_ij * x_ij + r_min2_m2 + y_ij * y_ij + z_ij * z_ij) * inv_h2
+        inv_s = one / np.sqrt(s2)  # float32: rsqrtps + one Newton step (fastmath 'arcp')
+        q = max(one - s2 * inv_s, zero)  # 1 - r/h, 0 outside the support
+        # pressure: -gradW_spiky_ij ~ (1 - r/h)^2 x_ij / (r/h)
+        sp = (pi + bp[j]) * q * q * inv_s
+        fpx += sp * x_ij
+        fpy += sp * y_ij
+        fpz += sp * z_ij
+        # viscosity: lapW_visc_ij ~ (1 - r/h)
+        sv = bir[j] * q
+        fvx += sv * (bvx[j] - vxi)
+        fvy += sv * (bvy[j] - vyi)
+        fvz += sv * (bvz[j] - vzi)
+    return fpx, fpy, fpz, fvx, fvy, fvz
+
+
 @njit(cache=True, nogil=True, parallel=True, fastmath=FASTMATH)
 def forces(pos, vel, inv_rho, p_rho2, start, cell, g, c, acc):
     """Acceleration of each particle from pressure, viscosity and gravity:
@@ -192,57 +369,45 @@ def forces(pos, vel, inv_rho, p_rho2, start, cell, g, c, acc):
     that the Tait equation comes from.
     """
     x = pos[0]
-    y = pos[1]
-    z = pos[2]
-    vx = vel[0]
-    vy = vel[1]
-    vz = vel[2]
     n = x.shape[0]
+    src = (pos[0], pos[1], pos[2], vel[0], vel[1], vel[2], p_rho2, inv_rho)
     nx = g.nx
     nxy = g.nx * g.ny
-    zero = c.inv_h2 - c.inv_h2
-    one = zero + 1
-    for i in prange(n):
-        xi = x[i]
-        yi = y[i]
-        zi = z[i]
-        vxi = vx[i]
-        vyi = vy[i]
-        vzi = vz[i]
-        pi = p_rho2[i]
-        ci = cell[i]
-        fpx = zero
-        fpy = zero
-        fpz = zero
-        fvx = zero
-        fvy = zero
-        fvz = zero
-        for dz in range(-1, 2):
-            for dy in range(-1, 2):
-                row = ci + dz * nxy + dy * nx
-                for j in range(start[row - 1], start[row + 2]):
-                    x_ij = xi - x[j]
-                    y_ij = yi - y[j]
-                    z_ij = zi - z[j]
-                    s2 = max((x_ij * x_ij + y_ij * y_ij + z_ij * z_ij) * c.inv_h2, c.r_min2)
-                    inv_s = one / np.sqrt(s2)
-                    q = max(one - s2 * inv_s, zero)  # 1 - r/h, 0 outside the support
-                    inv_rho_j = inv_rho[j]
-                    # pressure: -gradW_spiky_ij ~ (1 - r/h)^2 x_ij / (r/h)
-                    sp = (pi + p_rho2[j]) * q * q * inv_s
-                    fpx += sp * x_ij
-                    fpy += sp * y_ij
-                    fpz += sp * z_ij
-                    # viscosity: lapW_visc_ij ~ (1 - r/h)
-                    sv = inv_rho_j * q
-                    fvx += sv * (vx[j] - vxi)
-                    fvy += sv * (vy[j] - vyi)
-                    fvz += sv * (vz[j] - vzi)
-        kp = c.m_spiky
-        kv = c.mu_m_visc * inv_rho[i]
-        acc[0, i] = kp * fpx + kv * fvx + c.gx
-        acc[1, i] = kp * fpy + kv * fvy + c.gy
-        acc[2, i] = kp * fpz + kv * fvz + c.gz
+    far = x.dtype.type(1000) / np.sqrt(c.inv_h2)
+    r_min2_m2 = c.r_min2 / c.inv_h2  # the r^2/h^2 offset, in m^2
+    n_blocks = BLOCKS_PER_THREAD * get_num_threads()
+    for blk in prange(n_blocks):
+        i = blk * n // n_blocks
+        i_hi = (blk + 1) * n // n_blocks
+        buf = np.empty((8, WINDOW_CAP), dtype=x.dtype)
+        boff = np.zeros(nx + 1, dtype=np.int64)
+        state = np.full(3, -1, dtype=np.int64)
+        while i < i_hi:
+            ci = cell[i]
+            i_end = min(np.int64(start[ci + 1]), i_hi)
+            buf = _slide_window(buf, boff, state, ci, nx, nxy, start, src, x[i] + far)
+            w0 = boff[ci % nx - 1]
+            w1 = w0 + (boff[ci % nx + 2] - w0 + WINDOW_PAD - 1) // WINDOW_PAD * WINDOW_PAD
+            for k in range(i, i_end):
+                fpx, fpy, fpz, fvx, fvy, fvz = _force_window(
+                    buf,
+                    w0,
+                    w1,
+                    x[k],
+                    pos[1, k],
+                    pos[2, k],
+                    vel[0, k],
+                    vel[1, k],
+                    vel[2, k],
+                    p_rho2[k],
+                    r_min2_m2,
+                    c.inv_h2,
+                )
+                kv = c.mu_m_visc * inv_rho[k]
+                acc[0, k] = c.m_spiky * fpx + kv * fvx + c.gx
+                acc[1, k] = c.m_spiky * fpy + kv * fvy + c.gy
+                acc[2, k] = c.m_spiky * fpz + kv * fvz + c.gz
+            i = i_end
 
 
 @njit(cache=True, nogil=True, inline="always")
