@@ -111,7 +111,10 @@ def test_user_scene_file_by_path(tmp_path):
         (("particles = 500", "particle = 500"), ["particle", "Did you mean"]),
         (('shape = "box"', 'shape = "cone"'), ["fluid[0].shape", "cone"]),
         (('shape = "box"', 'shape = "box"\ncolour = 1'), ["colour", "fluid[0]"]),
-        (("hi = [0.2, 0.2, 0.2]", "hi = [0.9, 0.2, 0.2]"), ["fluid[0]", "not inside the domain"]),
+        (
+            ("hi = [0.2, 0.2, 0.2]", "hi = [0.9, 0.2, 0.2]"),
+            ["fluid[0]", "not inside the domain [0.0, 0.0, 0.0]..[0.5, 0.5, 0.5]"],
+        ),
         (("hi = [0.5, 0.5, 0.5]", "hi = [0.5, 0.5]"), ["domain.hi", "three numbers"]),
         (("[params]", "[params\n"), ["not valid TOML"]),
     ],

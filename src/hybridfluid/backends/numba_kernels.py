@@ -23,7 +23,7 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
-from numba import get_num_threads, njit, prange
+from numba import njit, prange
 
 from ..grid import counting_sort
 
@@ -135,10 +135,12 @@ def scatter_back(ids, pos, vel, rho, p, out_pos, out_vel, out_rho, out_p):
 WINDOW_PAD = 16
 """Loop length multiple: LLVM vectorises the window loop 8 lanes x 2 interleaved (AVX2
 registers), so a multiple of 16 never enters the scalar remainder."""
-WINDOW_CAP = 4096
-"""Initial window buffer length per thread (grown when a cell's neighbourhood needs more)."""
-BLOCKS_PER_THREAD = 4
-"""Particle blocks per thread: prange splits them statically, so equal counts balance."""
+WINDOW_CAP = 1024
+"""Initial window buffer length (8 x 1024 float32 = 32 KiB, within L1), grown when a cell's
+neighbourhood needs more."""
+N_BLOCKS = 64
+"""Equal particle blocks per kernel call: prange splits them statically, so every thread
+count up to 64 that divides 64 gets the same number of particles."""
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -160,7 +162,7 @@ def _copy_chunks(dst, d, src, s, count):
         dst[k + 4 * one], dst[k + 5 * one], dst[k + 6 * one], dst[k + 7 * one] = a4, a5, a6, a7
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _append_block(buf, m, cb, nx, nxy, start, src):
     """Copy the 9 cells ``cb + dz nxy + dy nx`` (the block of x-cell ``cb``) of every array
     in ``src`` to ``buf[:, m:]``; returns the new end. Whole chunks of 8 are copied (the
@@ -186,7 +188,7 @@ def _append_block(buf, m, cb, nx, nxy, start, src):
     return np.int64(mu)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _slide_window(buf, boff, state, ci, nx, nxy, start, src, far_x):
     """Make ``buf[:, boff[ix - 1] : boff[ix + 2]]`` the window of cell ``ci`` (x-cell ix),
     followed by WINDOW_PAD dummies; returns the buffer (a new one if it had to grow).
@@ -267,7 +269,7 @@ def density_summation(pos, start, cell, g, c, rho, inv_rho):
     nxy = g.nx * g.ny
     one = x.dtype.type(1)  # not `zero + 1`: an int literal promotes float32 to float64
     far = x.dtype.type(1000) / np.sqrt(c.inv_h2)
-    n_blocks = BLOCKS_PER_THREAD * get_num_threads()
+    n_blocks = N_BLOCKS
     for blk in prange(n_blocks):
         i = blk * n // n_blocks
         i_hi = (blk + 1) * n // n_blocks
@@ -375,7 +377,7 @@ def forces(pos, vel, inv_rho, p_rho2, start, cell, g, c, acc):
     nxy = g.nx * g.ny
     far = x.dtype.type(1000) / np.sqrt(c.inv_h2)
     r_min2_m2 = c.r_min2 / c.inv_h2  # the r^2/h^2 offset, in m^2
-    n_blocks = BLOCKS_PER_THREAD * get_num_threads()
+    n_blocks = N_BLOCKS
     for blk in prange(n_blocks):
         i = blk * n // n_blocks
         i_hi = (blk + 1) * n // n_blocks

@@ -221,7 +221,7 @@ def _region(i: int, raw: Any, lo: np.ndarray, hi: np.ndarray) -> FluidRegion:
         if np.any(np.less(r_lo, lo)) or np.any(np.greater(r_hi, hi)):
             raise SceneError(
                 f"{where}: box {list(r_lo)}..{list(r_hi)} is not inside the domain "
-                f"{list(lo)}..{list(hi)}"
+                f"{lo.tolist()}..{hi.tolist()}"
             )
         return FluidRegion(shape="box", lo=r_lo, hi=r_hi, fill=fill, velocity=velocity)
     if "center" not in raw or "radius" not in raw:
@@ -231,7 +231,7 @@ def _region(i: int, raw: Any, lo: np.ndarray, hi: np.ndarray) -> FluidRegion:
     if isinstance(radius, bool) or not isinstance(radius, int | float) or not radius > 0:
         raise SceneError(f"{where}.radius = {radius!r}: expected a number > 0 (m)")
     if np.any(np.subtract(center, radius) < lo) or np.any(np.add(center, radius) > hi):
-        raise SceneError(f"{where}: the sphere is not inside the domain {list(lo)}..{list(hi)}")
+        raise SceneError(f"{where}: the sphere is not inside the domain {lo.tolist()}..{hi.tolist()}")
     return FluidRegion(
         shape="sphere", center=center, radius=float(radius), fill=fill, velocity=velocity
     )
@@ -257,7 +257,7 @@ def scene_from_dict(data: dict[str, Any], *, source: str = "") -> Scene:
     lo = np.array(_vec3("domain.lo", dom.get("lo", [0.0, 0.0, 0.0])))
     hi = np.array(_vec3("domain.hi", dom["hi"]))
     if not np.all(lo < hi):
-        raise SceneError(f"domain: lo {list(lo)} must be below hi {list(hi)} on every axis")
+        raise SceneError(f"domain: lo {lo.tolist()} must be below hi {hi.tolist()} on every axis")
     raw_regions = data.get("fluid")
     if not isinstance(raw_regions, list) or not raw_regions:
         raise SceneError("no [[fluid]] region: a scene needs at least one")
