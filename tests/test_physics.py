@@ -72,3 +72,40 @@ def test_a_column_falls_freely_before_the_floor():
     sim.run(0.2)
     assert sim.state.x[:, 1].mean() == pytest.approx(y0 - 0.5 * G * 0.2**2, abs=1e-3)
     assert sim.state.v[:, 1].mean() == pytest.approx(-G * 0.2, rel=1e-3)
+
+
+def _deck_after_change(**live) -> hf.Simulation:
+    sim = hf.Simulation(hf.load_scene("deck", particles=4000))
+    sim.run(1.5)  # the random particles fall and gather at the bottom
+    sim.set_params(**live)
+    sim.run(1.0)
+    return sim
+
+
+def _height(sim: hf.Simulation) -> float:
+    return float(sim.state.x[:, 1].mean())
+
+
+def _kinetic(sim: hf.Simulation) -> float:
+    return float(0.5 * (sim.state.v.astype(np.float64) ** 2).sum(axis=1).mean())
+
+
+def test_deck_scene_shows_the_decks_effects():
+    # The deck: a higher rest density makes a denser fluid (same mass, smaller volume), a
+    # lower one a lighter fluid; a higher gas constant resists compression (density nearer
+    # rho0) and turns bouncier; a higher viscosity slows the flow. Measured at 8,000
+    # particles: mean height 0.141 m at rest; 0.079 (rho0 x2), 0.225 (rho0 / 2); median
+    # density 1103 -> 995 (k x10) or 1420 (k / 4); kinetic energy 0.011 -> 0.0026 (mu x10).
+    base = _deck_after_change()
+    rho0 = base.params.rest_density
+    dense = _deck_after_change(rest_density=2 * rho0)
+    light = _deck_after_change(rest_density=rho0 / 2)
+    assert _height(dense) < 0.75 * _height(base) < 0.75 * _height(light)
+    stiff = _deck_after_change(gas_constant=10 * base.params.gas_constant)
+    soft = _deck_after_change(gas_constant=base.params.gas_constant / 4)
+    excess = {k: np.median(s.state.rho) / rho0 - 1 for k, s in [("stiff", stiff), ("soft", soft)]}
+    excess["base"] = np.median(base.state.rho) / rho0 - 1
+    assert excess["stiff"] < 0.5 * excess["base"] < 0.5 * excess["soft"]
+    assert _kinetic(stiff) > 2 * _kinetic(base)
+    thick = _deck_after_change(viscosity=10 * base.params.viscosity)
+    assert _kinetic(thick) < 0.5 * _kinetic(base)
