@@ -152,7 +152,7 @@ def test_push_moves_particles_near_the_ray_and_not_far_ones():
     x = sim.state.x.copy()
     origin, direction = np.array([0.15, 2.0, 0.2]), np.array([0.0, -1.0, 0.0])
     radius = 0.05
-    assert sim.push(origin, direction, [0.0, 0.0, 3.0], radius) == 1
+    assert sim.push(origin, direction, [0.0, 0.0, 3.0], radius) is True
     sim.step(1)
     dv = np.linalg.norm(sim.state.v - v0, axis=1)
     d_axis = np.hypot(x[:, 0] - 0.15, x[:, 2] - 0.2)
@@ -167,7 +167,7 @@ def test_push_that_misses_touches_nothing():
     sim = small(n=1500)
     sim.step(1)
     v0 = sim.state.v.copy()
-    assert sim.push([1.5, 0.7, 0.2], [0, 1, 0], [5, 5, 5], 0.02) == 0
+    assert sim.push([1.5, 0.7, 0.2], [0, 1, 0], [5, 5, 5], 0.02) is False
     sim.step(1)
     assert np.abs(sim.state.v - v0).max() < 0.1
 

@@ -33,8 +33,15 @@ from types import FrameType
 from typing import Any, NoReturn
 
 from . import __version__
-from .params import PARAM_SPECS, ParamError, ParamSpec, markdown_table, parse_value
-from .params import unknown_key_message as _unknown_key_message
+from .params import (
+    PARAM_SPECS,
+    ParamError,
+    ParamSpec,
+    default_text,
+    markdown_table,
+    parse_value,
+    unknown_key_message,
+)
 from .scenes import SCENE_SPECS, SceneError, builtin_scene_names, load_scene
 
 __all__ = ["main"]
@@ -316,7 +323,7 @@ def parse_overrides(items: Sequence[str]) -> dict[str, Any]:
                 raise UserError(f"--set {exc}") from None
         else:
             known = [*SCENE_SPECS, *PARAM_SPECS]
-            raise UserError("--set: " + _unknown_key_message(key, known, "scene key or parameter"))
+            raise UserError("--set: " + unknown_key_message(key, known, "scene key or parameter"))
     return out
 
 
@@ -749,19 +756,6 @@ def _cmd_scenes(args: argparse.Namespace, argv: Sequence[str]) -> int:
     return EXIT_OK
 
 
-def _default_text(spec: ParamSpec) -> str:
-    """A spec's default (or how it is derived) in words."""
-    if spec.derived:
-        return f"derived: {spec.derived}"
-    if spec.kind == "bool":
-        return "true" if spec.default else "false"
-    if spec.kind == "choice":
-        return repr(spec.default)
-    if spec.kind == "vec3":
-        return ",".join(f"{c:g}" for c in spec.default)
-    return f"{spec.default:g}"
-
-
 def _cmd_params(args: argparse.Namespace, argv: Sequence[str]) -> int:
     """``hybridfluid params``: the parameter reference, as text or Markdown."""
     if args.markdown:
@@ -778,9 +772,7 @@ def _cmd_params(args: argparse.Namespace, argv: Sequence[str]) -> int:
         for spec in specs:
             unit = f" ({spec.unit})" if spec.unit else ""
             live = "live" if spec.live else "reset"
-            print(
-                f"  {spec.name}{unit}  default {_default_text(spec)}; {spec.range_text()}; {live}"
-            )
+            print(f"  {spec.name}{unit}  default {default_text(spec)}; {spec.range_text()}; {live}")
             print(wrap.fill(spec.help))
     return EXIT_OK
 

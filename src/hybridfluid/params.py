@@ -23,9 +23,11 @@ __all__ = [
     "ParamError",
     "ParamSpec",
     "PARAM_SPECS",
+    "default_text",
     "markdown_table",
     "parse_value",
     "spec_dicts",
+    "unknown_key_message",
     "validate_value",
 ]
 
@@ -414,7 +416,8 @@ def spec_dicts() -> list[dict[str, Any]]:
     return out
 
 
-def _default_text(spec: ParamSpec) -> str:
+def default_text(spec: ParamSpec) -> str:
+    """The default in words: the value, or how it is derived."""
     if spec.derived:
         return f"derived: {spec.derived}"
     if spec.kind == "bool":
@@ -434,7 +437,7 @@ def markdown_table() -> str:
     ]
     for s in PARAM_SPECS.values():
         rows.append(
-            f"| `{s.name}` | {s.group} | {s.unit or '-'} | {_default_text(s)} | "
+            f"| `{s.name}` | {s.group} | {s.unit or '-'} | {default_text(s)} | "
             f"{s.range_text()} | {'yes' if s.live else 'no'} | {s.help} |"
         )
     return "\n".join(rows) + "\n"

@@ -174,15 +174,15 @@ class Simulation:
         radius: float | None = None,
         *,
         depth: float | None = None,
-    ) -> int:
+    ) -> bool:
         """Pointer forcing: at the next step, particles within ``radius`` (m; default
         ``pointer_radius``) of the ray get the forced ``velocity`` (m/s, 3-vector).
 
         The ray starts at ``ray_origin`` along ``ray_dir``; only the stretch from where the
         ray first meets the fluid to ``depth`` beyond it (default 2 x radius) is affected,
         so the push acts where the pointer touches the fluid, not through the whole body;
-        ``depth=math.inf`` takes the whole ray. Returns how many particles the ray touches
-        now (0: it misses the fluid).
+        ``depth=math.inf`` takes the whole ray. Returns whether the ray meets the fluid now
+        (False: the push will touch nothing).
         """
         origin = np.asarray(ray_origin, dtype=np.float64).reshape(3)
         direction = np.asarray(ray_dir, dtype=np.float64).reshape(3)
@@ -198,7 +198,7 @@ class Simulation:
         depth = 2.0 * radius if depth is None else float(depth)
         with self._lock:
             self._pushes.append(_Push(origin, direction / norm, vel, radius, depth))
-            return int(self.pointer_hit(origin, direction, radius) < math.inf)
+            return self.pointer_hit(origin, direction, radius) < math.inf
 
     def pointer_hit(self, ray_origin, ray_dir, radius: float | None = None) -> float:
         """Distance along the (normalised) ray to the first particle within ``radius`` of
