@@ -1,0 +1,304 @@
+"""The viewer's wire protocol, both directions, in one place.
+
+Two kinds of traffic share one WebSocket:
+
+* **Frames** (server -> client, binary): latest-wins particle snapshots. A client that falls
+  behind is sent the newest frame, never a queue of old ones. Layout, little-endian::
+
+      header  FRAME_HEADER (64 bytes): magic b"HFF1", version, seq, n, time, box lo/hi,
+              colour range, colour mode, flags
+      pos     n x 3 uint16: positions quantised over the box, (x - lo) / (hi - lo) * 65535
+      colour  n uint16: the colour scalar quantised over [c_lo, c_hi]
+
+  8 bytes per particle (the target), 1 mm resolution in a 60 m box.
+
+* **Events** (both ways, JSON text): reliable and ordered. Every client message is an object
+  with a ``type`` and an optional ``id`` (echoed in the reply); :func:`parse_client_message`
+  validates type, fields, ranges and size, and raises :class:`ProtocolError` with a message
+  for the error reply. The server then goes on.
+
+Client -> server events (validated by :func:`parse_client_message`):
+
+    hello       {version}                       first message; a wrong version gets an error
+    set_params  {params: {name: value, ...}}    live parameters only, each validated
+    control     {action: start|pause|step|reset}
+    push        {origin, direction, velocity}   pointer forcing along a camera ray (world
+                                                units; the server scales velocity by
+                                                pointer_strength and uses pointer_radius)
+    load_scene  {scene, particles|null}         a built-in scene, optionally resized
+    view        {colour_by: speed|density|pressure|plain}   this client's colouring
+    ping        {t}                             answered by pong {t} (latency probe)
+
+Server -> client events (:func:`event`):
+
+    welcome     {version, scene, params, specs, scenes, running, token_required}
+                scene = {name, description, particles, n, lo, hi, spacing}
+    scene       {scene, params, running}        after load_scene / reset, to every client
+    params      {params, changed: [names]}      after any set_params, to every client
+    status      {running, time, steps, steps_per_s, frames_per_s, rtf, density_error,
+                 n, clients}                    a few times a second, to every client
+    blowup      {message, cause, step, time}    the simulation paused itself
+    error       {message, ref}                  reply to a message that was refused
+    ack         {ref}                           reply to an accepted message that has an id
+    pong        {t}
+
+HTTP: ``GET /?token=T`` sets the ``hf_token`` cookie and redirects to ``/``; every other
+request (the page, ``/static/...``, the ``/ws`` WebSocket) needs that cookie or ``?token=T``,
+and the WebSocket's Origin must be the page's own.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import struct
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ..params import PARAM_SPECS, ParamError, validate_value
+
+__all__ = [
+    "COLOUR_MODES",
+    "CONTROL_ACTIONS",
+    "FRAME_HEADER",
+    "MAX_MESSAGE_BYTES",
+    "PROTOCOL_VERSION",
+    "DecodedFrame",
+    "ProtocolError",
+    "decode_frame",
+    "encode_frame",
+    "error_event",
+    "event",
+    "parse_client_message",
+]
+
+PROTOCOL_VERSION = 1
+MAGIC = b"HFF1"
+MAX_MESSAGE_BYTES = 16 * 1024
+"""Client messages larger than this are refused before they are parsed."""
+COLOUR_MODES = ("speed", "density", "pressure", "plain")
+CONTROL_ACTIONS = ("start", "pause", "step", "reset")
+MAX_PARTICLES = 2_000_000
+"""The most particles the viewer's particle-count control may ask for."""
+
+# magic, version, flags, seq, n, time, lo[3], hi[3], c_lo, c_hi, colour mode, padding
+FRAME_HEADER = struct.Struct("<4sHHIId3f3fffB11x")
+assert FRAME_HEADER.size == 64, FRAME_HEADER.size  # the JS decoder hard-codes 64
+
+
+class ProtocolError(ValueError):
+    """A client message that cannot be accepted; the text goes back in an error event."""
+
+
+# --- frames -------------------------------------------------------------------------------
+
+
+def colour_scalar(mode: str, v: np.ndarray, rho: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """The per-particle value a colour mode shows (float32)."""
+    if mode == "speed":
+        return np.sqrt((v.astype(np.float32) ** 2).sum(axis=1))
+    if mode == "density":
+        return rho.astype(np.float32)
+    if mode == "pressure":
+        return p.astype(np.float32)
+    return np.zeros(len(rho), dtype=np.float32)
+
+
+def _quantise(values: np.ndarray, lo: np.ndarray | float, hi: np.ndarray | float) -> np.ndarray:
+    span = np.maximum(np.asarray(hi, np.float32) - np.asarray(lo, np.float32), 1e-30)
+    u = (values - np.asarray(lo, np.float32)) / span
+    return np.clip(np.rint(u * 65535.0), 0, 65535).astype("<u2")
+
+
+def encode_frame(
+    *,
+    seq: int,
+    time: float,
+    x: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    colour: np.ndarray,
+    colour_mode: str,
+    flags: int = 0,
+) -> bytes:
+    """One binary frame: positions ``x`` (N, 3) quantised over the box, ``colour`` (N,) over
+    its own 1st..99th percentile range (so that one splash does not wash out the rest)."""
+    n = int(x.shape[0])
+    if n and colour_mode != "plain":
+        c_lo, c_hi = (float(c) for c in np.percentile(colour, [1.0, 99.0]))
+        if not c_hi > c_lo:
+            c_hi = c_lo + 1.0
+    else:
+        c_lo, c_hi = 0.0, 1.0
+    header = FRAME_HEADER.pack(
+        MAGIC,
+        PROTOCOL_VERSION,
+        flags,
+        seq & 0xFFFFFFFF,
+        n,
+        float(time),
+        *(float(v) for v in lo),
+        *(float(v) for v in hi),
+        c_lo,
+        c_hi,
+        COLOUR_MODES.index(colour_mode),
+    )
+    pos = _quantise(x.astype(np.float32, copy=False), lo, hi)
+    col = _quantise(colour.astype(np.float32, copy=False), c_lo, c_hi)
+    return header + pos.tobytes() + col.tobytes()
+
+
+@dataclass(frozen=True)
+class DecodedFrame:
+    """A frame read back (for tests and tools): positions dequantised to metres."""
+
+    seq: int
+    time: float
+    x: np.ndarray
+    colour: np.ndarray
+    colour_mode: str
+    lo: np.ndarray
+    hi: np.ndarray
+    flags: int
+
+
+def decode_frame(data: bytes) -> DecodedFrame:
+    """Inverse of :func:`encode_frame` (up to quantisation: 1/65535 of the box)."""
+    if len(data) < FRAME_HEADER.size:
+        raise ProtocolError("frame shorter than its header")
+    magic, version, flags, seq, n, time, *rest = FRAME_HEADER.unpack_from(data)
+    if magic != MAGIC or version != PROTOCOL_VERSION:
+        raise ProtocolError(f"not a version-{PROTOCOL_VERSION} frame")
+    lo, hi = np.array(rest[0:3]), np.array(rest[3:6])
+    c_lo, c_hi, mode = rest[6], rest[7], rest[8]
+    if len(data) != FRAME_HEADER.size + 8 * n:
+        raise ProtocolError(f"frame of {len(data)} bytes does not hold {n} particles")
+    off = FRAME_HEADER.size
+    q = np.frombuffer(data, dtype="<u2", count=3 * n, offset=off).reshape(n, 3)
+    c = np.frombuffer(data, dtype="<u2", count=n, offset=off + 6 * n)
+    x = lo + q.astype(np.float64) / 65535.0 * (hi - lo)
+    colour = c_lo + c.astype(np.float64) / 65535.0 * (c_hi - c_lo)
+    return DecodedFrame(seq, time, x, colour, COLOUR_MODES[mode], lo, hi, flags)
+
+
+# --- events ---------------------------------------------------------------------------------
+
+
+def event(kind: str, **fields: Any) -> str:
+    """A server event as JSON text (NaN/inf are refused: browsers' JSON.parse rejects them)."""
+    return json.dumps({"type": kind, **fields}, allow_nan=False)
+
+
+def error_event(message: str, ref: Any = None) -> str:
+    """The reply to a message that could not be accepted."""
+    return event("error", message=message, ref=ref)
+
+
+def _vec3(msg: dict, key: str, *, nonzero: bool = False, limit: float = 1e6) -> list[float]:
+    value = msg.get(key)
+    if (
+        not isinstance(value, list)
+        or len(value) != 3
+        or not all(isinstance(c, int | float) and not isinstance(c, bool) for c in value)
+    ):
+        raise ProtocolError(f"{key}: expected three numbers [x, y, z]")
+    out = [float(c) for c in value]
+    if not all(math.isfinite(c) and abs(c) <= limit for c in out):
+        raise ProtocolError(f"{key}: every component must be finite and within +-{limit:g}")
+    if nonzero and not any(out):
+        raise ProtocolError(f"{key}: must not be the zero vector")
+    return out
+
+
+def _only(msg: dict, allowed: tuple[str, ...]) -> None:
+    extra = sorted(set(msg) - set(allowed) - {"type", "id"})
+    if extra:
+        raise ProtocolError(f"{msg['type']}: unknown field(s) {', '.join(extra)}")
+
+
+def parse_client_message(text: str | bytes, *, scene_names: list[str]) -> dict[str, Any]:
+    """Validate one client message and return it as a clean dict; raises
+    :class:`ProtocolError` saying what is wrong."""
+    if isinstance(text, bytes | bytearray):
+        raise ProtocolError("binary messages are not accepted from clients")
+    if len(text.encode("utf-8", "surrogatepass")) > MAX_MESSAGE_BYTES:
+        raise ProtocolError(f"message larger than {MAX_MESSAGE_BYTES} bytes")
+    try:
+        msg = json.loads(text)
+    except (ValueError, RecursionError):
+        raise ProtocolError("not valid JSON") from None
+    if not isinstance(msg, dict):
+        raise ProtocolError("a message must be a JSON object with a 'type'")
+    kind = msg.get("type")
+    ref = msg.get("id")
+    if ref is not None and not (isinstance(ref, int | str) and len(str(ref)) <= 64):
+        raise ProtocolError("id: expected a short string or integer")
+    out: dict[str, Any] = {"type": kind, "id": ref}
+    if kind == "hello":
+        _only(msg, ("version",))
+        if msg.get("version") != PROTOCOL_VERSION:
+            raise ProtocolError(
+                f"protocol version {msg.get('version')!r} is not supported: the server speaks "
+                f"version {PROTOCOL_VERSION}; reload the page"
+            )
+    elif kind == "set_params":
+        _only(msg, ("params",))
+        params = msg.get("params")
+        if not isinstance(params, dict) or not params:
+            raise ProtocolError("set_params: params must be a non-empty object")
+        clean = {}
+        for name, value in params.items():
+            spec = PARAM_SPECS.get(name)
+            if spec is None:
+                raise ProtocolError(f"set_params: unknown parameter {name!r}")
+            if not spec.live:
+                raise ProtocolError(f"set_params: {name} cannot change live (it needs a reset)")
+            try:
+                clean[name] = validate_value(name, value)
+            except ParamError as exc:
+                raise ProtocolError(f"set_params: {exc}") from None
+        out["params"] = clean
+    elif kind == "control":
+        _only(msg, ("action",))
+        action = msg.get("action")
+        if action not in CONTROL_ACTIONS:
+            raise ProtocolError(f"control: action must be one of {', '.join(CONTROL_ACTIONS)}")
+        out["action"] = action
+    elif kind == "push":
+        _only(msg, ("origin", "direction", "velocity"))
+        out["origin"] = _vec3(msg, "origin")
+        out["direction"] = _vec3(msg, "direction", nonzero=True)
+        out["velocity"] = _vec3(msg, "velocity", limit=1e3)
+    elif kind == "load_scene":
+        _only(msg, ("scene", "particles"))
+        name = msg.get("scene")
+        if name not in scene_names:
+            raise ProtocolError(f"load_scene: scene must be one of {', '.join(scene_names)}")
+        particles = msg.get("particles")
+        if particles is not None and (
+            isinstance(particles, bool)
+            or not isinstance(particles, int)
+            or not 100 <= particles <= MAX_PARTICLES
+        ):
+            raise ProtocolError(
+                f"load_scene: particles must be a whole number in [100, {MAX_PARTICLES}]"
+            )
+        out["scene"], out["particles"] = name, particles
+    elif kind == "view":
+        _only(msg, ("colour_by",))
+        mode = msg.get("colour_by")
+        if mode not in COLOUR_MODES:
+            raise ProtocolError(f"view: colour_by must be one of {', '.join(COLOUR_MODES)}")
+        out["colour_by"] = mode
+    elif kind == "ping":
+        _only(msg, ("t",))
+        t = msg.get("t")
+        if isinstance(t, bool) or not isinstance(t, int | float) or not math.isfinite(t):
+            raise ProtocolError("ping: t must be a finite number")
+        out["t"] = t
+    else:
+        known = "hello, set_params, control, push, load_scene, view, ping"
+        raise ProtocolError(f"unknown message type {kind!r}: expected one of {known}")
+    return out
