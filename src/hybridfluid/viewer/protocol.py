@@ -84,8 +84,9 @@ MAX_PARTICLES = 2_000_000
 """The most particles the viewer's particle-count control may ask for."""
 
 # magic, version, flags, seq, n, time, lo[3], hi[3], c_lo, c_hi, colour mode, padding
-FRAME_HEADER = struct.Struct("<4sHHIId3f3fffB11x")
-assert FRAME_HEADER.size == 64, FRAME_HEADER.size  # the JS decoder hard-codes 64
+FRAME_HEADER = struct.Struct("<4sHHIId3f3fffB7x")
+"""Offsets: magic 0, version 4, flags 6, seq 8, n 12, time 16 (f64), lo 24, hi 36, c_lo 48,
+c_hi 52, colour mode 56; 64 bytes in all (the page's decoder uses the same offsets)."""
 
 
 class ProtocolError(ValueError):
