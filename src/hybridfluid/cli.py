@@ -1,5 +1,5 @@
-"""The ``hybridfluid`` command line: headless runs, the scene and parameter references, the
-engine benchmark.
+"""The ``hybridfluid`` command line: the live viewer, headless runs, the scene and parameter
+references, the engine benchmark.
 
 Every command is a function ``_cmd_NAME(args, argv) -> int`` behind :func:`main`, which
 turns user mistakes into one ``hybridfluid: error: ...`` line and exit code 2. Exit codes:
@@ -245,6 +245,55 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--scene", default="dam_break", help="scene to time (default dam_break)")
     bench.add_argument("--quiet", "-q", action="store_true", help="no status lines on stderr")
     bench.set_defaults(func=_cmd_bench)
+
+    view = sub.add_parser(
+        "view",
+        help="watch and steer a scene live in the browser",
+        description="Run a scene live and serve the viewer page (HTTP and WebSocket on one\n"
+        "port). Prints the URL, with its access token, and opens it in the browser. The\n"
+        "simulation runs on as the page watches; several tabs may watch it at once.",
+        epilog="Ctrl-C stops the server (exit code 0: stopping is how a viewer ends).\n\n"
+        "examples:\n"
+        "  hybridfluid view\n"
+        "  hybridfluid view drop --set particles=50000 --port 9000\n"
+        "  hybridfluid view --no-browser   # open the printed URL yourself",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    view.add_argument(
+        "scene",
+        metavar="SCENE",
+        nargs="?",
+        default="dam_break",
+        help="a built-in scene name or a scene file path (default dam_break)",
+    )
+    view.add_argument(
+        "--port",
+        type=int,
+        default=8765,
+        metavar="P",
+        help="port to serve on (default 8765; when taken, the next free one up to P+20; "
+        "0: any free port)",
+    )
+    view.add_argument(
+        "--host",
+        default="127.0.0.1",
+        metavar="H",
+        help="address to listen on (default 127.0.0.1, this machine only; another one makes "
+        "the viewer reachable from the network, still behind its token)",
+    )
+    view.add_argument(
+        "--no-browser", action="store_true", help="print the URL but do not open a browser"
+    )
+    view.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        dest="overrides",
+        help="override a scene key or parameter, as for 'run' (kept when the page loads "
+        "another scene); repeatable",
+    )
+    view.set_defaults(func=_cmd_view)
     return parser
 
 
@@ -261,7 +310,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _exit_code(exc.code)
     if args.command is None:
         _error(
-            "no command given: choose one of run, scenes, params, bench (see hybridfluid --help)"
+            "no command given: choose one of view, run, scenes, params, bench "
+            "(see hybridfluid --help)"
         )
         return EXIT_USAGE
     try:
@@ -826,4 +876,25 @@ def _cmd_bench(args: argparse.Namespace, argv: Sequence[str]) -> int:
     except (SceneError, ParamError) as exc:
         raise UserError(str(exc)) from None
     print(format_table(rows))
+    return EXIT_OK
+
+
+def _cmd_view(args: argparse.Namespace, argv: Sequence[str]) -> int:
+    """``hybridfluid view``: serve the live viewer until Ctrl-C (then exit 0)."""
+    if not 0 <= args.port <= 65535:
+        raise UserError(f"--port {args.port}: expected a port number from 1 to 65535 (0: any)")
+    overrides = parse_overrides(args.overrides)
+    # Imported here: aiohttp loads only when the viewer runs.
+    from .viewer import server
+
+    try:
+        server.serve(
+            args.scene,
+            host=args.host,
+            port=args.port,
+            open_browser=not args.no_browser,
+            overrides=overrides,
+        )
+    except server.ViewerError as exc:  # no free port, an address it cannot bind, ...
+        raise UserError(str(exc)) from None
     return EXIT_OK

@@ -231,7 +231,9 @@ def _region(i: int, raw: Any, lo: np.ndarray, hi: np.ndarray) -> FluidRegion:
     if isinstance(radius, bool) or not isinstance(radius, int | float) or not radius > 0:
         raise SceneError(f"{where}.radius = {radius!r}: expected a number > 0 (m)")
     if np.any(np.subtract(center, radius) < lo) or np.any(np.add(center, radius) > hi):
-        raise SceneError(f"{where}: the sphere is not inside the domain {lo.tolist()}..{hi.tolist()}")
+        raise SceneError(
+            f"{where}: the sphere is not inside the domain {lo.tolist()}..{hi.tolist()}"
+        )
     return FluidRegion(
         shape="sphere", center=center, radius=float(radius), fill=fill, velocity=velocity
     )

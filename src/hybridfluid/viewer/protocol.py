@@ -36,9 +36,11 @@ Server -> client events (:func:`event`):
     scene       {scene, params, running}        after load_scene / reset, to every client
     params      {params, changed: [names]}      after any set_params, to every client
     status      {running, time, steps, steps_per_s, frames_per_s, rtf, density_error,
-                 n, clients}                    a few times a second, to every client
+                 density_error_max, n, clients} a few times a second, to every client;
+                                                density errors are fractions (mean, max)
     blowup      {message, cause, step, time}    the simulation paused itself
-    error       {message, ref}                  reply to a message that was refused
+    error       {message, ref}                  reply to a message that was refused (ref
+                                                null: the simulation itself failed)
     ack         {ref}                           reply to an accepted message that has an id
     pong        {t}
 
@@ -239,9 +241,10 @@ def parse_client_message(text: str | bytes, *, scene_names: list[str]) -> dict[s
     out: dict[str, Any] = {"type": kind, "id": ref}
     if kind == "hello":
         _only(msg, ("version",))
-        if msg.get("version") != PROTOCOL_VERSION:
+        version = msg.get("version")
+        if isinstance(version, bool) or not isinstance(version, int) or version != PROTOCOL_VERSION:
             raise ProtocolError(
-                f"protocol version {msg.get('version')!r} is not supported: the server speaks "
+                f"protocol version {version!r} is not supported: the server speaks "
                 f"version {PROTOCOL_VERSION}; reload the page"
             )
     elif kind == "set_params":

@@ -1,0 +1,507 @@
+"""`SimRunner`: one :class:`~hybridfluid.Simulation` stepped in its own thread, at its own
+pace, publishing latest-wins frames for the viewer's server.
+
+The simulation never waits for clients. Its thread loops::
+
+    run the queued commands (set_params, push, reset, load_scene, ...)
+    if running: sim.step(params.substeps), then publish a frame
+    else:       sleep on a condition variable until a command arrives (no busy wait)
+
+Publishing encodes the state once per colour mode that some client uses (always at least
+:data:`DEFAULT_COLOUR_MODE`, so that a client gets a frame the moment it connects) with
+:func:`~hybridfluid.viewer.protocol.encode_frame`, and keeps only the newest frame of each
+mode, with a sequence number: a slow client skips frames instead of queueing them.
+
+Every command runs in the simulation thread, between two batches of substeps, so that it
+never races a step and the asyncio side never blocks on the simulation's lock; the methods
+return a :class:`concurrent.futures.Future` (await it with :func:`asyncio.wrap_future`, or
+call ``.result()``) that holds the command's result or its exception (a
+:class:`~hybridfluid.ParamError` for a bad parameter, say).
+
+The asyncio side is told about new frames and events with ``loop.call_soon_threadsafe``
+(see :meth:`SimRunner.attach`); events are protocol JSON text (``params``, ``scene``,
+``blowup``, ``error``).
+"""
+
+from __future__ import annotations
+
+import collections
+import concurrent.futures
+import logging
+import math
+import threading
+import time as _time
+from collections.abc import Callable, Iterable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..params import ParamError
+from ..scenes import Scene, SceneError, load_scene
+from ..simulation import BlowUpError, Simulation
+from . import protocol
+
+__all__ = ["DEFAULT_COLOUR_MODE", "RunnerStoppedError", "SimRunner"]
+
+log = logging.getLogger(__name__)
+
+DEFAULT_COLOUR_MODE = "speed"
+"""The colour mode of a client that has not sent a ``view`` message; always encoded."""
+
+STATS_WINDOW_S = 1.0
+"""The rates (steps/s, frames/s, real-time factor) are measured over this much wall time."""
+
+
+class RunnerStoppedError(RuntimeError):
+    """A command was sent to a runner that has stopped (or stopped before running it)."""
+
+
+def _finite(x: float) -> float | None:
+    """``x``, or None where it is NaN/inf (JSON has no such numbers)."""
+    return x if math.isfinite(x) else None
+
+
+def scene_info(sim: Simulation) -> dict[str, Any]:
+    """The ``scene`` object of the ``welcome`` and ``scene`` events."""
+    lo, hi = sim.domain
+    return {
+        "name": sim.scene.name,
+        "description": sim.scene.description,
+        "particles": sim.scene.particles,
+        "n": sim.n,
+        "lo": lo.tolist(),
+        "hi": hi.tolist(),
+        "spacing": sim.spacing,
+    }
+
+
+class SimRunner:
+    """Steps a simulation in a worker thread and publishes latest-wins frames.
+
+    ``SimRunner(scene, *, overrides=None, backend="numba")``: ``scene`` is a
+    :class:`~hybridfluid.scenes.Scene`, a built-in scene name or a scene file path;
+    ``overrides`` (scene keys and parameters, as ``--set`` gives them) are applied to it and
+    to every scene loaded later with :meth:`load_scene`. The simulation is built here, so a
+    bad scene or override raises (SceneError, ParamError, ValueError) before any thread
+    starts.
+
+    The thread starts with the first command: ``runner.start()`` runs the simulation (the
+    viewer does this, so that the page shows water moving when it opens), ``runner.pause()``
+    starts it paused. It publishes the initial state first. :meth:`stop` ends it.
+
+    Thread safety: every public method may be called from any thread. The commands
+    (:meth:`start`, :meth:`pause`, :meth:`step_once`, :meth:`reset`, :meth:`set_params`,
+    :meth:`push`, :meth:`load_scene`) return a Future resolved by the simulation thread.
+    """
+
+    def __init__(
+        self,
+        scene: Scene | str | Path,
+        *,
+        overrides: dict[str, Any] | None = None,
+        backend: str = "numba",
+    ) -> None:
+        self._overrides = dict(overrides or {})
+        self._backend = backend
+        if not isinstance(scene, Scene):
+            scene = load_scene(scene, **self._overrides)
+        elif self._overrides:
+            scene = scene.with_overrides(**self._overrides)
+        self.sim = Simulation(scene, backend=backend)
+        """The simulation; replaced by :meth:`load_scene`. Read it freely while paused;
+        while running, only the simulation thread should touch its state arrays."""
+
+        self._cond = threading.Condition()
+        self._commands: collections.deque[tuple[Callable[[], Any], concurrent.futures.Future]]
+        self._commands = collections.deque()
+        self._running = False
+        self._stopping = False
+        self._thread: threading.Thread | None = None
+
+        # published frames: colour mode -> (seq, bytes); guarded by _frames_lock
+        self._frames_lock = threading.Lock()
+        self._frames: dict[str, tuple[int, bytes]] = {}
+        self._modes: frozenset[str] = frozenset({DEFAULT_COLOUR_MODE})
+        self._seq = 0
+
+        # statistics: running totals and (wall, steps, sim_seconds, frames) samples
+        self._stats_lock = threading.Lock()
+        self._total_steps = 0
+        self._total_sim_seconds = 0.0
+        self._total_frames = 0
+        self._samples: collections.deque[tuple[float, int, float, int]] = collections.deque()
+        self._density_error = (0.0, 0.0)
+        self._info = self._describe()
+
+        # the asyncio side
+        self._loop: Any = None
+        self._on_frame: Callable[[int], None] | None = None
+        self._on_event: Callable[[str], None] | None = None
+        self._frame_note_pending = False
+
+    # --- wiring ------------------------------------------------------------------------------
+
+    def attach(
+        self,
+        loop: Any,
+        *,
+        on_frame: Callable[[int], None] | None = None,
+        on_event: Callable[[str], None] | None = None,
+    ) -> None:
+        """Have ``on_frame(seq)`` (after new frames are published) and ``on_event(text)``
+        (a protocol event as JSON text) called in ``loop`` (an asyncio loop), through
+        ``loop.call_soon_threadsafe``. Frame notes are coalesced: at most one is pending
+        at a time, and the callee reads the newest frame with :meth:`latest`."""
+        self._loop, self._on_frame, self._on_event = loop, on_frame, on_event
+
+    def set_colour_modes(self, modes: Iterable[str]) -> None:
+        """The colour modes clients use now (each one is encoded at every publish). A mode
+        without a frame yet gets one from the current state at once, running or not."""
+        wanted = frozenset(modes) | {DEFAULT_COLOUR_MODE}
+        unknown = wanted - set(protocol.COLOUR_MODES)
+        if unknown:
+            raise ValueError(f"unknown colour mode(s) {sorted(unknown)}: {protocol.COLOUR_MODES}")
+        self._modes = wanted
+        with self._frames_lock:
+            missing = wanted - set(self._frames)
+        if missing and self._thread is not None:
+            self._submit(self._encode_missing)
+
+    def latest(self, mode: str = DEFAULT_COLOUR_MODE) -> tuple[int, bytes] | None:
+        """The newest frame of a colour mode as (seq, bytes); None before the first."""
+        with self._frames_lock:
+            return self._frames.get(mode)
+
+    # --- life cycle ---------------------------------------------------------------------------
+
+    def stop(self, *, timeout: float | None = 30.0) -> bool:
+        """Stop the thread after its current batch of substeps and join it; commands still
+        queued fail with :class:`RunnerStoppedError`. Returns whether the thread ended
+        within ``timeout`` (a first step that compiles the kernels cannot be cut short; the
+        thread is a daemon, so it never keeps the process alive)."""
+        with self._cond:
+            self._stopping = True
+            self._cond.notify_all()
+        thread = self._thread
+        if thread is None or thread is threading.current_thread():
+            return True
+        thread.join(timeout)
+        return not thread.is_alive()
+
+    @property
+    def running(self) -> bool:
+        """Whether the simulation is stepping (not paused)."""
+        return self._running
+
+    @property
+    def alive(self) -> bool:
+        """Whether the simulation thread is there (started and not yet ended)."""
+        thread = self._thread
+        return thread is not None and thread.is_alive()
+
+    # --- commands (each returns a Future resolved by the simulation thread) -----------------
+
+    def start(self) -> concurrent.futures.Future:
+        """Run: step continuously (starting the thread if this is the first command)."""
+        return self._submit(self._do_play)
+
+    def pause(self) -> concurrent.futures.Future:
+        """Stop stepping after the current batch; once resolved, no further step is taken."""
+        return self._submit(self._do_pause)
+
+    def step_once(self) -> concurrent.futures.Future:
+        """Pause (if running) and advance one frame's worth (``substeps``), then publish."""
+        return self._submit(self._do_step_once)
+
+    def reset(self) -> concurrent.futures.Future:
+        """Back to the scene's initial state and parameters (the command line's ``--set``
+        included: they are part of the scene); publishes it and emits a ``scene`` event."""
+        return self._submit(self._do_reset)
+
+    def set_params(self, **params: Any) -> concurrent.futures.Future:
+        """Change live parameters (:meth:`Simulation.set_params`: a bad one raises
+        ParamError and changes nothing); emits a ``params`` event. Resolves to the
+        parameters now in force."""
+        return self._submit(lambda: self._do_set_params(params))
+
+    def push(self, *, origin, direction, velocity) -> concurrent.futures.Future:
+        """Pointer forcing along a ray: at the next step the particles within
+        ``pointer_radius`` of the ray (near where it meets the fluid) get ``velocity``
+        x ``pointer_strength``. Resolves to whether the ray meets the fluid."""
+        return self._submit(lambda: self._do_push(origin, direction, velocity))
+
+    def load_scene(
+        self, name: str | Path, *, particles: int | None = None
+    ) -> concurrent.futures.Future:
+        """Replace the simulation by a new scene (built in the simulation thread, with the
+        command line's overrides; ``particles`` replaces theirs when given). A bad scene
+        raises and keeps the old one. Publishes the new state, emits a ``scene`` event."""
+        return self._submit(lambda: self._do_load_scene(name, particles))
+
+    # --- queries ---------------------------------------------------------------------------
+
+    def describe(self) -> dict[str, Any]:
+        """``{"scene": scene_info, "params": {...}, "running": bool}`` as of the last
+        command: what the ``welcome`` and ``scene`` events carry."""
+        info = dict(self._info)
+        info["running"] = self._running
+        return info
+
+    def stats(self) -> dict[str, Any]:
+        """The ``status`` event's numbers (without ``clients``).
+
+        Rates over the last :data:`STATS_WINDOW_S` of wall time or so. A sample
+        (t, steps, simulated seconds, frames), running totals, is taken at each publish;
+        with s_0 the newest sample at least the window old (else the oldest) and s_k the
+        newest, ``steps_per_s = (steps_k - steps_0) / (t_k - t_0)``, ``frames_per_s`` alike,
+        and ``rtf = (sim_k - sim_0) / (t_k - t_0)``: simulated seconds per wall second
+        (1 = real time). Between publishes, not up to now: a scene that takes longer than
+        the window per frame still gets its true rate. Paused, the rates are 0.
+        ``density_error`` is the mean compression error max(rho/rho0 - 1, 0) (a fraction,
+        0.01 = 1 %), ``density_error_max`` its maximum, both as of the last publish.
+        """
+        now = _time.perf_counter()
+        with self._stats_lock:
+            self._prune(now)
+            first = self._samples[0] if self._samples else None
+            last = self._samples[-1] if self._samples else None
+            mean_err, max_err = self._density_error
+        sps = fps = rtf = 0.0
+        if self._running and first is not None and last is not None and last[0] > first[0]:
+            span = last[0] - first[0]
+            sps = (last[1] - first[1]) / span
+            rtf = (last[2] - first[2]) / span
+            fps = (last[3] - first[3]) / span
+        sim = self.sim
+        return {
+            "running": self._running,
+            "time": _finite(sim.time),
+            "steps": sim.steps,
+            "steps_per_s": sps,
+            "frames_per_s": fps,
+            "rtf": rtf,
+            "density_error": _finite(mean_err),
+            "density_error_max": _finite(max_err),
+            "n": sim.n,
+        }
+
+    # --- the simulation thread ---------------------------------------------------------------
+
+    def _submit(self, fn: Callable[[], Any]) -> concurrent.futures.Future:
+        fut: concurrent.futures.Future = concurrent.futures.Future()
+        with self._cond:
+            if self._stopping:
+                fut.set_exception(RunnerStoppedError("the simulation runner has stopped"))
+                return fut
+            self._commands.append((fn, fut))
+            self._cond.notify_all()
+            if self._thread is None:
+                self._thread = threading.Thread(
+                    target=self._main, name="hybridfluid-sim", daemon=True
+                )
+                self._thread.start()
+        return fut
+
+    def _main(self) -> None:
+        try:
+            self._publish()
+            while True:
+                with self._cond:
+                    while not (self._stopping or self._commands or self._running):
+                        self._cond.wait()
+                    if self._stopping:
+                        break
+                    commands = list(self._commands)
+                    self._commands.clear()
+                for fn, fut in commands:
+                    self._run_command(fn, fut)
+                if self._running:
+                    self._advance(self.sim.params.substeps)
+        finally:
+            with self._cond:
+                self._stopping = True
+                left = list(self._commands)
+                self._commands.clear()
+            for _, fut in left:
+                if fut.set_running_or_notify_cancel():
+                    fut.set_exception(RunnerStoppedError("the simulation runner has stopped"))
+
+    def _run_command(self, fn: Callable[[], Any], fut: concurrent.futures.Future) -> None:
+        if not fut.set_running_or_notify_cancel():
+            return
+        try:
+            result = fn()
+        except (ParamError, SceneError, ValueError, BlowUpError) as exc:
+            fut.set_exception(exc)
+        except Exception as exc:  # a bug: keep the thread alive, report it to the caller
+            log.exception("viewer command failed")
+            fut.set_exception(exc)
+        else:
+            fut.set_result(result)
+
+    def _advance(self, substeps: int) -> bool:
+        """Step and publish; on a blow-up pause and emit the event. Returns success."""
+        sim = self.sim
+        t0 = sim.time
+        try:
+            sim.step(substeps)
+        except BlowUpError as exc:
+            self._blow_up(str(exc), cause=exc.cause, step=exc.step, time=exc.time)
+            return False
+        except Exception as exc:  # a bug in the engine: pause rather than spin on it
+            log.exception("simulation step failed")
+            self._running = False
+            self._emit(protocol.error_event(f"internal error while stepping: {exc!r}"))
+            return False
+        with self._stats_lock:
+            self._total_steps += substeps
+            self._total_sim_seconds += sim.time - t0
+        return self._publish()
+
+    def _blow_up(self, message: str, *, cause: str, step: int, time: float) -> None:
+        self._running = False
+        self._emit(
+            protocol.event(
+                "blowup", message=message, cause=cause, step=step, time=_finite(float(time))
+            )
+        )
+
+    def _publish(self) -> bool:
+        """Encode the current state for every colour mode in use and make it the newest
+        frame; a state with NaN/inf in it is never published (it counts as a blow-up)."""
+        sim = self.sim
+        st = sim.state
+        if not all(np.isfinite(a).all() for a in (st.pos, st.vel, st.rho, st.p)):
+            self._blow_up(
+                f"simulation blew up at step {sim.steps}, t = {sim.time:.4g} s: the state "
+                f"holds NaN/inf values",
+                cause="non-finite values in the particle state",
+                step=sim.steps,
+                time=sim.time,
+            )
+            return False
+        with self._frames_lock:
+            self._seq += 1
+            seq = self._seq
+        frames = {mode: (seq, self._encode(mode, seq)) for mode in self._modes}
+        mean_err, max_err = sim.density_error()
+        with self._frames_lock:
+            self._frames = frames
+        now = _time.perf_counter()
+        with self._stats_lock:
+            self._total_frames += 1
+            self._density_error = (mean_err, max_err)
+            self._samples.append(
+                (now, self._total_steps, self._total_sim_seconds, self._total_frames)
+            )
+            self._prune(now)
+        self._note_frame()
+        return True
+
+    def _encode(self, mode: str, seq: int) -> bytes:
+        sim = self.sim
+        st = sim.state
+        lo, hi = sim.domain
+        colour = protocol.colour_scalar(mode, st.v, st.rho, st.p)
+        return protocol.encode_frame(
+            seq=seq, time=sim.time, x=st.x, lo=lo, hi=hi, colour=colour, colour_mode=mode
+        )
+
+    def _encode_missing(self) -> None:
+        """Frames of the current state for modes that have none yet (same seq)."""
+        with self._frames_lock:
+            missing = self._modes - set(self._frames)
+            seq = self._seq
+        if not missing:
+            return
+        new = {mode: (seq, self._encode(mode, seq)) for mode in missing}
+        with self._frames_lock:
+            if self._seq == seq:  # else a newer publish already holds every mode
+                self._frames = {**self._frames, **new}
+        self._note_frame()
+
+    def _prune(self, now: float) -> None:
+        """Drop the samples before the newest one that is at least the window old."""
+        samples = self._samples
+        while len(samples) >= 2 and samples[1][0] <= now - STATS_WINDOW_S:
+            samples.popleft()
+
+    def _describe(self) -> dict[str, Any]:
+        return {"scene": scene_info(self.sim), "params": self.sim.params.to_dict()}
+
+    # --- the commands' bodies (simulation thread) ---------------------------------------
+
+    def _do_play(self) -> None:
+        self._running = True
+
+    def _do_pause(self) -> None:
+        self._running = False
+
+    def _do_step_once(self) -> bool:
+        self._running = False
+        return self._advance(self.sim.params.substeps)
+
+    def _do_reset(self) -> None:
+        self.sim.reset()
+        self._after_new_state()
+
+    def _do_set_params(self, params: dict[str, Any]) -> Any:
+        old = self.sim.params.to_dict()
+        new = self.sim.set_params(**params)
+        now = new.to_dict()
+        self._info = self._describe()
+        changed = [name for name in params if now[name] != old[name]]
+        self._emit(protocol.event("params", params=now, changed=changed))
+        return new
+
+    def _do_push(self, origin, direction, velocity) -> bool:
+        params = self.sim.params
+        vel = np.asarray(velocity, dtype=np.float64) * params.pointer_strength
+        return self.sim.push(origin, direction, vel, params.pointer_radius)
+
+    def _do_load_scene(self, name: str | Path, particles: int | None) -> dict[str, Any]:
+        overrides = dict(self._overrides)
+        if particles is not None:
+            overrides["particles"] = particles
+        scene = load_scene(name, **overrides)
+        self.sim = Simulation(scene, backend=self._backend)
+        self._after_new_state()
+        return self._info["scene"]
+
+    def _after_new_state(self) -> None:
+        with self._stats_lock:
+            self._samples.clear()  # rates restart: the old ones belong to another state
+        self._info = self._describe()
+        self._emit(protocol.event("scene", **self.describe()))
+        self._publish()
+
+    # --- notifying the asyncio side ------------------------------------------------------
+
+    def _emit(self, text: str) -> None:
+        loop, callback = self._loop, self._on_event
+        if loop is not None and callback is not None:
+            self._call_soon(loop, callback, text)
+
+    def _note_frame(self) -> None:
+        loop, callback = self._loop, self._on_frame
+        if loop is None or callback is None or self._frame_note_pending:
+            return
+        self._frame_note_pending = True
+
+        def deliver() -> None:
+            self._frame_note_pending = False
+            with self._frames_lock:
+                seq = self._seq
+            callback(seq)
+
+        if not self._call_soon(loop, deliver):
+            self._frame_note_pending = False
+
+    @staticmethod
+    def _call_soon(loop: Any, fn: Callable[..., None], *args: Any) -> bool:
+        try:
+            loop.call_soon_threadsafe(fn, *args)
+        except RuntimeError:  # the loop is closed: nobody is listening any more
+            return False
+        return True

@@ -1,0 +1,844 @@
+"""The viewer's server (hybridfluid.viewer.server and .runner) against a real socket.
+
+Each test starts a real server on a free loopback port, in a thread with its own event loop,
+around a small dam break (about 1500 particles), and talks to it with aiohttp's client: the
+token and origin rules, the static files, the WebSocket handshake, frames, every client
+message, latest-wins delivery, blow-ups and shutdown. The last tests drive the
+``hybridfluid view`` command, one of them as a real process stopped with Ctrl-C (SIGINT).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import concurrent.futures
+import contextlib
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import aiohttp
+import numpy as np
+import pytest
+import yarl
+
+from hybridfluid import Simulation, load_scene
+from hybridfluid.cli import main
+from hybridfluid.params import PARAM_SPECS
+from hybridfluid.viewer import protocol
+from hybridfluid.viewer import server as server_module
+from hybridfluid.viewer.runner import SimRunner
+from hybridfluid.viewer.server import COOKIE_NAME, ViewerError, ViewerServer, make_app
+
+TOKEN = "test-token-0123456789"
+SECRET = "TOP SECRET: outside the static folder"
+PARTICLES = 1500
+TIMEOUT = 30.0  # per wait for one message; generous for a loaded machine
+
+
+# --- the server in a thread ------------------------------------------------------------------
+
+
+class Viewer:
+    """A running ViewerServer in its own thread and event loop."""
+
+    def __init__(self, server: ViewerServer) -> None:
+        self.server = server
+        self.runner = server.runner
+        self.loop = asyncio.new_event_loop()
+        started: concurrent.futures.Future = concurrent.futures.Future()
+        self._start_port = 0
+        self._thread = threading.Thread(target=self._run, args=(started,), daemon=True)
+        self._started = started
+
+    def start(self, port: int = 0) -> Viewer:
+        self._start_port = port
+        self._thread.start()
+        self.port = self._started.result(timeout=120)
+        return self
+
+    def _run(self, started: concurrent.futures.Future) -> None:
+        asyncio.set_event_loop(self.loop)
+        try:
+            port = self.loop.run_until_complete(self.server.start(port=self._start_port))
+        except BaseException as exc:  # noqa: BLE001 - handed to the test thread
+            started.set_exception(exc)
+            self.loop.close()
+            return
+        started.set_result(port)
+        self.loop.run_forever()
+        self.loop.close()
+
+    def stop(self) -> None:
+        if not self.loop.is_closed():
+            asyncio.run_coroutine_threadsafe(self.server.close(), self.loop).result(60)
+            self.loop.call_soon_threadsafe(self.loop.stop)
+        self._thread.join(30)
+
+    @property
+    def base(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    @property
+    def origin(self) -> str:
+        return self.base
+
+
+@pytest.fixture(scope="module", autouse=True)
+def warm_kernels() -> None:
+    """Compile the kernels once, before any server runs (seconds on a cold cache): the waits
+    in the tests are for messages, not for the compiler."""
+    sim = Simulation(load_scene("dam_break", particles=500))
+    sim.step(2)
+
+
+@pytest.fixture
+def static_dir(tmp_path: Path) -> Path:
+    """A static folder with a page, a script and a vendored file; a secret file beside it."""
+    static = tmp_path / "static"
+    (static / "vendor").mkdir(parents=True)
+    (static / "index.html").write_text("<!doctype html><title>hf test page</title>")
+    (static / "app.js").write_text("export const answer = 42;\n")
+    (static / "vendor" / "three.module.js").write_text("export const three = 1;\n")
+    (static / ".hidden").write_text(SECRET)
+    (tmp_path / "secret.txt").write_text(SECRET)
+    return static
+
+
+@contextlib.contextmanager
+def viewer(
+    static_dir: Path,
+    *,
+    scene: str = "dam_break",
+    overrides: dict[str, Any] | None = None,
+    port: int = 0,
+    max_fps: float = server_module.MAX_FPS,
+) -> Iterator[Viewer]:
+    runner = SimRunner(scene, overrides={"particles": PARTICLES, **(overrides or {})})
+    server = ViewerServer(runner, token=TOKEN, static_dir=static_dir, max_fps=max_fps)
+    v = Viewer(server).start(port)
+    try:
+        yield v
+    finally:
+        v.stop()
+
+
+def run(coro) -> Any:
+    """Run a client scenario in this (the test's) thread, with an overall time limit."""
+    return asyncio.run(asyncio.wait_for(coro, 180))
+
+
+# --- client helpers ---------------------------------------------------------------------------
+
+
+def session() -> aiohttp.ClientSession:
+    # unsafe=True: keep cookies from an IP-address host (127.0.0.1)
+    return aiohttp.ClientSession(cookie_jar=aiohttp.CookieJar(unsafe=True))
+
+
+async def connect(s: aiohttp.ClientSession, v: Viewer, *, hello: bool = True):
+    ws = await s.ws_connect(f"{v.base}/ws?token={TOKEN}", origin=v.origin)
+    if hello:
+        await send(ws, "hello", version=protocol.PROTOCOL_VERSION)
+        welcome = await next_event(ws, "welcome")
+        ws.welcome = welcome  # type: ignore[attr-defined]
+    return ws
+
+
+async def send(ws, kind: str, **fields: Any) -> None:
+    await ws.send_str(json.dumps({"type": kind, **fields}))
+
+
+def _pending(ws) -> collections.deque:
+    """Messages read past while waiting for a reply, to be received again in order."""
+    if not hasattr(ws, "hf_pending"):
+        ws.hf_pending = collections.deque()
+    return ws.hf_pending
+
+
+async def receive(ws, timeout: float = TIMEOUT) -> aiohttp.WSMessage:
+    pending = _pending(ws)
+    if pending:
+        return pending.popleft()
+    msg = await ws.receive(timeout=timeout)
+    if msg.type in (aiohttp.WSMsgType.CLOSE, aiohttp.WSMsgType.CLOSED, aiohttp.WSMsgType.ERROR):
+        raise ConnectionError(f"socket closed: {msg}")
+    return msg
+
+
+async def next_event(ws, kind: str, *, timeout: float = TIMEOUT, where=None) -> dict:
+    """The next event of ``kind`` (frames and other events are skipped)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        msg = await receive(ws, max(0.01, deadline - time.monotonic()))
+        if msg.type == aiohttp.WSMsgType.TEXT:
+            event = json.loads(msg.data)
+            if event["type"] == kind and (where is None or where(event)):
+                return event
+
+
+async def next_frame(ws, *, timeout: float = TIMEOUT, where=None) -> protocol.DecodedFrame:
+    deadline = time.monotonic() + timeout
+    while True:
+        msg = await receive(ws, max(0.01, deadline - time.monotonic()))
+        if msg.type == aiohttp.WSMsgType.BINARY:
+            frame = protocol.decode_frame(msg.data)
+            if where is None or where(frame):
+                return frame
+
+
+async def reply(ws, kind: str, ref: str, **fields: Any) -> dict:
+    """Send a message with an id and return its ack or error; what arrived before the reply
+    is received again by the next receive/next_event/next_frame, in order."""
+    await send(ws, kind, id=ref, **fields)
+    deadline = time.monotonic() + TIMEOUT
+    before = []
+    while True:
+        msg = await receive(ws, max(0.01, deadline - time.monotonic()))
+        if msg.type == aiohttp.WSMsgType.TEXT:
+            event = json.loads(msg.data)
+            if event["type"] in ("ack", "error") and event.get("ref") == ref:
+                ws.hf_pending = collections.deque(before) + _pending(ws)
+                return event
+        before.append(msg)
+
+
+async def acked(ws, kind: str, ref: str, **fields: Any) -> None:
+    event = await reply(ws, kind, ref, **fields)
+    assert event["type"] == "ack", event
+
+
+# --- HTTP: token, cookie, host, static files --------------------------------------------------
+
+
+def test_page_without_token_is_forbidden(static_dir: Path) -> None:
+    async def scenario(v: Viewer) -> None:
+        async with session() as s:
+            for path in ("/", "/static/app.js", "/static/index.html", "/nope"):
+                async with s.get(v.base + path) as r:
+                    assert r.status == 403, path
+                    assert "hf test page" not in await r.text()
+            async with s.get(v.base + "/?token=wrong") as r:
+                assert r.status == 403
+            async with s.get(v.base + "/", cookies={COOKIE_NAME: "wrong"}) as r:
+                assert r.status == 403
+
+    with viewer(static_dir) as v:
+        run(scenario(v))
+
+
+def test_token_sets_cookie_and_redirects(static_dir: Path) -> None:
+    async def scenario(v: Viewer) -> None:
+        async with session() as s:
+            async with s.get(f"{v.base}/?token={TOKEN}", allow_redirects=False) as r:
+                assert r.status in (302, 303)
+                assert r.headers["Location"] == "/"
+                cookie = r.headers["Set-Cookie"]
+                assert f"{COOKIE_NAME}={TOKEN}" in cookie
+                for attribute in ("HttpOnly", "SameSite=Strict", "Path=/"):
+                    assert attribute.lower() in cookie.lower(), cookie
+            # the cookie alone now opens the page and the files
+            async with s.get(v.base + "/") as r:
+                assert r.status == 200
+                assert "hf test page" in await r.text()
+                assert r.headers["X-Content-Type-Options"] == "nosniff"
+            async with s.get(v.base + "/static/app.js") as r:
+                assert r.status == 200
+                assert r.content_type == "text/javascript"
+                assert "answer = 42" in await r.text()
+            async with s.get(v.base + "/static/vendor/three.module.js") as r:
+                assert r.status == 200
+            async with s.get(v.base + "/static/missing.js") as r:
+                assert r.status == 404
+        # a script may give the token in the query instead of a cookie
+        async with (
+            aiohttp.ClientSession() as s2,
+            s2.get(f"{v.base}/static/app.js?token={TOKEN}") as r,
+        ):
+            assert r.status == 200
+
+    with viewer(static_dir) as v:
+        run(scenario(v))
+
+
+TRAVERSALS = [
+    "/static/../secret.txt",
+    "/static/%2e%2e/secret.txt",
+    "/static/%2E%2E/secret.txt",
+    "/static/..%2fsecret.txt",
+    "/static/..%2Fsecret.txt",
+    "/static/%2e%2e%2fsecret.txt",
+    "/static/vendor/../../secret.txt",
+    "/static/vendor/%2e%2e/%2e%2e/secret.txt",
+    "/static/..%5csecret.txt",
+    "/static/.%2e/secret.txt",
+    "/static//etc/passwd",
+    "/static/%2fetc%2fpasswd",
+    "/static/.hidden",
+    "/static/./app.js",
+    "/static/app.js%00.png",
+    "/../secret.txt",
+    "/%2e%2e/secret.txt",
+]
+
+
+def test_path_traversal_is_not_served(static_dir: Path) -> None:
+    async def scenario(v: Viewer) -> None:
+        async with session() as s:
+            async with s.get(f"{v.base}/?token={TOKEN}") as r:
+                assert r.status == 200
+            for path in TRAVERSALS:
+                # encoded=True: send the path as written, not normalised by the client
+                url = yarl.URL(v.base + path, encoded=True)
+                async with s.get(url) as r:
+                    body = await r.text(errors="replace")
+                    assert r.status in (400, 403, 404), (path, r.status)
+                    assert SECRET not in body and "root:" not in body, path
+
+    with viewer(static_dir) as v:
+        run(scenario(v))
+
+
+def test_foreign_host_header_is_refused(static_dir: Path) -> None:
+    """DNS rebinding: a page at evil.example resolving to 127.0.0.1 sends its own Host."""
+
+    async def scenario(v: Viewer) -> None:
+        async with session() as s:
+            for host in (f"evil.example:{v.port}", "evil.example", f"127.0.0.1.evil:{v.port}"):
+                async with s.get(
+                    f"{v.base}/?token={TOKEN}", headers={"Host": host}, allow_redirects=False
+                ) as r:
+                    assert r.status == 403, host
+            for host in (f"localhost:{v.port}", f"127.0.0.1:{v.port}"):
+                async with s.get(
+                    f"{v.base}/?token={TOKEN}", headers={"Host": host}, allow_redirects=False
+                ) as r:
+                    assert r.status == 303, host
+
+    with viewer(static_dir) as v:
+        run(scenario(v))
+
+
+# --- WebSocket: who may connect ---------------------------------------------------------------
+
+
+def test_websocket_without_token_is_refused(static_dir: Path) -> None:
+    async def scenario(v: Viewer) -> None:
+        async with aiohttp.ClientSession() as s:
+            with pytest.raises(aiohttp.WSServerHandshakeError) as info:
+                await s.ws_connect(f"{v.base}/ws", origin=v.origin)
+            assert info.value.status == 403
+            with pytest.raises(aiohttp.WSServerHandshakeError) as info:
+                await s.ws_connect(f"{v.base}/ws?token=nope", origin=v.origin)
+            assert info.value.status == 403
+
+    with viewer(static_dir) as v:
+        run(scenario(v))
+
+
+def test_websocket_from_foreign_origin_is_refused(static_dir: Path) -> None:
+    async def scenario(v: Viewer) -> None:
+        async with session() as s:
+            async with s.get(f"{v.base}/?token={TOKEN}") as r:
+                assert r.status == 200  # the cookie is set: only the origin is wrong
+            for origin in ("http://evil.example", f"http://localhost:{v.port + 1}", "null"):
+                with pytest.raises(aiohttp.WSServerHandshakeError) as info:
+                    await s.ws_connect(f"{v.base}/ws", origin=origin)
+                assert info.value.status == 403, origin
+            with pytest.raises(aiohttp.WSServerHandshakeError):
+                await s.ws_connect(f"{v.base}/ws")  # no Origin at all
+            ws = await s.ws_connect(f"{v.base}/ws", origin=v.origin)  # the cookie is enough
+            await ws.close()
+
+    with viewer(static_dir) as v:
+        run(scenario(v))
+
+
+# --- WebSocket: handshake, frames, messages ---------------------------------------------------
+
+
+def test_handshake_welcome_and_frames(static_dir: Path) -> None:
+    async def scenario(v: Viewer) -> None:
+        async with session() as s:
+            ws = await s.ws_connect(f"{v.base}/ws?token={TOKEN}", origin=v.origin)
+            # nothing but an error until hello
+            await send(ws, "ping", t=1, id="early")
+            error = await next_event(ws, "error")
+            assert error["ref"] == "early" and "first message must be hello" in error["message"]
+            await send(ws, "hello", version=protocol.PROTOCOL_VERSION + 1, id="v")
+            error = await next_event(ws, "error")
+            assert error["ref"] == "v" and "not supported" in error["message"]
+            await send(ws, "hello", version=protocol.PROTOCOL_VERSION, id="h")
+            welcome = await next_event(ws, "welcome")
+            sim = v.runner.sim
+            assert welcome["version"] == protocol.PROTOCOL_VERSION
+            assert welcome["token_required"] is True
+            assert welcome["running"] is True
+            assert {spec["name"] for spec in welcome["specs"]} == set(PARAM_SPECS)
+            assert welcome["params"] == json.loads(json.dumps(sim.params.to_dict()))
+            assert "dam_break" in welcome["scenes"] and "drop" in welcome["scenes"]
+            scene = welcome["scene"]
+            assert scene["name"] == "dam_break" and scene["n"] == sim.n
+            assert scene["particles"] == PARTICLES
+            assert scene["lo"] == [0.0, 0.0, 0.0] and scene["hi"] == [1.6, 0.8, 0.4]
+            assert scene["spacing"] == pytest.approx(sim.spacing)
+            assert (await next_event(ws, "ack"))["ref"] == "h"
+
+            lo, hi = sim.domain
+            seqs, times = [], []
+            for _ in range(3):
+                f = await next_frame(ws)
+                assert f.x.shape == (sim.n, 3)
+                assert np.all(np.isfinite(f.x))
+                assert np.all(f.x >= lo - 1e-6) and np.all(f.x <= hi + 1e-6)
+                np.testing.assert_allclose(f.lo, lo)
+                np.testing.assert_allclose(f.hi, hi, rtol=1e-6)
+                assert f.colour_mode == "speed"
+                seqs.append(f.seq)
+                times.append(f.time)
+            assert seqs == sorted(seqs) and len(set(seqs)) == 3
+            assert times[-1] > 0  # the simulation runs from the start
+            # the fluid starts in the left 0.3 m of the tank, and has not left it yet
+            assert np.median(f.x[:, 0]) < 0.8
+
+            status = await next_event(ws, "status", where=lambda e: e["steps_per_s"] > 0)
+            for key in ("time", "steps", "steps_per_s", "frames_per_s", "rtf", "density_error"):
+                assert isinstance(status[key], int | float), key
+            assert status["clients"] == 1 and status["n"] == sim.n
+            assert status["running"] is True
+            # every frame is `substeps` steps; the real-time factor is sim s per wall s
+            substeps = sim.params.substeps
+            assert status["frames_per_s"] * substeps == pytest.approx(status["steps_per_s"])
+            assert 0 < status["rtf"] < status["steps_per_s"] * sim.params.time_step * 1.001
+            assert 0 <= status["density_error"] <= status["density_error_max"] < 0.2
+
+            await send(ws, "view", colour_by="density", id="c")
+            assert (await next_event(ws, "ack"))["ref"] == "c"
+            f = await next_frame(ws, where=lambda f: f.colour_mode == "density")
+            # kg/m^3: near the rest density inside, lower at the free surface
+            assert abs(np.median(f.colour) - 1000.0) < 100.0
+            assert np.all((f.colour > 300.0) & (f.colour < 1500.0))
+            await send(ws, "ping", t=12.5, id="p")
+            assert (await next_event(ws, "pong"))["t"] == 12.5
+            await ws.close()
+
+    with viewer(static_dir) as v:
+        run(scenario(v))
+
+
+def test_set_params_changes_the_simulation_and_is_broadcast(static_dir: Path) -> None:
+    async def scenario(v: Viewer) -> None:
+        async with session() as s:
+            a = await connect(s, v)
+            b = await connect(s, v)
+            assert v.runner.sim.params.viscosity != 1.25
+            await acked(a, "set_params", "a1", params={"viscosity": 1.25, "substeps": 2})
+            assert v.runner.sim.params.viscosity == 1.25
+            assert v.runner.sim.params.substeps == 2
+            for ws in (a, b):
+                event = await next_event(ws, "params")
+                assert event["params"]["viscosity"] == 1.25
+                assert event["params"] == json.loads(json.dumps(v.runner.sim.params.to_dict()))
+                assert sorted(event["changed"]) == ["substeps", "viscosity"]
+            status = await next_event(b, "status")
+            assert status["clients"] == 2
+            # a refused value changes nothing
+            error = await reply(a, "set_params", "a2", params={"viscosity": 1.0, "cfl_number": 5})
+            assert error["type"] == "error" and "cfl_number" in error["message"]
+            assert v.runner.sim.params.viscosity == 1.25
+            # so does a value the simulation itself refuses (h outside 1.2..5 spacings)
+            h = 10 * v.runner.sim.spacing
+            error = await reply(a, "set_params", "a3", params={"smoothing_length": h})
+            assert error["type"] == "error" and "smoothing_length" in error["message"]
+            await a.close()
+            await b.close()
+
+    with viewer(static_dir) as v:
+        run(scenario(v))
+
+
+def test_malformed_messages_get_errors_and_the_server_goes_on(static_dir: Path) -> None:
+    async def scenario(v: Viewer) -> None:
+        async with session() as s:
+            ws = await connect(s, v)
+            await ws.send_str("this is not json")
+            assert "not valid JSON" in (await next_event(ws, "error"))["message"]
+            await ws.send_bytes(b"\x00\x01\x02")
+            assert "binary" in (await next_event(ws, "error"))["message"]
+            await ws.send_str(json.dumps({"type": "push", "id": 7, "origin": [0, 0, 0]}))
+            error = await next_event(ws, "error")
+            assert error["ref"] == 7 and "direction" in error["message"]
+            await ws.send_str(json.dumps({"type": "ping", "t": 1, "pad": "x" * 20000}))
+            assert "larger than" in (await next_event(ws, "error"))["message"]
+            await ws.send_str(
+                '{"type": "push", "origin": [1e400, 0, 0], "direction": [0,0,1], '
+                '"velocity": [0, 0, 0], "id": "inf"}'
+            )
+            error = await next_event(ws, "error")
+            assert error["ref"] == "inf" and "finite" in error["message"]
+            await send(ws, "load_scene", scene="/etc/passwd", id=8)
+            assert "scene must be one of" in (await next_event(ws, "error"))["message"]
+            # still serving: a valid message works, frames still come
+            await send(ws, "ping", t=3, id=9)
+            assert (await next_event(ws, "pong"))["t"] == 3
+            await next_frame(ws)
+            # a message far above the limit is cut off by the WebSocket itself (close 1009)
+            await ws.send_str("x" * (server_module.WS_MAX_MSG_SIZE + 10))
+            with pytest.raises(ConnectionError):
+                while True:
+                    await receive(ws)
+            assert ws.close_code == 1009
+            # and the server serves the next client
+            ws2 = await connect(s, v)
+            await next_frame(ws2)
+            await ws2.close()
+
+    with viewer(static_dir) as v:
+        run(scenario(v))
+
+
+def test_pause_step_reset(static_dir: Path) -> None:
+    async def scenario(v: Viewer) -> None:
+        runner = v.runner
+        async with session() as s:
+            ws = await connect(s, v)
+            await next_frame(ws, where=lambda f: f.time > 0)
+            await acked(ws, "control", "p", action="pause")
+            assert runner.running is False
+            t1, steps1 = runner.sim.time, runner.sim.steps
+            await asyncio.sleep(0.4)
+            assert (runner.sim.time, runner.sim.steps) == (t1, steps1)  # time stops
+            status = await next_event(ws, "status")
+            assert status["running"] is False and status["time"] == t1
+            assert status["steps_per_s"] == status["frames_per_s"] == status["rtf"] == 0
+            await acked(ws, "control", "s", action="step")  # one frame's worth
+            assert runner.sim.steps == steps1 + runner.sim.params.substeps
+            assert runner.sim.time > t1
+            f = await next_frame(ws, where=lambda f: f.time > t1)
+            assert f.time == runner.sim.time
+            await asyncio.sleep(0.3)
+            assert runner.sim.steps == steps1 + runner.sim.params.substeps  # still paused
+            await acked(ws, "control", "r", action="reset")
+            assert (runner.sim.time, runner.sim.steps) == (0.0, 0)
+            scene = await next_event(ws, "scene")
+            assert scene["scene"]["n"] == runner.sim.n and scene["running"] is False
+            assert (await next_frame(ws, where=lambda f: f.time == 0.0)).time == 0.0
+            await acked(ws, "control", "g", action="start")
+            assert runner.running is True
+            await next_frame(ws, where=lambda f: f.time > 0)
+            await ws.close()
+
+    with viewer(static_dir) as v:
+        run(scenario(v))
+
+
+def test_load_scene_switches_and_keeps_the_command_line_overrides(static_dir: Path) -> None:
+    async def scenario(v: Viewer) -> None:
+        runner = v.runner
+        n_before = runner.sim.n
+        async with session() as s:
+            a = await connect(s, v)
+            b = await connect(s, v)
+            await acked(a, "load_scene", "l", scene="drop", particles=800)
+            assert runner.sim.scene.name == "drop"
+            assert runner.sim.n != n_before and abs(runner.sim.n - 800) < 200
+            assert runner.sim.params.viscosity == 3.0  # the --set override survives
+            for ws in (a, b):
+                event = await next_event(ws, "scene")
+                assert event["scene"]["name"] == "drop" and event["scene"]["n"] == runner.sim.n
+                assert event["params"]["viscosity"] == 3.0
+            f = await next_frame(b, where=lambda f: len(f.x) == runner.sim.n)
+            assert np.all(np.isfinite(f.x))
+            # particles: null takes the command line's count
+            await acked(a, "load_scene", "l2", scene="dam_break", particles=None)
+            assert runner.sim.scene.particles == PARTICLES and runner.sim.n == n_before
+            await a.close()
+            await b.close()
+
+    with viewer(static_dir, overrides={"viscosity": 3.0}) as v:
+        run(scenario(v))
+
+
+def test_push_moves_the_fluid_near_the_ray_only(static_dir: Path) -> None:
+    async def scenario(v: Viewer) -> None:
+        runner = v.runner
+        async with session() as s:
+            ws = await connect(s, v)
+            await acked(ws, "control", "p", action="pause")
+            await acked(ws, "control", "r", action="reset")  # at rest
+            radius = 0.06
+            await acked(
+                ws, "set_params", "q", params={"pointer_radius": radius, "pointer_strength": 2.0}
+            )
+            # straight down onto the middle of the water column's top (0..0.3, 0..0.6, 0..0.4)
+            origin, direction = [0.15, 0.79, 0.2], [0.0, -1.0, 0.0]
+            await acked(
+                ws, "push", "x", origin=origin, direction=direction, velocity=[1.5, 0.0, 0.0]
+            )
+            await acked(ws, "control", "s", action="step")
+            x, vel = runner.sim.state.x, runner.sim.state.v
+            d = np.hypot(x[:, 0] - origin[0], x[:, 2] - origin[2])  # distance to the ray
+            near = (d < 0.5 * radius) & (x[:, 1] > 0.5)
+            far = d > 3 * radius
+            assert near.sum() >= 3 and far.sum() > 100
+            # forced to 1.5 m/s x pointer_strength 2 = 3 m/s along x
+            assert np.median(vel[near, 0]) > 2.0
+            assert np.max(np.linalg.norm(vel[far], axis=1)) < 0.5
+            await ws.close()
+
+    with viewer(static_dir) as v:
+        run(scenario(v))
+
+
+@pytest.mark.parametrize("max_fps", [server_module.MAX_FPS, 0.0])
+def test_latest_wins_a_slow_client_gets_recent_frames(static_dir: Path, max_fps: float) -> None:
+    """A client that stops reading is not sent a queue of old frames: once it reads again
+    it reaches the newest frame after at most what the socket buffers held (some 850 kB on
+    Linux loopback, about 70 frames of 12 kB here), the frames published meanwhile skipped.
+    With no cap on the frame rate (max_fps 0) the sender fills the buffers and then waits;
+    with the cap it also skips what comes faster than the cap. The simulation never waits
+    for the client."""
+    published = 300
+
+    async def scenario(v: Viewer) -> None:
+        runner = v.runner
+        async with session() as s:
+            ws = await connect(s, v)
+            await acked(ws, "control", "p", action="pause")
+            # the client stops reading, and `published` frames are published over ~3 s,
+            # long enough to fill every buffer on the way (commands go to the runner itself:
+            # the client's socket stays unread)
+            for _ in range(published):
+                await asyncio.wrap_future(runner.step_once())
+                await asyncio.sleep(0.0075)
+            steps = runner.sim.steps
+            newest = runner.latest()[0]
+            seqs = []
+            while not seqs or seqs[-1] < newest:
+                seqs.append((await next_frame(ws)).seq)
+            assert seqs[-1] == newest
+            assert len(seqs) <= published // 2, seqs  # a queue would hold them all
+            assert np.diff(seqs).max() > 10, seqs  # frames were skipped
+            # the simulation does not wait for a client that does not read
+            await asyncio.wrap_future(runner.start())
+            await asyncio.sleep(0.5)
+            assert runner.sim.steps > steps
+            await ws.close()
+
+    with viewer(static_dir, overrides={"substeps": 1}, max_fps=max_fps) as v:
+        run(scenario(v))
+
+
+def test_blow_up_pauses_with_finite_positions(static_dir: Path) -> None:
+    async def scenario(v: Viewer) -> None:
+        runner = v.runner
+        async with session() as s:
+            ws = await connect(s, v)
+            other = await connect(s, v)
+            await send(ws, "set_params", params={"time_stepping": "fixed", "time_step": 0.005})
+            for client in (ws, other):
+                event = await next_event(client, "blowup")
+                assert "blew up" in event["message"] and event["cause"]
+                assert event["step"] >= 1 and event["time"] > 0
+            assert runner.running is False
+            x = runner.sim.state.x
+            assert np.all(np.isfinite(x)) and np.all(np.isfinite(runner.sim.state.v))
+            status = await next_event(ws, "status")
+            assert status["running"] is False
+            # no frame of the blown-up state: the newest one is of the last good state
+            f = protocol.decode_frame(runner.latest()[1])
+            assert f.time <= event["time"] and np.all(np.isfinite(f.x))
+            # the user can fix the parameter and go on
+            await acked(ws, "control", "r", action="reset")
+            await acked(ws, "control", "g", action="start")
+            await next_frame(ws, where=lambda f: f.time > 0)
+            await ws.close()
+            await other.close()
+
+    with viewer(static_dir) as v:
+        run(scenario(v))
+
+
+# --- ports and shutdown -----------------------------------------------------------------------
+
+
+def test_taken_port_moves_on_and_port_is_freed_after_stop(static_dir: Path) -> None:
+    blocker = socket.socket()
+    blocker.bind(("127.0.0.1", 0))
+    blocker.listen()
+    taken = blocker.getsockname()[1]
+    try:
+        with viewer(static_dir, port=taken) as v:
+            assert taken < v.port <= taken + 20
+            port = v.port
+
+            async def until_closed() -> int | None:
+                async with session() as s:
+                    ws = await connect(s, v)
+                    await next_frame(ws)
+                    closing = asyncio.get_running_loop().run_in_executor(None, v.stop)
+                    with pytest.raises(ConnectionError):
+                        while True:
+                            await receive(ws)
+                    await closing
+                    return ws.close_code
+
+            assert run(until_closed()) == 1001  # "going away"
+            assert not v.runner.alive  # the simulation thread has ended
+        # the same port can be bound again at once (by the next viewer, as a user would)
+        with viewer(static_dir, port=port) as again:
+            assert again.port == port
+    finally:
+        blocker.close()
+
+
+def test_no_free_port_is_a_viewer_error(static_dir: Path) -> None:
+    blockers = []
+    try:
+        first = socket.socket()
+        first.bind(("127.0.0.1", 0))
+        first.listen()
+        blockers.append(first)
+        base = first.getsockname()[1]
+        for p in range(base + 1, base + 3):
+            b = socket.socket()
+            try:
+                b.bind(("127.0.0.1", p))
+            except OSError:
+                b.close()
+                continue
+            b.listen()
+            blockers.append(b)
+        runner = SimRunner("dam_break", overrides={"particles": 500})
+        server = ViewerServer(runner, token=TOKEN, static_dir=static_dir)
+        with pytest.raises(ViewerError, match="no free port"):
+            asyncio.run(server.start(port=base, tries=3))
+        assert not runner.alive
+    finally:
+        for b in blockers:
+            b.close()
+
+
+def test_make_app_runs_under_aiohttp_test_server(static_dir: Path) -> None:
+    from aiohttp.test_utils import TestClient, TestServer
+
+    async def scenario() -> None:
+        runner = SimRunner("dam_break", overrides={"particles": 500})
+        app = make_app(runner, token=TOKEN, static_dir=static_dir)
+        async with TestClient(TestServer(app)) as client:
+            r = await client.get("/")
+            assert r.status == 403
+            r = await client.get(f"/?token={TOKEN}")
+            assert r.status == 200 and "hf test page" in await r.text()
+        assert not runner.alive
+
+    run(scenario())
+
+
+# --- hybridfluid view ---------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("argv", "needle"),
+    [
+        (["view", "no_such_scene", "--no-browser"], "unknown scene"),
+        (["view", "--set", "bogus=1", "--no-browser"], "bogus"),
+        (["view", "--set", "viscosity=-1", "--no-browser"], "viscosity"),
+        (["view", "--port", "70000", "--no-browser"], "--port"),
+        (["view", "--port", "x"], "invalid int"),
+    ],
+)
+def test_view_user_errors_are_one_line(argv, needle, capsys) -> None:
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("hybridfluid: error:") and needle in err[0]
+
+
+def test_view_passes_its_options_to_serve(monkeypatch) -> None:
+    calls = []
+    monkeypatch.setattr(server_module, "serve", lambda scene, **kw: calls.append((scene, kw)))
+    argv = [
+        "view",
+        "drop",
+        "--port",
+        "9100",
+        "--host",
+        "0.0.0.0",
+        "--no-browser",
+        "--set",
+        "particles=2000",
+        "--set",
+        "viscosity=0.5",
+    ]
+    assert main(argv) == 0
+    scene, kw = calls[0]
+    assert scene == "drop"
+    assert kw["port"] == 9100 and kw["host"] == "0.0.0.0" and kw["open_browser"] is False
+    assert kw["overrides"] == {"particles": 2000, "viscosity": 0.5}
+    assert main(["view"]) == 0
+    scene, kw = calls[1]
+    assert scene == "dam_break" and kw["port"] == 8765 and kw["host"] == "127.0.0.1"
+    assert kw["open_browser"] is True and kw["overrides"] == {}
+
+
+def test_view_process_serves_opens_the_browser_and_stops_on_ctrl_c(tmp_path: Path) -> None:
+    """The real command: prints the URL with its token, hands it to the browser ($BROWSER
+    here, a shell that writes it down), serves it, and exits 0 on Ctrl-C, port freed."""
+    opened = tmp_path / "opened.txt"
+    env = {**os.environ, "BROWSER": f"/bin/sh -c 'echo \"$0\" > {opened}' %s"}
+    env.pop("DISPLAY", None)
+    cmd = [sys.executable, "-m", "hybridfluid", "view", "--port", "0", "--set", "particles=800"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        url = None
+        lines = []
+        deadline = time.monotonic() + 120
+        while url is None and time.monotonic() < deadline:
+            line = proc.stdout.readline()
+            if not line:
+                break
+            lines.append(line)
+            if "?token=" in line:
+                url = line.split()[-1]
+        assert url is not None, "".join(lines) + proc.stderr.read()
+        parsed = yarl.URL(url)
+        assert parsed.host == "127.0.0.1" and len(parsed.query["token"]) >= 32
+
+        async def check() -> None:
+            async with session() as s:
+                async with s.get(url, allow_redirects=False) as r:
+                    assert r.status == 303
+                async with s.get(url.split("?")[0] + "?token=wrong") as r:
+                    assert r.status == 403
+                base = f"http://127.0.0.1:{parsed.port}"
+                ws = await s.ws_connect(f"{base}/ws", origin=base)
+                await send(ws, "hello", version=protocol.PROTOCOL_VERSION)
+                welcome = await next_event(ws, "welcome")
+                assert welcome["scene"]["particles"] == 800
+                await next_frame(ws)
+                await ws.close()
+
+        run(check())
+        deadline = time.monotonic() + 20
+        while not opened.exists() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert opened.read_text().strip() == url
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=60)
+        assert proc.returncode == 0, err
+        assert "Traceback" not in err
+        with socket.socket() as probe:  # the port is free again
+            probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            probe.bind(("127.0.0.1", parsed.port))
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
