@@ -28,9 +28,10 @@ CHUNK_SECONDS = 0.25
 
 @dataclass(frozen=True)
 class BenchRow:
-    """One size's result: ``ms_per_step`` is the median over the kept chunks, ``steps`` the
-    substeps timed in all chunks, ``foreign_load`` the mean fraction of the machine's CPU that
-    other processes used during the kept chunks."""
+    """One size's result: ``neighbours`` is the mean neighbour count after the warm-up,
+    ``ms_per_step`` the median over the kept chunks, ``steps`` the substeps timed in all
+    chunks, ``foreign_load`` the mean fraction of the machine's CPU that other processes used
+    during the kept chunks."""
 
     particles: int
     neighbours: float
@@ -90,26 +91,34 @@ def _bench_one(
     t0 = time.perf_counter()
     sim.step(WARMUP_STEPS)
     per_step = (time.perf_counter() - t0) / WARMUP_STEPS
-    k = max(1, round(CHUNK_SECONDS / max(per_step, 1e-9)))
+    # counted here, at the same simulated time whatever the speed: the dam break splashes
+    # (and loses neighbours) as it runs on
+    neighbours = sim.neighbour_count()
     chunks: list[tuple[float, float]] = []  # (seconds per step, foreign load)
+    sizes: list[int] = []
     steps = 0
     t_end = time.perf_counter() + seconds
     while time.perf_counter() < t_end or len(chunks) < 3:
+        # sized from the fastest step seen so far: a loaded warm-up must not shrink the
+        # chunks below what /proc/stat's 10 ms ticks can resolve
+        k = max(1, round(CHUNK_SECONDS / max(per_step, 1e-9)))
         wall, foreign = _timed_chunk(sim, k)
         chunks.append((wall / k, foreign))
+        sizes.append(k)
         steps += k
+        per_step = min(per_step, wall / k)
     quiet = [c for c in chunks if c[1] < QUIET]
     kept = quiet or chunks
     ms = 1e3 * statistics.median(c[0] for c in kept)
     load = statistics.fmean(c[1] for c in kept)
     note = "" if quiet else " (no quiet chunk: all kept)"
     say(
-        f"{n_real} particles: {ms:.2f} ms/step, {len(kept)}/{len(chunks)} chunks of {k} kept, "
-        f"foreign load {100 * load:.0f} %{note}"
+        f"{n_real} particles: {ms:.2f} ms/step, {len(kept)}/{len(chunks)} chunks of "
+        f"{min(sizes)}-{max(sizes)} steps kept, foreign load {100 * load:.0f} %{note}"
     )
     return BenchRow(
         particles=n_real,
-        neighbours=sim.neighbour_count(),
+        neighbours=neighbours,
         ms_per_step=ms,
         particle_steps_per_s=n_real * 1e3 / ms,
         steps=steps,

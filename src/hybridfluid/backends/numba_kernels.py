@@ -3,19 +3,37 @@
 All kernels are ``cache=True`` (compiled once per precision, then loaded from disk),
 ``nogil=True`` (the viewer steps the simulation in a thread) and, where the work is per
 particle, ``parallel=True``. Constants travel as NamedTuple records of the state's own float
-type, so one cached compile serves every particle count and no float32 loop is promoted to
-float64 by a Python literal.
+type, so one cached compile serves every particle count.
 
-Why the loops look as they do (measured on the project's 2-core machines):
-- struct of arrays (one contiguous array per component) lets the inner loops vectorise;
-- particles are sorted by cell every step, so neighbours are near in memory;
-- ``start`` is uint32: the inner loop index is then unsigned, Numba emits no negative-index
-  wraparound and LLVM vectorises the loop;
-- the inner loops are branch-free (masked by ``max(h - r, 0)``), so they vectorise;
+Why the loops look as they do (measured on the project's 2-core AVX-512 machines, 100k
+particles, float32; "1 thread" = NUMBA_NUM_THREADS=1):
+- struct of arrays (one contiguous array per component) lets the inner loops vectorise
+  (2.3x over (N, 3));
+- particles are sorted by cell every step, so neighbours are near in memory (2.8x over
+  random order);
+- no Python int literal meets a float32 value: ``zero + 1`` is float64 in Numba, and it
+  had silently turned the float32 force loop into a 4-wide float64 loop with a division;
+  constants are ``dtype.type(1)`` (forces 43 -> 30 ms, density 11.8 -> 9.3 ms, 1 thread);
+- loop indices are unsigned (``start`` is uint32, window offsets uint64): Numba then emits
+  no negative-index wraparound and LLVM vectorises the loop;
+- the candidates of a cell are copied into a contiguous per-thread window (see "neighbour
+  windows" below): one long vector loop per particle instead of 9 short ones (forces
+  30 -> 14 ms, density 9.3 -> 5.5 ms, 1 thread);
+- the inner loops are branch-free (masked by ``max(1 - r/h, 0)``), so they vectorise; in
+  float32, 1/sqrt becomes rsqrtps plus one Newton step ('arcp'), no sqrt and no division;
 - the kernel variables are dimensionless (r^2/h^2, 1 - r/h): in metres, (h^2 - r^2)^3 near the
   edge of the support underflows float32 into denormals, which are ~100x slower;
 - ``fastmath`` allows reassociation (needed to vectorise the sums) but NOT 'nnan'/'ninf':
-  the blow-up detector must still see NaN and inf.
+  the blow-up detector must still see NaN and inf;
+- tried and dropped: 512-bit vectors (forcing them gained ~5 %, presumably one 512-bit FMA
+  unit; LLVM's default for this CPU is 256-bit), positions pre-scaled by 1/h (7 % faster,
+  but rounding the scaled positions before the subtraction lost precision: 1e-4 relative
+  error in the summed forces), viscosity as sum sv v_j - v_i sum sv (no gain), x-cells of
+  h/2 (the window shrinks 17 % but the per-cell overhead ate the gain), a parallel cell
+  index pass in the counting sort (slower: one more parallel region for ~1 ms of work).
+
+Results do not depend on the thread count: each particle's sums run over the same window
+in the same order whichever thread computes them.
 """
 
 from __future__ import annotations
@@ -61,7 +79,7 @@ class ForceConsts(NamedTuple):
 
     inv_h2: float
     r_min2: float
-    """Floor of r^2/h^2 so that a particle's own term divides by no zero (its x_ij is 0)."""
+    """Added to r^2/h^2 so that a particle's own term divides by no zero (its x_ij is 0)."""
     m_spiky: float
     """particle mass x 45/(pi h^6) x h (the other h of h^2 cancels against
     x_ij/r = x_ij/(h s))."""
@@ -133,8 +151,9 @@ def scatter_back(ids, pos, vel, rho, p, out_pos, out_vel, out_rho, out_p):
 # (measured: the copy 6.2 -> 2.5 ms, forces 17.5 -> 14 ms at 100k, 1 thread).
 
 WINDOW_PAD = 16
-"""Loop length multiple: LLVM vectorises the window loop 8 lanes x 2 interleaved (AVX2
-registers), so a multiple of 16 never enters the scalar remainder."""
+"""Loop length multiple: LLVM vectorises the force loop 8 lanes x 2 interleaved (AVX2
+registers), so a multiple of 16 never enters its remainder (the density loop runs 8 x 4 with a
+4-lane epilogue; padding to 32 for it was slower: more dummies, 5.3 -> 5.9 ms)."""
 WINDOW_CAP = 1024
 """Initial window buffer length (8 x 1024 float32 = 32 KiB, within L1), grown when a cell's
 neighbourhood needs more."""
@@ -144,31 +163,54 @@ count up to 64 that divides 64 gets the same number of particles."""
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _copy_chunks(dst, d, src, s, count):
-    """dst[d : d + count] = src[s : s + count] for ``count`` a multiple of 8 (indices uint64).
-
-    All eight loads of a chunk come before its eight stores: Numba cannot tell LLVM that
-    dst and src do not overlap, and only in this order may LLVM's SLP vectoriser merge them
-    into one vector load and one store (an element-wise loop stayed scalar; the window
-    fill ran 2.2x faster). Unsigned indices: no negative-index wraparound code.
-    """
-    one = np.uint64(1)
-    for t in range(np.uint64(0), count, np.uint64(8)):
-        k = s + t
-        a0, a1, a2, a3 = src[k], src[k + one], src[k + 2 * one], src[k + 3 * one]
-        a4, a5, a6, a7 = src[k + 4 * one], src[k + 5 * one], src[k + 6 * one], src[k + 7 * one]
-        k = d + t
-        dst[k], dst[k + one], dst[k + 2 * one], dst[k + 3 * one] = a0, a1, a2, a3
-        dst[k + 4 * one], dst[k + 5 * one], dst[k + 6 * one], dst[k + 7 * one] = a4, a5, a6, a7
+def _load8(src, k):
+    """src[k : k + 8] as a tuple. ``k`` is uint64 and so is every offset: ``k + 2 * one``
+    would be int64 (an int literal times uint64 is int64 in Numba), which brings back the
+    wraparound code and keeps the SLP vectoriser from merging the loads (measured: the force
+    kernel 16.9 -> 13.9 ms at 100k, 1 thread, when the offsets became uint64)."""
+    u = np.uint64
+    return (
+        src[k],
+        src[k + u(1)],
+        src[k + u(2)],
+        src[k + u(3)],
+        src[k + u(4)],
+        src[k + u(5)],
+        src[k + u(6)],
+        src[k + u(7)],
+    )
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _append_block(buf, m, cb, nx, nxy, start, src):
-    """Copy the 9 cells ``cb + dz nxy + dy nx`` (the block of x-cell ``cb``) of every array
-    in ``src`` to ``buf[:, m:]``; returns the new end. Whole chunks of 8 are copied (the
-    overshoot is overwritten by the next cell or the dummies), except at the very end of
-    the particle arrays, which cannot be over-read."""
-    n = np.uint64(src[0].shape[0])
+def _store8(dst, k, v):
+    """dst[k : k + 8] = v (``k`` uint64, see :func:`_load8`)."""
+    u = np.uint64
+    dst[k] = v[0]
+    dst[k + u(1)] = v[1]
+    dst[k + u(2)] = v[2]
+    dst[k + u(3)] = v[3]
+    dst[k + u(4)] = v[4]
+    dst[k + u(5)] = v[5]
+    dst[k + u(6)] = v[6]
+    dst[k + u(7)] = v[7]
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _append_block(buf, m, cb, nx, nxy, start, x, y, z, vx, vy, vz, p_rho2, inv_rho):
+    """Copy the 9 cells ``cb + dz nxy + dy nx`` (the block of x-cell ``cb``) to
+    ``buf[:, m:]``: x, y, z, and if ``buf`` has 8 rows vx, vy, vz, p/rho^2, 1/rho; returns
+    the new end.
+
+    Cells are copied in whole chunks of 8 slots (the overshoot is overwritten by the next
+    cell or the dummies), except where that would read past the particle arrays. A chunk's
+    eight loads come before its eight stores: Numba cannot tell LLVM that buf and the
+    sources do not overlap, and only in this order may the SLP vectoriser merge them into
+    one vector load and store (an element loop stayed scalar). All rows go through ONE chunk
+    loop: a cell holds ~8 particles, and a loop per row spent more on loop overhead than on
+    copying (measured +2.2 ms of the force kernel at 100k). Indices are uint64: no
+    negative-index wraparound code.
+    """
+    n = np.uint64(x.shape[0])
     seven = np.uint64(7)
     mu = np.uint64(m)
     for dz in range(-1, 2):
@@ -178,25 +220,48 @@ def _append_block(buf, m, cb, nx, nxy, start, src):
             count = np.uint64(start[cc + 1]) - lo
             count8 = (count + seven) & ~seven
             if lo + count8 <= n:
-                for a in range(len(src)):
-                    _copy_chunks(buf[a], mu, src[a], lo, count8)
+                for t in range(np.uint64(0), count8, np.uint64(8)):
+                    d = mu + t
+                    k = lo + t
+                    _store8(buf[0], d, _load8(x, k))
+                    _store8(buf[1], d, _load8(y, k))
+                    _store8(buf[2], d, _load8(z, k))
+                    if buf.shape[0] == 8:
+                        _store8(buf[3], d, _load8(vx, k))
+                        _store8(buf[4], d, _load8(vy, k))
+                        _store8(buf[5], d, _load8(vz, k))
+                        _store8(buf[6], d, _load8(p_rho2, k))
+                        _store8(buf[7], d, _load8(inv_rho, k))
             else:
-                for a in range(len(src)):
-                    for t in range(count):
-                        buf[a, mu + t] = src[a][lo + t]
+                for t in range(count):
+                    k = lo + t
+                    buf[0, mu + t] = x[k]
+                    buf[1, mu + t] = y[k]
+                    buf[2, mu + t] = z[k]
+                    if buf.shape[0] == 8:
+                        buf[3, mu + t] = vx[k]
+                        buf[4, mu + t] = vy[k]
+                        buf[5, mu + t] = vz[k]
+                        buf[6, mu + t] = p_rho2[k]
+                        buf[7, mu + t] = inv_rho[k]
             mu += count
     return np.int64(mu)
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _slide_window(buf, boff, state, ci, nx, nxy, start, src, far_x):
+def _slide_window(
+    buf, boff, state, ci, nx, nxy, start, far_x, x, y, z, vx, vy, vz, p_rho2, inv_rho
+):
     """Make ``buf[:, boff[ix - 1] : boff[ix + 2]]`` the window of cell ``ci`` (x-cell ix),
-    followed by WINDOW_PAD dummies; returns the buffer (a new one if it had to grow).
+    followed by WINDOW_PAD dummies (rows: see :func:`_append_block`). Returns False if
+    ``buf`` is too small: the caller grows it (:func:`_grown`) and calls again.
 
     ``state`` = [row of the loaded blocks, first loaded block, end block]; ``boff[k]`` is
     where block k starts. Blocks still loaded are kept; the missing ones are appended. When
     the buffer is full the kept blocks move to its front. Dummies sit at x = ``far_x``
     (1000 h away) with zero p, 1/rho and velocity: every kernel term is exactly 0 there.
+    (It returns a flag, not the buffer: a returned and re-bound array is reference-counted
+    on every call, once per cell.)
     """
     ix = ci % nx
     row = ci - ix
@@ -209,7 +274,7 @@ def _slide_window(buf, boff, state, ci, nx, nxy, start, src, far_x):
         boff[k_lo] = 0
     xb = state[2]
     if k_hi <= xb:
-        return buf
+        return True
     need = WINDOW_PAD
     for k in range(xb, k_hi):
         for dz in range(-1, 2):
@@ -220,32 +285,42 @@ def _slide_window(buf, boff, state, ci, nx, nxy, start, src, far_x):
     if m + need > buf.shape[1]:
         keep0 = boff[k_lo]
         keep = m - keep0
-        out = buf
         if keep + need > buf.shape[1]:
-            out = np.empty((buf.shape[0], 2 * (keep + need)), dtype=buf.dtype)
+            return False
         for a in range(buf.shape[0]):
             for t in range(keep):  # forward copy: safe within the same buffer
-                out[a, t] = buf[a, keep0 + t]
+                buf[a, t] = buf[a, keep0 + t]
         for k in range(k_lo, xb + 1):
             boff[k] -= keep0
         state[1] = k_lo
-        buf = out
         m = keep
     for k in range(xb, k_hi):
-        m = _append_block(buf, m, row + k, nx, nxy, start, src)
+        m = _append_block(buf, m, row + k, nx, nxy, start, x, y, z, vx, vy, vz, p_rho2, inv_rho)
         boff[k + 1] = m
     state[2] = k_hi
     zero = buf.dtype.type(0)
     for t in range(m, m + WINDOW_PAD):
         buf[0, t] = far_x
-        for a in range(1, buf.shape[0]):
+    for a in range(1, buf.shape[0]):
+        for t in range(m, m + WINDOW_PAD):
             buf[a, t] = zero
-    return buf
+    return True
+
+
+@njit(cache=True, nogil=True)
+def _grown(buf, boff, state):
+    """A buffer twice as long holding the same loaded blocks."""
+    out = np.empty((buf.shape[0], 2 * buf.shape[1]), dtype=buf.dtype)
+    out[:, : boff[state[2]]] = buf[:, : boff[state[2]]]
+    return out
 
 
 @njit(cache=True, nogil=True, fastmath=FASTMATH, error_model="numpy")
-def _density_window(bx, by, bz, w0, w1, xi, yi, zi, inv_h2):
-    """sum_j (1 - |x_i - x_j|^2 / h^2)_+^3 over window slots [w0, w1)."""
+def _density_window(b, w0, w1, xi, yi, zi, inv_h2):
+    """sum_j (1 - |x_i - x_j|^2 / h^2)_+^3 over window slots [w0, w1); rows of ``b``: x, y, z.
+    (The buffer is passed, not row views: views made by the caller for each particle are
+    reference-counted on every call, measured at 4 of the kernel's 10 ms at 100k.)"""
+    bx, by, bz = b[0], b[1], b[2]
     zero = bx.dtype.type(0)
     one = bx.dtype.type(1)
     acc = zero
@@ -263,8 +338,9 @@ def density_summation(pos, start, cell, g, c, rho, inv_rho):
     """rho_i = sum_j m W_poly6(|x_i - x_j|, h), the particle's own term included
     (Müller et al. 2003, eq. 3 with the poly6 kernel, eq. 20); also writes 1/rho_i."""
     x = pos[0]
+    y = pos[1]
+    z = pos[2]
     n = x.shape[0]
-    src = (pos[0], pos[1], pos[2])
     nx = g.nx
     nxy = g.nx * g.ny
     one = x.dtype.type(1)  # not `zero + 1`: an int literal promotes float32 to float64
@@ -279,13 +355,14 @@ def density_summation(pos, start, cell, g, c, rho, inv_rho):
         while i < i_hi:
             ci = cell[i]
             i_end = min(np.int64(start[ci + 1]), i_hi)
-            buf = _slide_window(buf, boff, state, ci, nx, nxy, start, src, x[i] + far)
+            while not _slide_window(
+                buf, boff, state, ci, nx, nxy, start, x[i] + far, x, y, z, x, y, z, x, x
+            ):
+                buf = _grown(buf, boff, state)
             w0 = boff[ci % nx - 1]
             w1 = w0 + (boff[ci % nx + 2] - w0 + WINDOW_PAD - 1) // WINDOW_PAD * WINDOW_PAD
             for k in range(i, i_end):
-                s = _density_window(
-                    buf[0], buf[1], buf[2], w0, w1, x[k], pos[1, k], pos[2, k], c.inv_h2
-                )
+                s = _density_window(buf, w0, w1, x[k], y[k], z[k], c.inv_h2)
                 r = c.m_poly6 * s
                 rho[k] = r
                 inv_rho[k] = one / r
@@ -309,7 +386,9 @@ def pressure_tait(rho, inv_rho, rest_density, B, clamp, p, p_rho2):
     """p = B ((rho/rho0)^7 - 1), B = rho0 c0^2 / 7 (Tait; Becker & Teschner 2007).
     Also writes p / rho^2, the form the pressure force uses."""
     zero = B - B
-    one = zero + 1
+    # float64 on purpose (the only such loop; it costs nothing next to the neighbour loops):
+    # in float32, (rho/rho0)^7 - 1 loses ~4e-5 of its value at 1 % compression to rounding
+    one = np.float64(1)
     inv = one / rest_density
     for i in prange(rho.shape[0]):
         r = rho[i] * inv
@@ -371,8 +450,12 @@ def forces(pos, vel, inv_rho, p_rho2, start, cell, g, c, acc):
     that the Tait equation comes from.
     """
     x = pos[0]
+    y = pos[1]
+    z = pos[2]
+    vx = vel[0]
+    vy = vel[1]
+    vz = vel[2]
     n = x.shape[0]
-    src = (pos[0], pos[1], pos[2], vel[0], vel[1], vel[2], p_rho2, inv_rho)
     nx = g.nx
     nxy = g.nx * g.ny
     far = x.dtype.type(1000) / np.sqrt(c.inv_h2)
@@ -387,7 +470,25 @@ def forces(pos, vel, inv_rho, p_rho2, start, cell, g, c, acc):
         while i < i_hi:
             ci = cell[i]
             i_end = min(np.int64(start[ci + 1]), i_hi)
-            buf = _slide_window(buf, boff, state, ci, nx, nxy, start, src, x[i] + far)
+            while not _slide_window(
+                buf,
+                boff,
+                state,
+                ci,
+                nx,
+                nxy,
+                start,
+                x[i] + far,
+                x,
+                y,
+                z,
+                vx,
+                vy,
+                vz,
+                p_rho2,
+                inv_rho,
+            ):
+                buf = _grown(buf, boff, state)
             w0 = boff[ci % nx - 1]
             w1 = w0 + (boff[ci % nx + 2] - w0 + WINDOW_PAD - 1) // WINDOW_PAD * WINDOW_PAD
             for k in range(i, i_end):
