@@ -410,13 +410,16 @@ class ViewerServer:
             }[action]
             await asyncio.wrap_future(command())
         elif kind == "push":
-            await asyncio.wrap_future(
-                runner.push(
-                    origin=request["origin"],
-                    direction=request["direction"],
-                    velocity=request["velocity"],
-                )
+            future = runner.push(
+                origin=request["origin"],
+                direction=request["direction"],
+                velocity=request["velocity"],
             )
+            # A hovering mouse sends ~60 pushes a second; awaiting each (it resolves between
+            # simulation batches) queued the client's later messages behind them (a ping
+            # took 640 ms while hovering). Only a push that asks for an ack is awaited.
+            if request["id"] is not None:
+                await asyncio.wrap_future(future)
         elif kind == "load_scene":
             await asyncio.wrap_future(
                 runner.load_scene(request["scene"], particles=request["particles"])
