@@ -1,0 +1,356 @@
+// hybridfluid live viewer: connects to the server's WebSocket (/ws on this page's origin),
+// draws the latest particle frame, and drives the simulation from a panel built from the
+// server's parameter specs. Plain ES modules, no build step; three.js and lil-gui are vendored.
+
+import { Connection } from './connection.js';
+import { cssGradient } from './colormap.js';
+import { FluidView } from './render.js';
+import { Panel, formatNumber } from './panel.js';
+import { PointerForcing } from './pointer.js';
+import { COLOUR_UNITS, decodeFrameInto, readHeader } from './protocol.js';
+
+const $ = (id) => document.getElementById(id);
+
+const state = {
+  connected: false,
+  connState: 'connecting',
+  n: 0,
+  frames: 0,
+  lastSeq: null,
+  time: 0,
+  params: null,
+  scene: null,
+  scenes: [],
+  running: false,
+  status: null,
+  colourBy: 'speed',
+  frameColour: null, // {mode, lo, hi} of the latest frame
+  blowup: null,
+  lastError: null,
+  latencyMs: null,
+};
+
+// --- messages and banners ---------------------------------------------------------------------
+
+function showMessage(text, { level = 'warn', ms = 6000 } = {}) {
+  const box = $('messages');
+  const item = document.createElement('div');
+  item.className = `message ${level}`;
+  item.textContent = text;
+  box.appendChild(item);
+  while (box.children.length > 4) box.firstChild.remove();
+  setTimeout(() => item.remove(), ms);
+}
+
+function showBlowup(msg) {
+  state.blowup = msg;
+  $('blowup-text').textContent = msg.message || 'The simulation blew up and paused itself.';
+  $('blowup').hidden = false;
+}
+
+function hideBlowup() {
+  state.blowup = null;
+  $('blowup').hidden = true;
+}
+
+// --- the view ------------------------------------------------------------------------------
+
+let view;
+try {
+  view = new FluidView($('stage'));
+} catch (err) {
+  console.warn('hybridfluid: WebGL is not available:', err);
+  $('fatal').textContent = `This page needs WebGL, which this browser could not start (${err.message}).`;
+  $('fatal').hidden = false;
+}
+
+const conn = new Connection({
+  onFrame: (buffer) => onFrame(buffer),
+  onEvent: (msg) => onEvent(msg),
+  onState: (s) => onConnState(s),
+});
+
+const send = (msg, opts) => conn.send(msg, opts);
+const sceneRequests = new Set(); // ids of load_scene messages not yet answered
+
+const panel = new Panel({
+  setParams: (params) => send({ type: 'set_params', params }, { withId: true }),
+  view: (mode) => {
+    state.colourBy = mode;
+    send({ type: 'view', colour_by: mode });
+  },
+  loadScene: (scene, particles) => {
+    const id = send({ type: 'load_scene', scene, particles: particles ?? null }, { withId: true });
+    if (id != null) sceneRequests.add(id);
+  },
+  control: (action) => send({ type: 'control', action }),
+  particleSize: (f) => view?.setParticleSize(f),
+});
+
+const pointer = view && new PointerForcing(view, {
+  before: () => flushFrame(),
+  radius: () => state.params?.pointer_radius ?? 4 * 2 * view.spacing,
+  enabled: () => conn.connected,
+  send: (push) => send({ type: 'push', ...push }),
+});
+
+// --- frames --------------------------------------------------------------------------------
+
+// Latest wins: a frame is checked when it arrives and decoded only when it is about to be
+// drawn (or hit-tested), so frames that arrive faster than the page draws cost nothing.
+let pendingFrame = null; // {buffer, header}
+
+function onFrame(buffer) {
+  if (!view) return;
+  let header;
+  try {
+    header = readHeader(buffer);
+  } catch (err) {
+    console.warn('hybridfluid: dropped a frame:', err.message);
+    return;
+  }
+  pendingFrame = { buffer, header };
+  state.frames += 1;
+  state.lastSeq = header.seq;
+  state.n = header.n;
+  state.time = header.time;
+}
+
+/** Decode the newest frame received, if not done yet, into the particle buffers. */
+function flushFrame() {
+  if (!pendingFrame) return false;
+  const { buffer, header } = pendingFrame;
+  pendingFrame = null;
+  view.ensureCapacity(header.n);
+  decodeFrameInto(buffer, header, view.positions, view.colours);
+  view.particlesUpdated(header.n, header.colourMode);
+  state.frameColour = { mode: header.colourMode, lo: header.cLo, hi: header.cHi };
+  return true;
+}
+
+// --- events --------------------------------------------------------------------------------
+
+function applyScene(scene) {
+  if (!scene) return;
+  state.scene = scene;
+  if (view && scene.lo && scene.hi) view.setBox(scene.lo, scene.hi, scene.spacing);
+}
+
+function onEvent(msg) {
+  switch (msg.type) {
+    case 'welcome':
+      state.params = msg.params || {};
+      state.scenes = msg.scenes || [];
+      state.running = !!msg.running;
+      panel.build(msg);
+      panel.setColourBy(state.colourBy);
+      // centre the picture in the part of the window the panel leaves free
+      view?.setInset(panel.gui.domElement.getBoundingClientRect().width + 20);
+      applyScene(msg.scene);
+      hideBlowup();
+      // this client's colouring: keep the page's choice across reconnects
+      send({ type: 'view', colour_by: state.colourBy });
+      break;
+    case 'scene':
+      state.params = msg.params || state.params;
+      if (msg.running !== undefined) state.running = !!msg.running;
+      applyScene(msg.scene);
+      panel.setScene(msg.scene, msg.params, msg.running);
+      hideBlowup();
+      break;
+    case 'params':
+      state.params = { ...(state.params || {}), ...(msg.params || {}) };
+      panel.setParams(msg.params);
+      break;
+    case 'status':
+      state.status = msg;
+      if (msg.running !== undefined) {
+        state.running = !!msg.running;
+        panel.setRunning(state.running);
+      }
+      if (state.running && state.blowup) hideBlowup();
+      break;
+    case 'blowup':
+      state.running = false;
+      panel.setRunning(false);
+      showBlowup(msg);
+      break;
+    case 'error':
+      state.lastError = msg;
+      console.warn('hybridfluid server:', msg.message);
+      showMessage(msg.message || 'the server refused a message');
+      if (msg.ref != null) panel.refused(msg.ref);
+      if (sceneRequests.delete(msg.ref)) panel.showScene(state.scene); // the old scene stays
+      break;
+    case 'ack':
+      panel.accepted(msg.ref);
+      sceneRequests.delete(msg.ref);
+      break;
+    case 'pong':
+      if (typeof msg.t === 'number') state.latencyMs = performance.now() - msg.t;
+      break;
+    default:
+      // a newer server may send more; nothing to do
+      break;
+  }
+}
+
+function onConnState(s) {
+  state.connState = s;
+  state.connected = s === 'connected';
+  // shown from the first lost connection until a welcome, through the reconnect attempts
+  $('disconnected').hidden = s === 'connected' || conn.failures === 0;
+}
+
+setInterval(() => {
+  if (conn.connected) send({ type: 'ping', t: performance.now() });
+}, 2000);
+
+// --- stats ---------------------------------------------------------------------------------
+
+const drawTimes = [];  // when each of the last second's draws happened
+let drawCount = 0;
+let continuousUntil = 0; // hf.benchmark(): draw every animation frame until then
+
+function drawFps() {
+  const now = performance.now();
+  while (drawTimes.length && now - drawTimes[0] > 1000) drawTimes.shift();
+  return drawTimes.length;
+}
+
+function fmtCount(n) {
+  return Number(n).toLocaleString('en-US');
+}
+
+function updateStats() {
+  const s = state.status || {};
+  const parts = [];
+  parts.push(`${fmtCount(state.n || s.n || 0)} particles`);
+  parts.push(`sim ${s.steps_per_s != null ? Math.round(s.steps_per_s) : '–'} steps/s`);
+  const fps = drawFps();
+  // the page draws only when something changed: nothing to draw reads 'idle', not 0 fps
+  parts.push(fps ? `draw ${fps} fps` : 'draw idle');
+  const t = s.time ?? state.time;
+  parts.push(`t = ${t != null ? t.toFixed(3) : '–'} s`);
+  // density_error: the mean compression error as a fraction (0.01 = 1 %)
+  const err = Array.isArray(s.density_error) ? s.density_error[0] : s.density_error;
+  const errMax = Array.isArray(s.density_error) ? s.density_error[1] : s.density_error_max;
+  parts.push(`ρ err ${err != null ? (100 * err).toFixed(2) : '–'} %`
+    + (errMax != null ? ` (max ${(100 * errMax).toFixed(1)} %)` : ''));
+  parts.push(`RTF ${s.rtf != null ? formatNumber(s.rtf) : '–'}`);
+  parts.push(state.running ? 'running' : 'paused');
+  let conn_ = state.connState;
+  if (conn_ === 'connected' && state.latencyMs != null) conn_ += ` (${Math.round(state.latencyMs)} ms)`;
+  if (!state.connected && conn.failures > 0) {
+    const wait = Math.max(0, (conn.retryAt ?? 0) - performance.now()) / 1000;
+    // a restarted server has a new token: this page's cookie no longer opens the socket
+    const hint = conn.failures >= 4
+      ? ' (if the server was restarted, open the new URL it printed: the token changes)' : '';
+    $('disconnected-text').textContent =
+      `disconnected — reconnecting${wait > 0.05 ? ` in ${wait.toFixed(1)} s` : '…'}${hint}`;
+  }
+  const el = $('stats');
+  el.textContent = parts.join(' · ');
+  const dot = $('conn');
+  dot.textContent = conn_;
+  dot.className = `conn ${state.connState}`;
+
+  const fc = state.frameColour;
+  const legend = $('legend');
+  if (fc && fc.mode !== 'plain') {
+    legend.hidden = false;
+    $('legend-bar').style.background = cssGradient(fc.mode);
+    $('legend-title').textContent = `${fc.mode} (${COLOUR_UNITS[fc.mode]})`;
+    $('legend-lo').textContent = formatNumber(fc.lo);
+    $('legend-hi').textContent = formatNumber(fc.hi);
+  } else {
+    legend.hidden = true;
+  }
+}
+setInterval(updateStats, 250);
+
+// --- the animation loop --------------------------------------------------------------------
+
+function loop() {
+  requestAnimationFrame(loop);
+  if (!view) return;
+  if (flushFrame()) pointer?.refresh();
+  const now = performance.now();
+  if (view.tick(now < continuousUntil)) {
+    drawCount += 1;
+    drawTimes.push(now);
+  }
+}
+requestAnimationFrame(loop);
+
+// --- blow-up banner, keys --------------------------------------------------------------------
+
+$('blowup-reset').addEventListener('click', () => {
+  send({ type: 'control', action: 'reset' });
+  hideBlowup();
+});
+$('blowup-close').addEventListener('click', () => { $('blowup').hidden = true; });
+
+window.addEventListener('keydown', (e) => {
+  const t = e.target;
+  if (t instanceof HTMLInputElement || t instanceof HTMLSelectElement || t instanceof HTMLTextAreaElement) return;
+  if (e.code === 'Space') {
+    e.preventDefault();
+    send({ type: 'control', action: state.running ? 'pause' : 'start' });
+  }
+});
+
+// --- the test hook -----------------------------------------------------------------------------
+
+window.hf = {
+  state: () => ({
+    connected: state.connected,
+    connState: state.connState,
+    n: state.n,
+    frames: state.frames,
+    lastSeq: state.lastSeq,
+    time: state.time,
+    params: state.params,
+    scene: state.scene,
+    scenes: state.scenes,
+    running: state.running,
+    status: state.status,
+    colourBy: state.colourBy,
+    frameColourMode: state.frameColour?.mode ?? null,
+    blowup: state.blowup,
+    lastError: state.lastError,
+    drawFps: drawFps(),
+    pushes: pointer?.pushes ?? 0,
+    lastPush: pointer?.lastPush ?? null,
+    particleSize: view?.sizeFactor ?? null,
+  }),
+  /** The hit point {x, y, z} of the pointer ray at client coordinates, or null. */
+  hitAt(clientX, clientY) {
+    const hit = pointer?.hitAt(clientX, clientY).hit;
+    return hit ? { x: hit.x, y: hit.y, z: hit.z } : null;
+  },
+  /** World point -> client coordinates {x, y}. */
+  toScreen(x, y, z) {
+    const p = view.toClient(x, y, z);
+    return { x: p.x, y: p.y };
+  },
+  /** The mean position of the particles of the latest frame, or null. */
+  centroid() {
+    if (!view || !state.n) return null;
+    flushFrame();
+    const c = [0, 0, 0];
+    for (let i = 0; i < state.n; i++) for (let k = 0; k < 3; k++) c[k] += view.positions[3 * i + k];
+    return c.map((v) => v / state.n);
+  },
+  /** Draw continuously for `ms` and resolve to the frames drawn per second. */
+  benchmark(ms = 3000) {
+    continuousUntil = performance.now() + ms;
+    const start = performance.now();
+    const before = drawCount;
+    return new Promise((resolve) => setTimeout(() => {
+      resolve((drawCount - before) / ((performance.now() - start) / 1000));
+    }, ms));
+  },
+};
+
+conn.start();
