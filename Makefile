@@ -13,10 +13,9 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install --quiet -e '.[dev]'
 	touch $(STAMP)
 
-# The main job: a headless run of the default scene with its summary
-# (becomes the live viewer once it exists).
+# The main job: the live viewer on the default scene (prints the URL and opens the browser).
 run: $(STAMP)
-	$(BIN)/hybridfluid run dam_break --seconds 1 --out runs/dam_break
+	$(BIN)/hybridfluid view
 
 # System packages for the tests (Debian's chromium for the viewer's browser tests).
 system-deps:
