@@ -1,0 +1,616 @@
+"""The viewer through a real browser: headless Chromium (Debian's, driven by Playwright) on the
+real page, against the real server (hybridfluid.viewer.server and .runner).
+
+One server for the module, in a thread with its own event loop on a free loopback port,
+around a small dam break (about 3000 particles), and one browser; each test opens the page in
+a fresh browser context (its own cookie) after the simulation was put back to the scene's
+start, running. The page's test hook ``window.hf`` (static/app.js) reads the page's state and
+maps world points to the screen; the simulation is read from Python (``runner.sim``).
+
+Without Chromium (or Playwright) the tests are skipped, unless the environment variable CI is
+set: then they fail and say so.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import concurrent.futures
+import contextlib
+import errno
+import json
+import os
+import shutil
+import socket
+import threading
+import time
+import urllib.error
+import urllib.request
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import aiohttp
+import numpy as np
+import pytest
+
+from hybridfluid import Simulation, load_scene
+from hybridfluid.viewer import protocol
+from hybridfluid.viewer.runner import SimRunner
+from hybridfluid.viewer.server import ViewerServer
+
+try:
+    from playwright.sync_api import Browser, Page, sync_playwright
+except ImportError:  # pragma: no cover - handled by the browser fixture
+    sync_playwright = None  # type: ignore[assignment]
+
+TOKEN = "browser-test-token-0123456789"
+SCENE = "dam_break"
+PARTICLES = 3000
+VIEWPORT = {"width": 1280, "height": 800}
+WAIT_MS = 60_000  # per wait in the page: generous for 2 busy cores and cold kernels
+WAIT_S = WAIT_MS / 1000
+CHROMIUM_ARGS = [
+    "--no-sandbox",
+    "--use-gl=angle",
+    "--use-angle=swiftshader",
+    "--enable-unsafe-swiftshader",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+]
+BACKGROUND = (0x0D, 0x11, 0x17)  # render.js: renderer.setClearColor(0x0d1117)
+
+
+def _unavailable(why: str) -> None:
+    """No browser here: a failure on CI (the browser tests must run there), else a skip."""
+    message = f"{why}; the viewer's browser tests need it (Debian: apt-get install chromium)"
+    if os.environ.get("CI"):
+        pytest.fail(message)
+    pytest.skip(message)
+
+
+# --- the server in a thread ------------------------------------------------------------------
+
+
+class ServerThread:
+    """A running ViewerServer in its own thread and event loop, on a free loopback port."""
+
+    def __init__(self, server: ViewerServer) -> None:
+        self.server = server
+        self.runner = server.runner
+        self.loop = asyncio.new_event_loop()
+        self._started: concurrent.futures.Future = concurrent.futures.Future()
+        self._thread = threading.Thread(target=self._run, daemon=True, name="viewer-server")
+
+    def start(self) -> ServerThread:
+        self._thread.start()
+        self.port = self._started.result(timeout=120)
+        return self
+
+    def _run(self) -> None:
+        asyncio.set_event_loop(self.loop)
+        try:
+            port = self.loop.run_until_complete(self.server.start(port=0))
+        except BaseException as exc:  # noqa: BLE001 - handed to the test thread
+            self._started.set_exception(exc)
+            self.loop.close()
+            return
+        self._started.set_result(port)
+        self.loop.run_forever()
+        self.loop.close()
+
+    def stop(self) -> None:
+        """``await server.close()`` in the server's loop, then end the loop and its thread."""
+        if not self.loop.is_closed():
+            asyncio.run_coroutine_threadsafe(self.server.close(), self.loop).result(60)
+            self.loop.call_soon_threadsafe(self.loop.stop)
+        self._thread.join(30)
+
+    @property
+    def base(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    @property
+    def url(self) -> str:
+        return f"{self.base}/?token={TOKEN}"
+
+
+def start_server(particles: int = PARTICLES) -> ServerThread:
+    runner = SimRunner(SCENE, overrides={"particles": particles})
+    return ServerThread(ViewerServer(runner, token=TOKEN)).start()
+
+
+def wait_until(predicate: Callable[[], Any], what: str, timeout: float = WAIT_S) -> Any:
+    """Poll ``predicate`` (Python side) until it is truthy; fail saying ``what`` on timeout."""
+    deadline = time.monotonic() + timeout
+    while True:
+        value = predicate()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            pytest.fail(f"timed out after {timeout:g} s waiting for {what}")
+        time.sleep(0.02)
+
+
+def in_thread(coro_fn: Callable[[], Any]) -> Any:
+    """Run an asyncio client scenario in a thread of its own (Playwright's sync API owns this
+    thread's event loop), with an overall time limit."""
+    with concurrent.futures.ThreadPoolExecutor(1) as pool:
+        return pool.submit(lambda: asyncio.run(asyncio.wait_for(coro_fn(), 120))).result()
+
+
+# --- fixtures ----------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def warm_kernels() -> None:
+    """Compile the kernels (a push's too) before any server runs: minutes on a cold cache and
+    busy cores, and a command queued behind the first step waits that long; the waits in the
+    tests are for the page and the server, not for the compiler."""
+    sim = Simulation(load_scene(SCENE, particles=500))
+    sim.push([0.15, 0.79, 0.2], [0.0, -1.0, 0.0], [1.0, 0.0, 0.0], 0.05)
+    sim.step(2)
+
+
+@pytest.fixture(scope="module")
+def viewer(warm_kernels: None) -> Iterator[ServerThread]:
+    """The module's server (the simulation thread starts running at once)."""
+    v = start_server()
+    try:
+        yield v
+    finally:
+        v.stop()
+
+
+@pytest.fixture(scope="module")
+def browser() -> Iterator[Browser]:
+    """One headless Chromium for the module (Debian's, not a Playwright download)."""
+    if sync_playwright is None:
+        _unavailable("Playwright is not installed")
+    executable = shutil.which("chromium") or "/usr/bin/chromium"
+    if not Path(executable).exists():
+        _unavailable(f"no Chromium at {executable}")
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=executable, headless=True, args=CHROMIUM_ARGS)
+        try:
+            yield b
+        finally:
+            b.close()
+
+
+def open_page(browser: Browser, url: str) -> Page:
+    """A page in a fresh context, opened at ``url``, with its console errors and uncaught
+    exceptions collected in ``page.hf_errors``; returns once it is connected and has a
+    frame."""
+    context = browser.new_context(viewport=VIEWPORT)
+    page = context.new_page()
+    errors: list[str] = []
+
+    def on_console(message) -> None:
+        if message.type == "error":
+            errors.append(f"console: {message.text} ({message.location})")
+
+    page.on("console", on_console)
+    page.on("pageerror", lambda exc: errors.append(f"pageerror: {exc}"))
+    page.hf_errors = errors  # type: ignore[attr-defined]
+    page.goto(url)
+    page.wait_for_function(
+        "window.hf && hf.state().connected && hf.state().frames > 0", timeout=WAIT_MS
+    )
+    return page
+
+
+@pytest.fixture
+def page(viewer: ServerThread, browser: Browser) -> Iterator[Page]:
+    """The page on the module's server, the simulation back at the scene's start, running;
+    after the test, no uncaught exception may have happened in the page."""
+    runner = viewer.runner
+    runner.load_scene(SCENE).result(WAIT_S)  # the scene's own parameters, its count
+    runner.start().result(WAIT_S)
+    p = open_page(browser, viewer.url)
+    try:
+        yield p
+        uncaught = [e for e in p.hf_errors if e.startswith("pageerror")]
+        assert not uncaught, uncaught
+    finally:
+        p.context.close()
+
+
+# --- page helpers --------------------------------------------------------------------------------
+
+
+def state(page: Page) -> dict[str, Any]:
+    return page.evaluate("hf.state()")
+
+
+def screen(page: Page, point) -> tuple[float, float]:
+    """A world point's client coordinates in the page."""
+    s = page.evaluate("([x, y, z]) => hf.toScreen(x, y, z)", [float(c) for c in point])
+    return s["x"], s["y"]
+
+
+def button(page: Page, name: str):
+    """A button of the panel by its label (Pause/Start, Step, Reset)."""
+    return page.locator("#panel button", has_text=name)
+
+
+def wait_page_synced(page: Page, runner: SimRunner) -> None:
+    """Until the page has received the runner's newest frame (and drawn it)."""
+    seq = runner.latest()[0]
+    page.wait_for_function(f"hf.state().lastSeq >= {seq}", timeout=WAIT_MS)
+    page.evaluate("() => new Promise((r) => requestAnimationFrame(() => requestAnimationFrame(r)))")
+
+
+def pause(page: Page, runner: SimRunner) -> None:
+    """Pause with the panel's Pause button; returns once the simulation has stopped."""
+    button(page, "Pause").click()
+    wait_until(lambda: not runner.running, "the simulation to pause")
+    page.wait_for_function("!hf.state().running", timeout=WAIT_MS)
+
+
+def pixels(page: Page, png: bytes, points) -> np.ndarray:
+    """RGB of a screenshot at client points (decoded by the browser: no imaging library)."""
+    return np.array(
+        page.evaluate(
+            """async ([data, points]) => {
+                const img = new Image();
+                img.src = 'data:image/png;base64,' + data;
+                await img.decode();
+                const c = document.createElement('canvas');
+                c.width = img.width;
+                c.height = img.height;
+                const g = c.getContext('2d');
+                g.drawImage(img, 0, 0);
+                const d = g.getImageData(0, 0, c.width, c.height).data;
+                return points.map(([x, y]) => {
+                    const i = 4 * (Math.round(y) * c.width + Math.round(x));
+                    return [d[i], d[i + 1], d[i + 2]];
+                });
+            }""",
+            [base64.b64encode(png).decode("ascii"), [[float(x), float(y)] for x, y in points]],
+        ),
+        dtype=float,
+    )
+
+
+@contextlib.contextmanager
+def recorded_pushes(monkeypatch: pytest.MonkeyPatch, runner: SimRunner) -> Iterator[list[dict]]:
+    """The pushes the server hands to the runner (the server calls ``runner.push``)."""
+    seen: list[dict] = []
+    real = runner.push
+
+    def push(**kwargs: Any):
+        seen.append(kwargs)
+        return real(**kwargs)
+
+    monkeypatch.setattr(runner, "push", push)
+    try:
+        yield seen
+    finally:
+        monkeypatch.setattr(runner, "push", real)
+
+
+def hover(page: Page, start: tuple[float, float], delta: tuple[float, float], moves: int) -> None:
+    """Move the mouse (no button) from ``start`` by ``delta`` px per move, one move every 25 ms
+    (the page sends at most ~60 pushes a second, and starts afresh after 200 ms still)."""
+    x, y = start
+    page.mouse.move(x, y)
+    page.wait_for_timeout(30)
+    for i in range(1, moves + 1):
+        page.mouse.move(x + i * delta[0], y + i * delta[1])
+        page.wait_for_timeout(25)
+
+
+# --- 1-2: the page loads and draws -------------------------------------------------------------
+
+
+def test_page_loads_without_console_errors_and_receives_frames(
+    page: Page, viewer: ServerThread
+) -> None:
+    page.wait_for_function("hf.state().frames >= 5", timeout=WAIT_MS)
+    st = state(page)
+    assert st["connected"] and st["connState"] == "connected"
+    assert st["n"] == viewer.runner.sim.n > 0
+    assert st["scene"]["name"] == SCENE and st["scene"]["n"] == st["n"]
+    assert st["params"]["viscosity"] == viewer.runner.sim.params.viscosity
+    assert page.url == f"{viewer.base}/"  # the token URL logged in and redirected
+    page.wait_for_timeout(500)  # time for late errors (a frame or event that fails)
+    assert page.hf_errors == [], page.hf_errors
+
+
+def test_canvas_shows_the_particles(page: Page, viewer: ServerThread, tmp_path: Path) -> None:
+    runner = viewer.runner
+    pause(page, runner)
+    runner.reset().result(WAIT_S)  # the column at rest: a still picture
+    wait_page_synced(page, runner)
+    shot = tmp_path / "viewer.png"
+    png = page.screenshot(path=str(shot))
+    assert shot.stat().st_size > 1000
+
+    rng = np.random.default_rng(1)
+    x = runner.sim.state.x
+    sample = x[rng.choice(len(x), 200, replace=False)]
+    centroid = page.evaluate("hf.centroid()")
+    assert np.allclose(centroid, x.mean(axis=0), atol=0.01)
+    fluid = [screen(page, centroid)] + [screen(page, p) for p in sample]
+    w, h = VIEWPORT["width"], VIEWPORT["height"]
+    assert all(0 <= sx < w and 0 <= sy < h for sx, sy in fluid), fluid[:5]
+    corner = [(3 + i, 60 + j) for i in range(0, 20, 4) for j in range(0, 20, 4)]  # top left
+    rgb = pixels(page, png, fluid + corner)
+    fluid_rgb, corner_rgb = rgb[: len(fluid)], rgb[len(fluid) :]
+    assert np.abs(corner_rgb - BACKGROUND).max() <= 3, corner_rgb  # the corner is background
+    # the spheres' shaded rims at speed 0 are dark blue, (3, 9, 27) or so: not background
+    differs = np.abs(fluid_rgb - BACKGROUND).max(axis=1) > 6
+    assert differs[0], f"the centroid's pixel is the background: {fluid_rgb[0]}"
+    assert differs.mean() > 0.9, f"{differs.mean():.0%} of the particles' pixels are drawn"
+
+
+# --- 3-5: the panel and the pointer ------------------------------------------------------------
+
+
+def test_panel_slider_sets_the_simulation_parameter(page: Page, viewer: ServerThread) -> None:
+    runner = viewer.runner
+    assert runner.sim.params.viscosity != 4.5
+    box = page.locator('[data-param="viscosity"] input')
+    box.fill("4.5")  # typed into the slider's box, Enter applies it
+    box.press("Enter")
+    wait_until(lambda: runner.sim.params.viscosity == 4.5, "viscosity 4.5 in the simulation")
+    page.wait_for_function("hf.state().params.viscosity === 4.5", timeout=WAIT_MS)
+
+    # dragged along the slider: the value the slider shows reaches the simulation
+    slider = page.locator('[data-param="viscosity"] .lil-slider')
+    b = slider.bounding_box()
+    assert b is not None
+    y = b["y"] + b["height"] / 2
+    page.mouse.move(b["x"] + 0.3 * b["width"], y)
+    page.mouse.down()
+    for f in np.linspace(0.3, 0.7, 9)[1:]:
+        page.mouse.move(b["x"] + f * b["width"], y)
+        page.wait_for_timeout(30)
+    page.mouse.up()
+    wait_until(lambda: runner.sim.params.viscosity != 4.5, "the dragged viscosity")
+    page.wait_for_timeout(300)  # the drag's last value is sent when it ends
+    shown = float(box.input_value())
+    wait_until(
+        lambda: abs(runner.sim.params.viscosity - shown) <= 1e-3 * shown,
+        f"viscosity {shown} (the slider's) in the simulation",
+    )
+    assert runner.sim.params.viscosity == state(page)["params"]["viscosity"]
+
+
+def test_hovering_over_the_fluid_pushes_the_particles_near_the_ray(
+    page: Page, viewer: ServerThread, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    runner = viewer.runner
+    pause(page, runner)
+    button(page, "Reset").click()  # the column at rest
+    wait_until(lambda: runner.sim.time == 0.0, "the reset")
+    wait_page_synced(page, runner)
+    radius = 0.05  # a small pointer (after the reset: it restores the scene's parameters)
+    runner.set_params(pointer_radius=radius, pointer_strength=8.0).result(WAIT_S)
+    page.wait_for_function(f"hf.state().params.pointer_radius === {radius}", timeout=WAIT_MS)
+
+    cx, cy = screen(page, page.evaluate("hf.centroid()"))
+    start, delta, moves = (cx - 30, cy), (3.0, 0.0), 20
+    for i in (0, moves):
+        assert page.evaluate(f"hf.hitAt({start[0] + i * delta[0]}, {cy})"), "the path misses"
+    x0 = runner.sim.state.x.copy()
+    v0 = runner.sim.state.v.copy()
+    steps0 = runner.sim.steps
+    pushes0 = state(page)["pushes"]
+    with recorded_pushes(monkeypatch, runner) as pushes:
+        hover(page, start, delta, moves)
+        sent = state(page)["pushes"] - pushes0
+        assert sent >= 3, f"the page sent {sent} pushes while the mouse moved over the fluid"
+        wait_until(lambda: len(pushes) >= sent, "the pushes at the server")
+        page.mouse.move(5, 5)  # off the fluid (the panel's buttons are over the canvas)
+        button(page, "Step").click()
+        substeps = runner.sim.params.substeps
+        wait_until(lambda: runner.sim.steps == steps0 + substeps, "one frame's steps")
+    assert len(pushes) == state(page)["pushes"] - pushes0  # every push sent, no other
+    assert not runner.running
+    dv = np.linalg.norm(runner.sim.state.v - v0, axis=1)
+
+    # each push's ray (world units): the particles where it meets the fluid (well inside the
+    # stretch it forces, from the first particle within the radius to 2 radii beyond), and
+    # every particle's distance to it
+    near = np.zeros(len(x0), bool)
+    to_ray = []
+    for push in pushes:
+        o, d = np.asarray(push["origin"]), np.asarray(push["direction"])
+        d = d / np.linalg.norm(d)
+        t = (x0 - o) @ d
+        to_ray.append(np.linalg.norm(x0 - o - t[:, None] * d, axis=1))
+        t_hit = np.min(np.where(to_ray[-1] < radius, t, np.inf))
+        assert np.isfinite(t_hit), "a push whose ray misses the fluid"
+        near |= (to_ray[-1] < 0.5 * radius) & (t >= t_hit) & (t <= t_hit + radius)
+    far = np.min(to_ray, axis=0) > 4 * radius
+    assert near.sum() >= 3 and far.sum() >= 50, (near.sum(), far.sum())
+    assert np.median(dv[near]) > 3 * dv[far].max(), (np.median(dv[near]), dv[far].max())
+    # pushed along the mouse's motion: to the right on the screen, +x in the world here
+    dvx = (runner.sim.state.v - v0)[near, 0]
+    assert np.median(dvx) > 0, np.median(dvx)
+
+
+def test_dragging_with_a_button_orbits_and_does_not_push(
+    page: Page, viewer: ServerThread, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    runner = viewer.runner
+    corner = runner.sim.domain[0]  # a corner of the box (its centre is the orbit's pivot)
+    with recorded_pushes(monkeypatch, runner) as pushes:
+        cx, cy = screen(page, page.evaluate("hf.centroid()"))
+        page.mouse.move(cx, cy)
+        page.wait_for_timeout(300)  # a still mouse: the next move starts afresh
+        before = state(page)["pushes"], len(pushes)
+        box_before = screen(page, corner)
+        page.mouse.down()
+        for i in range(1, 21):
+            page.mouse.move(cx + 8 * i, cy + 3 * i)
+            page.wait_for_timeout(20)
+        page.mouse.up()
+        page.wait_for_timeout(500)  # any push would have reached the server by now
+        assert (state(page)["pushes"], len(pushes)) == before
+        box_after = screen(page, corner)
+        moved = np.hypot(box_after[0] - box_before[0], box_after[1] - box_before[1])
+        assert moved > 5, f"the camera did not move (the box's corner moved {moved:.1f} px)"
+
+        # the same motion without a button does push (the counts above can change)
+        cx, cy = screen(page, page.evaluate("hf.centroid()"))
+        hover(page, (cx - 30, cy), (3.0, 0.0), 20)
+        wait_until(lambda: len(pushes) > before[1], "a push from hovering")
+        assert state(page)["pushes"] > before[0]
+
+
+# --- 6-7: run controls and scenes ---------------------------------------------------------------
+
+
+def test_pause_step_reset_buttons(page: Page, viewer: ServerThread) -> None:
+    runner = viewer.runner
+    wait_until(lambda: runner.sim.time > 0, "the simulation to run")
+    pause(page, runner)
+    assert button(page, "Start").count() == 1  # the toggle now offers Start
+    t1, steps1 = runner.sim.time, runner.sim.steps
+    page.wait_for_function(f"hf.state().time === {t1!r}", timeout=WAIT_MS)
+    page.wait_for_timeout(500)
+    assert (runner.sim.time, runner.sim.steps) == (t1, steps1)  # time stops
+    assert state(page)["time"] == t1
+
+    button(page, "Step").click()
+    substeps = runner.sim.params.substeps
+    wait_until(lambda: runner.sim.steps == steps1 + substeps, "one frame's substeps")
+    t2 = runner.sim.time
+    assert t2 > t1
+    page.wait_for_function(f"hf.state().time === {t2!r}", timeout=WAIT_MS)
+    page.wait_for_timeout(300)
+    assert (runner.sim.steps, runner.running) == (steps1 + substeps, False)  # still paused
+
+    button(page, "Reset").click()
+    wait_until(lambda: (runner.sim.time, runner.sim.steps) == (0.0, 0), "the reset")
+    page.wait_for_function("hf.state().time === 0", timeout=WAIT_MS)
+    assert not runner.running
+
+    button(page, "Start").click()
+    wait_until(lambda: runner.running and runner.sim.time > 0, "the simulation to run again")
+    page.wait_for_function("hf.state().running && hf.state().time > 0", timeout=WAIT_MS)
+
+
+def test_scene_picker_loads_another_scene(page: Page, viewer: ServerThread) -> None:
+    runner = viewer.runner
+    n_before = state(page)["n"]
+    picker = page.locator("#panel select:has(option:text-is('drop'))")
+    assert picker.input_value() == SCENE
+    picker.select_option("drop")
+    wait_until(lambda: runner.sim.scene.name == "drop", "the drop scene in the simulation")
+    n = runner.sim.n
+    assert n != n_before and abs(n - PARTICLES) < 0.3 * PARTICLES  # the count override kept
+    page.wait_for_function(
+        f"hf.state().scene.name === 'drop' && hf.state().scene.n === {n} && hf.state().n === {n}",
+        timeout=WAIT_MS,
+    )
+    assert picker.input_value() == "drop"
+
+
+# --- 8-10: the server's guards, bad messages, shutdown -----------------------------------------
+
+
+def test_requests_without_token_or_from_a_foreign_origin_are_refused(
+    viewer: ServerThread,
+) -> None:
+    def status(url: str) -> int:
+        try:
+            with urllib.request.urlopen(url, timeout=WAIT_S) as response:
+                return response.status
+        except urllib.error.HTTPError as exc:
+            return exc.code
+
+    for path in ("/", "/static/app.js"):
+        assert status(viewer.base + path) == 403, path
+        assert status(f"{viewer.base}{path}?token=wrong-{TOKEN}") == 403, path
+    assert status(f"{viewer.base}/static/app.js?token={TOKEN}") == 200
+
+    async def websockets() -> None:
+        async with aiohttp.ClientSession() as s:
+            ws_url = f"{viewer.base}/ws?token={TOKEN}"
+            with pytest.raises(aiohttp.WSServerHandshakeError) as refused:
+                await s.ws_connect(ws_url, origin="http://evil.example")
+            assert refused.value.status == 403
+            # the same request from the page's own origin is served
+            ws = await s.ws_connect(ws_url, origin=viewer.base)
+            await ws.send_str(json.dumps({"type": "hello", "version": protocol.PROTOCOL_VERSION}))
+            msg = await ws.receive(timeout=WAIT_S)
+            assert json.loads(msg.data)["type"] == "welcome"
+            await ws.close()
+
+    in_thread(websockets)
+
+
+def test_malformed_messages_get_errors_and_the_page_keeps_receiving(
+    page: Page, viewer: ServerThread
+) -> None:
+    runner = viewer.runner
+    viscosity = runner.sim.params.viscosity
+    # a second socket from the page (its cookie, its origin) sends what the page never would
+    errors = page.evaluate(
+        """async () => {
+            const ws = new WebSocket(`ws://${location.host}/ws`);
+            const events = [];
+            ws.onmessage = (e) => {
+                if (typeof e.data === 'string') events.push(JSON.parse(e.data));
+            };
+            await new Promise((ok, fail) => { ws.onopen = ok; ws.onerror = fail; });
+            const until = (type) => new Promise((ok, fail) => {
+                const t0 = performance.now();
+                const look = () => {
+                    if (events.some((m) => m.type === type)) ok();
+                    else if (performance.now() - t0 > 60000) fail(new Error('no ' + type));
+                    else setTimeout(look, 20);
+                };
+                look();
+            });
+            ws.send(JSON.stringify({ type: 'hello', version: 1 }));
+            await until('welcome');
+            ws.send('{"type": "set_params", this is not json');
+            ws.send(JSON.stringify({ type: 'teleport', id: 'u' }));
+            ws.send(JSON.stringify({ type: 'set_params', id: 'r', params: { viscosity: -5 } }));
+            ws.send(JSON.stringify({ type: 'ping', id: 'p', t: 1 }));
+            await until('pong');
+            ws.close();
+            return events.filter((m) => m.type === 'error');
+        }"""
+    )
+    assert len(errors) == 3, errors
+    garbage, unknown, out_of_range = errors
+    assert "not valid JSON" in garbage["message"] and garbage["ref"] is None
+    assert "unknown message type" in unknown["message"] and unknown["ref"] == "u"
+    assert "viscosity" in out_of_range["message"] and out_of_range["ref"] == "r"
+    assert runner.sim.params.viscosity == viscosity  # nothing changed
+    # the server goes on: the page's own socket is still served new frames
+    seq = state(page)["lastSeq"]
+    page.wait_for_function(f"hf.state().connected && hf.state().lastSeq > {seq}", timeout=WAIT_MS)
+
+
+def test_port_is_free_after_the_server_closes(browser: Browser, warm_kernels: None) -> None:
+    v = start_server(particles=1000)
+    page = None
+    try:
+        page = open_page(browser, v.url)  # a live WebSocket while the server closes
+        port = v.port
+        v.stop()  # await server.close()
+        page.wait_for_function("!hf.state().connected", timeout=WAIT_MS)
+        assert not v.runner.alive  # the simulation thread has ended
+        with socket.socket() as probe, pytest.raises(OSError) as refused:
+            probe.settimeout(5)
+            probe.connect(("127.0.0.1", port))
+        assert refused.value.errno == errno.ECONNREFUSED
+        with socket.socket() as again:
+            # as any server binds (aiohttp does the same): the closed connections' TIME_WAIT
+            # entries do not hold the port then
+            again.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            again.bind(("127.0.0.1", port))
+            again.listen()
+    finally:
+        if page is not None:
+            page.context.close()
+        v.stop()
