@@ -230,7 +230,9 @@ function updateStats() {
   const fps = drawFps();
   // the page draws only when something changed: nothing to draw reads 'idle', not 0 fps
   parts.push(fps ? `draw ${fps} fps` : 'draw idle');
-  const t = s.time ?? state.time;
+  // the newest frame's time, not the 4 Hz status event's: right after a Reset the status
+  // still carries the old time for up to 250 ms
+  const t = state.frames > 0 ? state.time : s.time;
   parts.push(`t = ${t != null ? t.toFixed(3) : '–'} s`);
   // density_error: the mean compression error as a fraction (0.01 = 1 %)
   const err = Array.isArray(s.density_error) ? s.density_error[0] : s.density_error;
