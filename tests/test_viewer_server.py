@@ -828,7 +828,8 @@ def test_view_process_serves_opens_the_browser_and_stops_on_ctrl_c(tmp_path: Pat
 
         run(check())
         deadline = time.monotonic() + 20
-        while not opened.exists() and time.monotonic() < deadline:
+        # the shell's redirect creates the file before echo fills it: wait for the content
+        while time.monotonic() < deadline and not (opened.exists() and opened.read_text().strip()):
             time.sleep(0.05)
         assert opened.read_text().strip() == url
         proc.send_signal(signal.SIGINT)
