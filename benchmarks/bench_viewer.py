@@ -50,13 +50,11 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import concurrent.futures
 import json
 import math
 import shutil
 import statistics
 import sys
-import threading
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -67,7 +65,7 @@ import numpy as np
 from hybridfluid import Simulation, load_scene
 from hybridfluid.viewer import protocol
 from hybridfluid.viewer.runner import SimRunner
-from hybridfluid.viewer.server import ViewerServer
+from hybridfluid.viewer.server import ServerThread, ViewerServer
 
 TOKEN = "bench-viewer-token"
 PUSH_SPEED = 5.0  # m/s, the push's velocity (pointer_strength 1: the forced velocity)
@@ -110,43 +108,6 @@ class Row:
 
 
 # --- the server in a thread ------------------------------------------------------------------
-
-
-class ServerThread:
-    """A running ViewerServer in its own thread and event loop, on a free loopback port."""
-
-    def __init__(self, server: ViewerServer) -> None:
-        self.server = server
-        self.loop = asyncio.new_event_loop()
-        self._started: concurrent.futures.Future = concurrent.futures.Future()
-        self._thread = threading.Thread(target=self._run, daemon=True, name="viewer-server")
-
-    def start(self) -> ServerThread:
-        self._thread.start()
-        self.port = self._started.result(timeout=300)
-        return self
-
-    def _run(self) -> None:
-        asyncio.set_event_loop(self.loop)
-        try:
-            port = self.loop.run_until_complete(self.server.start(port=0))
-        except BaseException as exc:  # noqa: BLE001 - handed to the main thread
-            self._started.set_exception(exc)
-            self.loop.close()
-            return
-        self._started.set_result(port)
-        self.loop.run_forever()
-        self.loop.close()
-
-    def stop(self) -> None:
-        if not self.loop.is_closed():
-            asyncio.run_coroutine_threadsafe(self.server.close(), self.loop).result(60)
-            self.loop.call_soon_threadsafe(self.loop.stop)
-        self._thread.join(30)
-
-    @property
-    def base(self) -> str:
-        return f"http://127.0.0.1:{self.port}"
 
 
 # --- the client -------------------------------------------------------------------------------

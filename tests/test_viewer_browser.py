@@ -22,7 +22,6 @@ import json
 import os
 import shutil
 import socket
-import threading
 import time
 import urllib.error
 import urllib.request
@@ -37,7 +36,7 @@ import pytest
 from hybridfluid import Simulation, load_scene
 from hybridfluid.viewer import protocol
 from hybridfluid.viewer.runner import SimRunner
-from hybridfluid.viewer.server import ViewerServer
+from hybridfluid.viewer.server import ServerThread, ViewerServer
 
 try:
     from playwright.sync_api import Browser, Page, sync_playwright
@@ -74,47 +73,9 @@ def _unavailable(why: str) -> None:
 # --- the server in a thread ------------------------------------------------------------------
 
 
-class ServerThread:
-    """A running ViewerServer in its own thread and event loop, on a free loopback port."""
-
-    def __init__(self, server: ViewerServer) -> None:
-        self.server = server
-        self.runner = server.runner
-        self.loop = asyncio.new_event_loop()
-        self._started: concurrent.futures.Future = concurrent.futures.Future()
-        self._thread = threading.Thread(target=self._run, daemon=True, name="viewer-server")
-
-    def start(self) -> ServerThread:
-        self._thread.start()
-        self.port = self._started.result(timeout=120)
-        return self
-
-    def _run(self) -> None:
-        asyncio.set_event_loop(self.loop)
-        try:
-            port = self.loop.run_until_complete(self.server.start(port=0))
-        except BaseException as exc:  # noqa: BLE001 - handed to the test thread
-            self._started.set_exception(exc)
-            self.loop.close()
-            return
-        self._started.set_result(port)
-        self.loop.run_forever()
-        self.loop.close()
-
-    def stop(self) -> None:
-        """``await server.close()`` in the server's loop, then end the loop and its thread."""
-        if not self.loop.is_closed():
-            asyncio.run_coroutine_threadsafe(self.server.close(), self.loop).result(60)
-            self.loop.call_soon_threadsafe(self.loop.stop)
-        self._thread.join(30)
-
-    @property
-    def base(self) -> str:
-        return f"http://127.0.0.1:{self.port}"
-
-    @property
-    def url(self) -> str:
-        return f"{self.base}/?token={TOKEN}"
+def url_of(thread: ServerThread) -> str:
+    """The page's URL with the token."""
+    return f"{thread.base}/?token={TOKEN}"
 
 
 def start_server(particles: int = PARTICLES) -> ServerThread:
@@ -209,7 +170,7 @@ def page(viewer: ServerThread, browser: Browser) -> Iterator[Page]:
     runner = viewer.runner
     runner.load_scene(SCENE).result(WAIT_S)  # the scene's own parameters, its count
     runner.start().result(WAIT_S)
-    p = open_page(browser, viewer.url)
+    p = open_page(browser, url_of(viewer))
     try:
         yield p
         uncaught = [e for e in p.hf_errors if e.startswith("pageerror")]
@@ -595,7 +556,7 @@ def test_port_is_free_after_the_server_closes(browser: Browser, warm_kernels: No
     v = start_server(particles=1000)
     page = None
     try:
-        page = open_page(browser, v.url)  # a live WebSocket while the server closes
+        page = open_page(browser, url_of(v))  # a live WebSocket while the server closes
         port = v.port
         v.stop()  # await server.close()
         page.wait_for_function("!hf.state().connected", timeout=WAIT_MS)

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import asyncio
 import collections
-import concurrent.futures
 import contextlib
 import json
 import os
@@ -19,7 +18,6 @@ import signal
 import socket
 import subprocess
 import sys
-import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -36,7 +34,13 @@ from hybridfluid.params import PARAM_SPECS
 from hybridfluid.viewer import protocol
 from hybridfluid.viewer import server as server_module
 from hybridfluid.viewer.runner import SimRunner
-from hybridfluid.viewer.server import COOKIE_NAME, ViewerError, ViewerServer, make_app
+from hybridfluid.viewer.server import (
+    COOKIE_NAME,
+    ServerThread,
+    ViewerError,
+    ViewerServer,
+    make_app,
+)
 
 TOKEN = "test-token-0123456789"
 SECRET = "TOP SECRET: outside the static folder"
@@ -47,45 +51,8 @@ TIMEOUT = 30.0  # per wait for one message; generous for a loaded machine
 # --- the server in a thread ------------------------------------------------------------------
 
 
-class Viewer:
-    """A running ViewerServer in its own thread and event loop."""
-
-    def __init__(self, server: ViewerServer) -> None:
-        self.server = server
-        self.runner = server.runner
-        self.loop = asyncio.new_event_loop()
-        started: concurrent.futures.Future = concurrent.futures.Future()
-        self._start_port = 0
-        self._thread = threading.Thread(target=self._run, args=(started,), daemon=True)
-        self._started = started
-
-    def start(self, port: int = 0) -> Viewer:
-        self._start_port = port
-        self._thread.start()
-        self.port = self._started.result(timeout=120)
-        return self
-
-    def _run(self, started: concurrent.futures.Future) -> None:
-        asyncio.set_event_loop(self.loop)
-        try:
-            port = self.loop.run_until_complete(self.server.start(port=self._start_port))
-        except BaseException as exc:  # noqa: BLE001 - handed to the test thread
-            started.set_exception(exc)
-            self.loop.close()
-            return
-        started.set_result(port)
-        self.loop.run_forever()
-        self.loop.close()
-
-    def stop(self) -> None:
-        if not self.loop.is_closed():
-            asyncio.run_coroutine_threadsafe(self.server.close(), self.loop).result(60)
-            self.loop.call_soon_threadsafe(self.loop.stop)
-        self._thread.join(30)
-
-    @property
-    def base(self) -> str:
-        return f"http://127.0.0.1:{self.port}"
+class Viewer(ServerThread):
+    """The library's ServerThread with the page's origin at hand."""
 
     @property
     def origin(self) -> str:

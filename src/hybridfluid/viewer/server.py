@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import concurrent.futures
 import contextlib
 import errno
 import functools
@@ -55,6 +56,7 @@ from .runner import DEFAULT_COLOUR_MODE, RunnerStoppedError, SimRunner
 __all__ = [
     "COOKIE_NAME",
     "STATIC_DIR",
+    "ServerThread",
     "ViewerError",
     "ViewerServer",
     "make_app",
@@ -672,3 +674,54 @@ async def _serve(
         await server.close()
         if not server.runner.stop(timeout=0):
             warn("hybridfluid view: the simulation thread is still busy; exiting anyway")
+
+
+class ServerThread:
+    """A :class:`ViewerServer` running in a thread of its own with its own event loop: for
+    scripts and notebooks that keep the Python prompt, and for the tests and benchmarks.
+
+        thread = ServerThread(ViewerServer(SimRunner("dam_break"))).start()
+        print(thread.base)   # http://127.0.0.1:PORT
+        thread.stop()        # closes the sockets, stops the simulation, frees the port
+    """
+
+    def __init__(self, server: ViewerServer) -> None:
+        self.server = server
+        self.runner = server.runner
+        self.loop = asyncio.new_event_loop()
+        self.port: int | None = None
+        self._started: concurrent.futures.Future = concurrent.futures.Future()
+        self._thread = threading.Thread(target=self._run, daemon=True, name="viewer-server")
+        self._start_port = 0
+
+    def start(self, port: int = 0, *, timeout: float = 300.0) -> ServerThread:
+        """Start serving on ``port`` (0: any free port) and return once it listens; the
+        server's own error (e.g. no free port) is raised here."""
+        self._start_port = port
+        self._thread.start()
+        self.port = self._started.result(timeout=timeout)
+        return self
+
+    def _run(self) -> None:
+        asyncio.set_event_loop(self.loop)
+        try:
+            port = self.loop.run_until_complete(self.server.start(port=self._start_port))
+        except BaseException as exc:  # noqa: BLE001 - handed to the thread that called start()
+            self._started.set_exception(exc)
+            self.loop.close()
+            return
+        self._started.set_result(port)
+        self.loop.run_forever()
+        self.loop.close()
+
+    def stop(self) -> None:
+        """``await server.close()`` in the server's loop, then end the loop and its thread."""
+        if not self.loop.is_closed():
+            asyncio.run_coroutine_threadsafe(self.server.close(), self.loop).result(60)
+            self.loop.call_soon_threadsafe(self.loop.stop)
+        self._thread.join(30)
+
+    @property
+    def base(self) -> str:
+        """``http://127.0.0.1:PORT``: the page's origin."""
+        return f"http://127.0.0.1:{self.port}"
