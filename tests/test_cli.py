@@ -31,8 +31,12 @@ from hybridfluid.scenes import builtin_scene_names, resolve
 SMALL = ["--set", "particles=2000"]
 # A fixed step far above the acoustic limit: dam_break blows up within a few steps. At 200
 # frames per second every step ends on a frame time, so the frames of the good steps before
-# the blow-up are written (test_blow_up_* checks that there are some).
-UNSTABLE = ["--set", "time_stepping=fixed", "--set", "time_step=0.005", "--fps", "200"]
+# the blow-up are written (test_blow_up_* checks that there are some). WCSPH pinned: the
+# scene's own solver, PBF, is stable at such steps.
+UNSTABLE = [
+    *("--set", "solver=wcsph", "--set", "time_stepping=fixed", "--set", "time_step=0.005"),
+    *("--fps", "200"),
+]
 
 
 def _cli_command() -> list[str]:

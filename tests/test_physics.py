@@ -20,7 +20,7 @@ def column(particles: int, **params) -> hf.Scene:
             "particles": particles,
             "domain": {"hi": [0.2, 0.5, 0.2]},
             "fluid": [{"shape": "box", "lo": [0, 0, 0], "hi": [0.2, 0.3, 0.2]}],
-            "params": {"eos": "tait", **params},
+            "params": {"solver": "wcsph", "eos": "tait", **params},
         }
     )
 

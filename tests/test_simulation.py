@@ -86,8 +86,9 @@ def test_the_same_scene_twice_gives_identical_frames():
 def test_float32_and_float64_agree():
     # Early in a dam break (40 steps, ~0.015 s) the two precisions differ only by rounding:
     # positions within 1e-5 m (the spacing is 2e-2 m), densities within 1e-4 relative.
-    a = small(n=2500, precision="f32")
-    b = small(n=2500, precision="f64")
+    # WCSPH pinned: these are its steps (PBF's 40 steps are 0.17 s; see test_pbf.py)
+    a = small(n=2500, precision="f32", solver="wcsph")
+    b = small(n=2500, precision="f64", solver="wcsph")
     assert a.state.x.dtype == np.float32 and b.state.x.dtype == np.float64
     a.step(40)
     b.advance_to(a.time)
@@ -134,7 +135,8 @@ def test_set_params_validates_and_changes_nothing_on_error():
 
 
 def test_set_params_takes_effect_at_the_next_step():
-    a, b = small(n=2000), small(n=2000)
+    # WCSPH pinned: viscosity is its parameter (PBF's is xsph_c)
+    a, b = small(n=2000, solver="wcsph"), small(n=2000, solver="wcsph")
     a.step(10)
     b.step(10)
     b.set_params(viscosity=5.0)
@@ -173,7 +175,8 @@ def test_push_that_misses_touches_nothing():
 
 
 def test_blow_up_is_detected_named_and_leaves_the_last_good_state():
-    sim = small(n=2000, time_stepping="fixed", time_step=0.004)
+    # WCSPH pinned: a fixed step past its acoustic limit blows up (PBF is stable there)
+    sim = small(n=2000, solver="wcsph", time_stepping="fixed", time_step=0.004)
     with pytest.raises(hf.BlowUpError) as err:
         for _ in range(200):
             sim.step(5)
@@ -185,7 +188,7 @@ def test_blow_up_is_detected_named_and_leaves_the_last_good_state():
 
 
 def test_blow_up_names_a_recent_parameter_change():
-    sim = small(n=2000, time_stepping="fixed", time_step=2e-4)
+    sim = small(n=2000, solver="wcsph", time_stepping="fixed", time_step=2e-4)
     sim.step(20)
     sim.set_params(sound_speed=2000.0)
     with pytest.raises(hf.BlowUpError, match="sound_speed changed from"):
@@ -213,7 +216,7 @@ def test_density_error_and_neighbours_at_the_start():
 
 
 def test_cfl_step_follows_the_sound_speed():
-    sim = small(n=1500)
+    sim = small(n=1500, solver="wcsph")  # WCSPH pinned: its step follows the sound speed
     sim.step(1)
     dt1 = sim.last_limits.dt
     sim.set_params(sound_speed=4 * sim.params.sound_speed)

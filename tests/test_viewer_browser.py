@@ -313,15 +313,15 @@ def test_canvas_shows_the_particles(page: Page, viewer: ServerThread, tmp_path: 
 
 def test_panel_slider_sets_the_simulation_parameter(page: Page, viewer: ServerThread) -> None:
     runner = viewer.runner
-    assert runner.sim.params.viscosity != 4.5
-    box = page.locator('[data-param="viscosity"] input')
-    box.fill("4.5")  # typed into the slider's box, Enter applies it
+    assert runner.sim.params.xsph_c != 0.3
+    box = page.locator('[data-param="xsph_c"] input')
+    box.fill("0.3")  # typed into the slider's box, Enter applies it
     box.press("Enter")
-    wait_until(lambda: runner.sim.params.viscosity == 4.5, "viscosity 4.5 in the simulation")
-    page.wait_for_function("hf.state().params.viscosity === 4.5", timeout=WAIT_MS)
+    wait_until(lambda: runner.sim.params.xsph_c == 0.3, "xsph_c 0.3 in the simulation")
+    page.wait_for_function("hf.state().params.xsph_c === 0.3", timeout=WAIT_MS)
 
     # dragged along the slider: the value the slider shows reaches the simulation
-    slider = page.locator('[data-param="viscosity"] .lil-slider')
+    slider = page.locator('[data-param="xsph_c"] .lil-slider')
     b = slider.bounding_box()
     assert b is not None
     y = b["y"] + b["height"] / 2
@@ -331,14 +331,40 @@ def test_panel_slider_sets_the_simulation_parameter(page: Page, viewer: ServerTh
         page.mouse.move(b["x"] + f * b["width"], y)
         page.wait_for_timeout(30)
     page.mouse.up()
-    wait_until(lambda: runner.sim.params.viscosity != 4.5, "the dragged viscosity")
+    wait_until(lambda: runner.sim.params.xsph_c != 0.3, "the dragged xsph_c")
     page.wait_for_timeout(300)  # the drag's last value is sent when it ends
     shown = float(box.input_value())
     wait_until(
-        lambda: abs(runner.sim.params.viscosity - shown) <= 1e-3 * shown,
-        f"viscosity {shown} (the slider's) in the simulation",
+        lambda: abs(runner.sim.params.xsph_c - shown) <= 1e-3 * shown,
+        f"xsph_c {shown} (the slider's) in the simulation",
     )
-    assert runner.sim.params.viscosity == state(page)["params"]["viscosity"]
+    assert runner.sim.params.xsph_c == state(page)["params"]["xsph_c"]
+
+
+def test_panel_shows_only_the_parameters_of_the_solver_in_use(
+    page: Page, viewer: ServerThread
+) -> None:
+    def visible(name: str) -> bool:
+        return page.locator(f'[data-param="{name}"]').first.is_visible()
+
+    runner = viewer.runner
+    assert runner.sim.params.solver == "pbf"
+    assert visible("xsph_c") and visible("pbf_iterations")
+    assert not visible("viscosity") and not visible("gas_constant")
+    assert page.locator('[data-param="rest_density"]').first.is_visible()  # both solvers
+    picker = page.locator("#panel select:has(option:text-is('deck'))")
+    picker.select_option("deck")
+    wait_until(lambda: runner.sim.scene.name == "deck", "the deck scene in the simulation")
+    page.wait_for_function("hf.state().scene.name === 'deck'", timeout=WAIT_MS)
+    page.wait_for_function(
+        "() => { const e = document.querySelector('[data-param=\"viscosity\"]');"
+        " return e && e.offsetParent !== null; }",
+        timeout=WAIT_MS,
+    )
+    assert visible("viscosity") and visible("gas_constant")
+    assert not visible("xsph_c") and not visible("pbf_iterations")
+    # the whole pbf folder is hidden, not left as an empty title
+    assert not page.locator("#panel .lil-title:text-is('pbf')").is_visible()
 
 
 def test_hovering_over_the_fluid_pushes_the_particles_near_the_ray(

@@ -630,7 +630,8 @@ def test_blow_up_pauses_with_finite_positions(static_dir: Path) -> None:
             await ws.close()
             await other.close()
 
-    with viewer(static_dir) as v:
+    # WCSPH pinned: a fixed step past its acoustic limit blows up (PBF is stable there)
+    with viewer(static_dir, overrides={"solver": "wcsph"}) as v:
         run(scenario(v))
 
 

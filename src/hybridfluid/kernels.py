@@ -13,6 +13,7 @@ import math
 import numpy as np
 
 __all__ = [
+    "lattice_gradient_sum2",
     "lattice_kernel_sum",
     "lap_w_viscosity",
     "poly6_coefficient",
@@ -93,3 +94,15 @@ def lattice_kernel_sum(spacing: float, h: float) -> float:
     gx, gy, gz = np.meshgrid(axis, axis, axis, indexing="ij")
     r = np.sqrt(gx * gx + gy * gy + gz * gz)
     return float(w_poly6(r, h).sum())
+
+
+def lattice_gradient_sum2(spacing: float, h: float) -> float:
+    """sum_j |gradW_spiky(x_j, h)|^2 over a cubic lattice of the given spacing, the origin
+    left out (its gradient is 0): times (m/rho0)^2 it is sum_k |grad_k C_i|^2 of the PBF
+    density constraint of an interior lattice particle (the own term, |sum_j gradW|^2,
+    vanishes by symmetry), the scale that makes the PBF relaxation and s_corr scale-free."""
+    n = int(math.ceil(h / spacing))
+    axis = np.arange(-n, n + 1, dtype=np.float64) * spacing
+    gx, gy, gz = np.meshgrid(axis, axis, axis, indexing="ij")
+    r_vec = np.stack([gx.ravel(), gy.ravel(), gz.ravel()], axis=1)
+    return float((grad_w_spiky(r_vec, h) ** 2).sum())

@@ -58,6 +58,9 @@ class ParamSpec:
     choices: tuple[str, ...] = ()
     derived: str = ""
     log: bool = False  # a slider on a log scale suits ranges over several decades
+    solver: str = ""
+    """The solver that reads this parameter ('wcsph', 'pbf'); "" when every solver does.
+    The viewer's panel shows only the parameters of the solver in use."""
 
     def range_text(self) -> str:
         """The allowed values in words, for error messages and docs."""
@@ -84,6 +87,7 @@ def _param(
     choices: tuple[str, ...] = (),
     derived: str = "",
     log: bool = False,
+    solver: str = "",
 ) -> Any:
     spec = dict(
         kind=kind,
@@ -97,6 +101,7 @@ def _param(
         choices=choices,
         derived=derived,
         log=log,
+        solver=solver,
     )
     if derived:
         # No default: a derived value is always computed from the scene and passed in.
@@ -113,10 +118,14 @@ class FluidParams:
     solver: str = _param(
         "wcsph",
         kind="choice",
-        choices=("wcsph",),
+        choices=("wcsph", "pbf"),
         group="solver",
         live=False,
-        help="Time integration scheme: weakly-compressible SPH (Müller et al. 2003 forces).",
+        help="The solver: 'wcsph', weakly-compressible SPH (Müller et al. 2003 forces, an "
+        "equation of state, explicit steps limited by the sound speed: ~1e-4 s at water "
+        "stiffness); 'pbf', Position Based Fluids (Macklin & Müller 2013: the density "
+        "constraint solved by pbf_iterations Jacobi projections per step, stable at 1/60 to "
+        "1/240 s steps). The built-in live scenes use 'pbf', the deck's scene 'wcsph'.",
     )
     eos: str = _param(
         "tait",
@@ -124,6 +133,7 @@ class FluidParams:
         choices=("ideal", "tait"),
         group="fluid",
         live=True,
+        solver="wcsph",
         help="Equation of state: 'ideal' p = k (rho - rho0) (the deck), "
         "'tait' p = B ((rho/rho0)^7 - 1), B = rho0 c0^2 / 7 (Becker & Teschner 2007).",
     )
@@ -145,6 +155,7 @@ class FluidParams:
         group="fluid",
         live=True,
         log=True,
+        solver="wcsph",
         help="Stiffness k of the 'ideal' equation of state; higher resists compression "
         "more (a more rigid fluid) and needs a smaller time step.",
     )
@@ -156,6 +167,7 @@ class FluidParams:
         live=True,
         log=True,
         derived="10 sqrt(2 g H), H the initial height of the fluid's top above the floor",
+        solver="wcsph",
         help="Speed of sound c0 of the 'tait' equation of state; ten times the top flow "
         "speed keeps density errors near 1 %.",
     )
@@ -164,6 +176,7 @@ class FluidParams:
         kind="bool",
         group="fluid",
         live=True,
+        solver="wcsph",
         help="Clamp negative pressure to 0. On (the default), free-surface and wall particles, "
         "which read low density for want of neighbours, are not pulled together (tensile "
         "instability); off, the fluid is cohesive, as in the deck.",
@@ -175,6 +188,7 @@ class FluidParams:
         high=1e4,
         group="fluid",
         live=True,
+        solver="wcsph",
         help="Dynamic viscosity mu of the Laplacian viscosity force "
         "mu sum_j m_j (v_j - v_i)/rho_j lapW_ij. Higher: a thicker fluid. The default damps "
         "the acoustic noise of explicit WCSPH at ~1e4-1e5 particles (a resting pool at 0.5 "
@@ -210,6 +224,94 @@ class FluidParams:
         live=True,
         help="Gravitational acceleration; y is up.",
     )
+    # --- Position Based Fluids (Macklin & Müller 2013) ----------------------------------
+    pbf_iterations: int = _param(
+        2,
+        kind="int",
+        low=1,
+        high=50,
+        group="pbf",
+        live=True,
+        solver="pbf",
+        help="Jacobi projections of the density constraint per step. More: a stiffer, less "
+        "compressible fluid (the density error falls), at the cost of two neighbour passes "
+        "each. Measured in the settled 20k dam break at 1/240 s steps: 1.1 % mean "
+        "compression with 2, 0.9 % with 3 (relaxation 1); 1 is too soft (2.9 %).",
+    )
+    pbf_relaxation: float = _param(
+        0.5,
+        low=1e-3,
+        high=10.0,
+        group="pbf",
+        live=True,
+        log=True,
+        solver="pbf",
+        help="Constraint relaxation eps of lambda_i = -C_i / (sum_k |grad_k C_i|^2 + eps), "
+        "as a fraction of sum_k |grad_k C_i|^2 of a full neighbourhood (an interior lattice "
+        "particle), so the same value works at any resolution and mass. It damps the Jacobi "
+        "projection, which overshoots where many constraints push together (each particle "
+        "moves for its own constraint and for each neighbour's): at 0.1 the floor layer of a "
+        "resting pool flipped against the layer above every step (7 cm/s of jitter), at 0.5 "
+        "it rests (1 cm/s). Lower: stiffer, jumpier; higher: softer, more compression. It "
+        "acts as a compliance: steps shorter than the scene's time_step use eps (time_step "
+        "/ dt)^2, a spring of fixed stiffness, so a shortened step gives no velocity kick.",
+    )
+    scorr_k: float = _param(
+        0.1,
+        low=0.0,
+        high=1.0,
+        group="pbf",
+        live=True,
+        solver="pbf",
+        help="Strength k of the artificial pressure s_corr = -k (W(r)/W(scorr_dq h))^n "
+        "added to lambda_i + lambda_j: it keeps particles apart where the clamped constraint "
+        "lets them drift together (free surfaces), against clumping. In units of the lambda "
+        "of a unit constraint error in a full neighbourhood (-1 / (sum_k |grad_k C|^2 + "
+        "eps)), so scale-free.",
+    )
+    scorr_n: int = _param(
+        4,
+        kind="int",
+        low=1,
+        high=8,
+        group="pbf",
+        live=True,
+        solver="pbf",
+        help="Exponent n of s_corr: higher makes the artificial pressure shorter-ranged.",
+    )
+    scorr_dq: float = _param(
+        0.2,
+        low=0.0,
+        high=0.5,
+        group="pbf",
+        live=True,
+        solver="pbf",
+        help="Reference distance of s_corr as a fraction of h: s_corr = -k at r = scorr_dq h "
+        "(the paper suggests 0.1 to 0.3).",
+    )
+    xsph_c: float = _param(
+        0.05,
+        low=0.0,
+        high=0.5,
+        group="pbf",
+        live=True,
+        solver="pbf",
+        help="XSPH viscosity c of v_i += c sum_j m (1/rho_i + 1/rho_j)/2 (v_j - v_i) W_ij: "
+        "each step blends a particle's velocity towards its neighbours' (coherent motion, "
+        "damped noise). Higher: a thicker fluid.",
+    )
+    vorticity_epsilon: float = _param(
+        0.0,
+        unit="m/s",
+        low=0.0,
+        high=0.2,
+        group="pbf",
+        live=True,
+        solver="pbf",
+        help="Vorticity confinement epsilon of a_i = epsilon (N x omega_i), N = grad|omega| / "
+        "|grad|omega||: puts back the swirl that the projections and XSPH damp. 0 (the "
+        "default): off. It adds energy: keep it small.",
+    )
     # --- walls ---------------------------------------------------------------------------
     wall_stiffness: float = _param(
         0.5,
@@ -217,6 +319,7 @@ class FluidParams:
         high=10.0,
         group="walls",
         live=True,
+        solver="wcsph",
         help="Wall penalty stiffness as a multiple of the fluid's own c^2/h^2: a particle "
         "closer than h/4 to a wall is pushed back with wall_stiffness c^2/h^2 (h/4 - d).",
     )
@@ -226,6 +329,7 @@ class FluidParams:
         high=4.0,
         group="walls",
         live=True,
+        solver="wcsph",
         help="Damping of the wall contact as a fraction of critical damping.",
     )
     # --- pointer -------------------------------------------------------------------------
@@ -253,8 +357,9 @@ class FluidParams:
         choices=("cfl", "fixed"),
         group="time",
         live=True,
+        solver="wcsph",
         help="'cfl': the largest stable step each step (at most time_step); "
-        "'fixed': always time_step.",
+        "'fixed': always time_step. (PBF always takes time_step, capped by the CFL limit.)",
     )
     time_step: float = _param(
         2e-3,
@@ -264,7 +369,8 @@ class FluidParams:
         group="time",
         live=True,
         log=True,
-        help="The fixed step, or the upper bound of the CFL step.",
+        help="WCSPH: the fixed step, or the upper bound of the CFL step. PBF: the step, "
+        "shortened only where cfl_number h / |v|max is shorter.",
     )
     cfl_number: float = _param(
         0.4,
@@ -272,8 +378,10 @@ class FluidParams:
         high=1.0,
         group="time",
         live=True,
-        help="Courant number: dt = cfl_number h / (c + |v|max), with force and "
-        "viscosity limits alongside.",
+        help="Courant number. WCSPH: dt = cfl_number h / (c + |v|max), with force and "
+        "viscosity limits alongside. PBF: dt <= cfl_number h / |v|max (no particle moves "
+        "more than that fraction of h in a step, so fast splashes do not tunnel) and "
+        "dt <= sqrt(cfl_number h / |g|).",
     )
     substeps: int = _param(
         4,
@@ -282,7 +390,8 @@ class FluidParams:
         high=1000,
         group="time",
         live=True,
-        help="Simulation steps per displayed frame in the viewer.",
+        help="Simulation steps per displayed frame in the viewer (the built-in PBF scenes: "
+        "4 steps of 1/240 s, 1/60 s of simulated time per frame).",
     )
     max_speed: float = _param(
         unit="m/s",
@@ -405,7 +514,8 @@ def parse_value(name: str, text: str) -> Any:
 
 
 def spec_dicts() -> list[dict[str, Any]]:
-    """Every declaration as a JSON-ready dict (for the viewer's panel)."""
+    """Every declaration as a JSON-ready dict (for the viewer's panel); ``solver`` names the
+    solver a parameter belongs to ("" for all), so the panel can show only those in use."""
     out = []
     for spec in PARAM_SPECS.values():
         d = dataclasses.asdict(spec)
@@ -432,12 +542,12 @@ def default_text(spec: ParamSpec) -> str:
 def markdown_table() -> str:
     """The parameter reference as a Markdown table (docs/parameters.md is made from it)."""
     rows = [
-        "| name | group | unit | default | allowed | live | help |",
-        "|---|---|---|---|---|---|---|",
+        "| name | group | solver | unit | default | allowed | live | help |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for s in PARAM_SPECS.values():
         rows.append(
-            f"| `{s.name}` | {s.group} | {s.unit or '-'} | {default_text(s)} | "
-            f"{s.range_text()} | {'yes' if s.live else 'no'} | {s.help} |"
+            f"| `{s.name}` | {s.group} | {s.solver or 'all'} | {s.unit or '-'} | "
+            f"{default_text(s)} | {s.range_text()} | {'yes' if s.live else 'no'} | {s.help} |"
         )
     return "\n".join(rows) + "\n"

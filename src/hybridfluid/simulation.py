@@ -14,9 +14,10 @@ from typing import Any
 import numpy as np
 
 from .backends import make_backend
+from .kernels import lattice_kernel_sum
 from .params import PARAM_SPECS, FluidParams, ParamError, unknown_key_message
 from .scenes import Scene, load_scene, resolve
-from .solver import SOLVERS, StepLimits
+from .solver import SOLVERS, PBFLimits, StepLimits, pbf_step_limits
 from .solver.timestep import sound_speed
 from .state import ParticleState
 
@@ -25,6 +26,25 @@ __all__ = ["BlowUpError", "Simulation"]
 # h / (initial spacing) outside this range cannot give a working fluid: below it a particle
 # has (almost) no neighbours; above it the neighbour count, and the cost, explodes.
 H_OVER_SPACING = (1.2, 5.0)
+# The density the particles would have at their initial spacing, over the rest density:
+# outside this range the fluid must expand or collapse several-fold to reach rest density
+# (a stiff WCSPH fluid explodes; PBF's projections move particles by ~h per pass, at speeds
+# h/dt); rest_density and particle_mass must change together.
+LATTICE_DENSITY_RATIO = (1.0 / 3.0, 3.0)
+# PBF's largest Mach number: a Jacobi projection carries a correction about one
+# neighbourhood (h) per pass, so the fluid behaves as if its sound speed were
+# pbf_iterations h / dt. A flow near that speed compresses without bound: measured in the
+# dam break at 1/120 s (h = 0.031 m, free fall across the box ~6 m/s), 1 projection
+# (Mach 1.6) ran away, 2 (0.8) and more held (see _check_combination).
+PBF_MAX_MACH = 1.0
+# PBF's artificial pressure s_corr at one particle spacing, as the constraint error whose
+# lambda it equals: above this it is a repulsion between all nearest neighbours rather than
+# a short-range guard (the defaults: 0.005; scorr_k 0.5, scorr_dq 0.45, scorr_n 5 gave 0.19
+# and particles at 115 m/s in a dam break).
+PBF_MAX_SCORR_AT_SPACING = 0.05
+# max_speed must leave this much room above the free fall across the box (and twice the top
+# speed now): the blow-up detector stops a run that reaches it.
+MAX_SPEED_OVER_FREE_FALL = 10.0
 
 
 class BlowUpError(RuntimeError):
@@ -72,7 +92,9 @@ class Simulation:
         self._resolved = resolve(scene)
         self.spacing = self._resolved.spacing
         """Initial particle spacing, m."""
-        _check_combination(self._resolved.params, self.spacing)
+        self._box_diagonal = float(np.linalg.norm(np.subtract(scene.domain_hi, scene.domain_lo)))
+        vmax = float(np.sqrt((self._resolved.velocities**2).sum(axis=1).max()))
+        _check_combination(self._resolved.params, self.spacing, self._box_diagonal, vmax)
         self._initial_params = self._resolved.params
         self.reset()
 
@@ -115,8 +137,10 @@ class Simulation:
         return dict(self._resolved.derived)
 
     @property
-    def last_limits(self) -> StepLimits | None:
-        """Stability limits of the last substep (None before the first)."""
+    def last_limits(self) -> StepLimits | PBFLimits | None:
+        """Stability limits of the last substep (None before the first): a
+        :class:`~hybridfluid.solver.StepLimits` (WCSPH) or
+        :class:`~hybridfluid.solver.PBFLimits` (PBF); both have ``dt`` and ``as_dict()``."""
         return self._limits
 
     # --- control -------------------------------------------------------------------------
@@ -134,10 +158,10 @@ class Simulation:
             self._lo = np.array(self.scene.domain_lo, dtype=np.float64)
             self._hi = np.array(self.scene.domain_hi, dtype=np.float64)
             self._backend = make_backend(self.backend_name, self._state.n, dtype)
-            self._solver = SOLVERS[self._params.solver](self._backend)
+            self._solver = SOLVERS[self._params.solver](self._backend, self._params)
             self._time = 0.0
             self._steps = 0
-            self._limits: StepLimits | None = None
+            self._limits: StepLimits | PBFLimits | None = None
             self._pushes: list[_Push] = []
             self._changes: list[tuple[float, str, Any, Any]] = []
             self.wall_seconds = 0.0
@@ -157,7 +181,9 @@ class Simulation:
                 )
         with self._lock:
             new = self._params.replace(**live)
-            _check_combination(new, self.spacing)
+            vel = self._state.vel.astype(np.float64)
+            vmax = float(np.sqrt((vel * vel).sum(axis=0).max()))
+            _check_combination(new, self.spacing, self._box_diagonal, vmax)
             for name in live:
                 old = getattr(self._params, name)
                 if getattr(new, name) != old:
@@ -316,27 +342,82 @@ class Simulation:
         return BlowUpError(msg, step=step, time=time, cause=cause)
 
 
-def _check_combination(params: FluidParams, spacing: float) -> None:
-    """Refuse parameter combinations that cannot give a working fluid."""
-    ratio = params.smoothing_length / spacing
+def _check_combination(
+    params: FluidParams, spacing: float, box_diagonal: float, vmax: float = 0.0
+) -> None:
+    """Refuse parameter combinations that cannot give a working fluid (raises ParamError
+    with the reason and the way out); ``vmax`` is the top speed now."""
+    h = params.smoothing_length
+    ratio = h / spacing
     lo, hi = H_OVER_SPACING
     if not lo <= ratio <= hi:
         raise ParamError(
-            f"smoothing_length = {params.smoothing_length:.4g} m is {ratio:.2f} x the particle "
+            f"smoothing_length = {h:.4g} m is {ratio:.2f} x the particle "
             f"spacing {spacing:.4g} m; it must be {lo:g} to {hi:g} x the spacing "
             f"({lo * spacing:.4g} to {hi * spacing:.4g} m)"
         )
+    packed = params.particle_mass * lattice_kernel_sum(spacing, h) / params.rest_density
+    lo, hi = LATTICE_DENSITY_RATIO
+    if not lo <= packed <= hi:
+        fit = params.particle_mass * lattice_kernel_sum(spacing, h)
+        raise ParamError(
+            f"rest_density = {params.rest_density:.4g} kg/m^3 with particle_mass = "
+            f"{params.particle_mass:.4g} kg and smoothing_length = {h:.4g} m: the particles "
+            f"at their spacing would be {packed:.3g} x the rest density; it must be {lo:g} to "
+            f"{hi:g} x (rest_density {fit / hi:.4g} to {fit / lo:.4g} kg/m^3 for this mass), "
+            f"or the fluid would have to expand or collapse several-fold; change "
+            f"rest_density and particle_mass together"
+        )
+    g = math.sqrt(sum(c * c for c in params.gravity))
+    v_fall = math.sqrt(2.0 * g * box_diagonal)
+    floor = max(MAX_SPEED_OVER_FREE_FALL * v_fall, 2.0 * vmax)
+    if params.max_speed < floor:
+        raise ParamError(
+            f"max_speed = {params.max_speed:.4g} m/s is below {floor:.4g} m/s: "
+            f"{MAX_SPEED_OVER_FREE_FALL:g} x the free fall across the box under gravity "
+            f"{list(params.gravity)} ({v_fall:.3g} m/s) and twice the top speed now "
+            f"({vmax:.3g} m/s); the run would stop as a blow-up. Raise max_speed (or lower "
+            f"gravity)"
+        )
+    if params.solver == "pbf":
+        w_dq = (1.0 - params.scorr_dq**2) ** 3
+        w_s = max(1.0 - (spacing / h) ** 2, 0.0) ** 3
+        s_corr = params.scorr_k * (w_s / w_dq) ** params.scorr_n
+        if s_corr > PBF_MAX_SCORR_AT_SPACING:
+            raise ParamError(
+                f"scorr_k = {params.scorr_k:g}, scorr_n = {params.scorr_n}, scorr_dq = "
+                f"{params.scorr_dq:g}: the artificial pressure s_corr at one particle spacing "
+                f"is the lambda of a {100 * s_corr:.3g} % constraint error (at most "
+                f"{100 * PBF_MAX_SCORR_AT_SPACING:g} %): a repulsion between all neighbours, "
+                f"not a guard against clumping; lower scorr_k or scorr_dq, or raise scorr_n"
+            )
+        limits = pbf_step_limits(params, 0.0)
+        c_eff = params.pbf_iterations * h / limits.dt
+        mach = v_fall / c_eff
+        if mach > PBF_MAX_MACH:
+            need = math.ceil(v_fall * limits.dt / (PBF_MAX_MACH * h))
+            dt_max = PBF_MAX_MACH * params.pbf_iterations * h / v_fall
+            raise ParamError(
+                f"pbf_iterations = {params.pbf_iterations} at time_step = "
+                f"{params.time_step:.3g} s (dt = {limits.dt:.3g} s) cannot hold this fluid: the "
+                f"projections carry corrections at {c_eff:.3g} m/s (pbf_iterations x h / dt), "
+                f"the free fall across the box reaches {v_fall:.3g} m/s (Mach {mach:.2f} > "
+                f"{PBF_MAX_MACH:g}); use pbf_iterations >= {need} or time_step <= "
+                f"{dt_max:.3g} s"
+            )
 
 
 def _likely_cause(
     params: FluidParams,
     dt: float,
-    limits: StepLimits,
+    limits: StepLimits | PBFLimits,
     changes: list[tuple[float, str, Any, Any]],
     time: float,
     spacing: float,
 ) -> str:
     """Name what most likely made the step unstable."""
+    if isinstance(limits, PBFLimits):
+        return _likely_cause_pbf(params, dt, changes, time)
     reasons = []
     cfl = params.cfl_number
     c = sound_speed(params)
@@ -369,4 +450,26 @@ def _likely_cause(
             f"{stiff_name} too high or time step too large for this flow: lower cfl_number "
             f"(now {cfl:g}) or time_step"
         )
+    return "; ".join(reasons)
+
+
+def _recent_change(changes: list[tuple[float, str, Any, Any]], time: float) -> list[str]:
+    recent = [ch for ch in changes if time - ch[0] < 0.5]
+    if not recent:
+        return []
+    t, name, old, new = recent[-1]
+    return [f"{name} changed from {old!r} to {new!r} at t = {t:.3g} s"]
+
+
+def _likely_cause_pbf(
+    params: FluidParams, dt: float, changes: list[tuple[float, str, Any, Any]], time: float
+) -> str:
+    """What most likely made a PBF step unstable: the projection has no sound speed to
+    outrun, so a recent parameter change or a particle pushed past max_speed."""
+    reasons = _recent_change(changes, time)
+    reasons.append(
+        f"a particle was moved faster than max_speed = {params.max_speed:.3g} m/s in one step "
+        f"(dt = {dt:.3g} s): lower time_step or cfl_number (now {params.cfl_number:g}), raise "
+        f"pbf_relaxation (now {params.pbf_relaxation:g}) or max_speed"
+    )
     return "; ".join(reasons)

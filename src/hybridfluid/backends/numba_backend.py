@@ -12,7 +12,7 @@ import numpy as np
 from ..grid import GridSpec, make_grid
 from ..state import ParticleState
 from . import numba_kernels as k
-from . import numba_walls
+from . import numba_pbf, numba_walls
 
 __all__ = ["NumbaBackend"]
 
@@ -27,7 +27,8 @@ class _Buffers:
 
 
 class NumbaBackend:
-    """Stages ``bin``, ``density``, ``pressure``, ``forces``, ``integrate`` on the CPU.
+    """Stages ``bin``, ``density``, ``pressure``, ``forces``, ``integrate`` (WCSPH) and
+    ``pbf_predict_bin``, ``pbf_project``, ``pbf_velocity``, ``pbf_pressure`` (PBF) on the CPU.
 
     One instance serves one particle count and precision (the simulation makes a new one on
     reset). Call :meth:`begin` before the substeps of a step and :meth:`finish` after them.
@@ -55,6 +56,7 @@ class NumbaBackend:
         self._fill = np.zeros(1, dtype=np.uint32)
         self.cur: _Buffers | None = None
         self._state: ParticleState | None = None
+        self._pbf: _PBFBuffers | None = None  # allocated by the first PBF step
 
     def f(self, value: float) -> np.floating:
         """A scalar in the state's float type (keeps float32 loops in float32)."""
@@ -67,9 +69,8 @@ class NumbaBackend:
         self._state = state
         self.cur = None
 
-    def bin(self, h: float, lo: np.ndarray, hi: np.ndarray) -> None:
-        """Counting-sort the particles into cells of edge >= h and reorder every array by
-        cell. The grid follows h and the box: it is rebuilt whenever either changed."""
+    def _ensure_grid(self, h: float, lo: np.ndarray, hi: np.ndarray) -> None:
+        """The grid follows h and the box: rebuilt whenever either changed."""
         key = (float(h), *map(float, lo), *map(float, hi))
         if key != self._grid_key:
             self.grid = make_grid(lo, hi, h)
@@ -77,12 +78,19 @@ class NumbaBackend:
             if self.start.shape[0] != self.grid.n_cells + 1:
                 self.start = np.zeros(self.grid.n_cells + 1, dtype=np.uint32)
                 self._fill = np.zeros(self.grid.n_cells, dtype=np.uint32)
+
+    def _source_and_destination(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, _Buffers]:
+        """(positions, velocities, ids) to sort from, and the buffer set to sort into."""
         if self.cur is None:
-            src_pos, src_vel, src_ids = self._state.pos, self._state.vel, self._identity
-            dst = self._a
-        else:
-            src_pos, src_vel, src_ids = self.cur.pos, self.cur.vel, self.cur.ids
-            dst = self._b if self.cur is self._a else self._a
+            return self._state.pos, self._state.vel, self._identity, self._a
+        dst = self._b if self.cur is self._a else self._a
+        return self.cur.pos, self.cur.vel, self.cur.ids, dst
+
+    def bin(self, h: float, lo: np.ndarray, hi: np.ndarray) -> None:
+        """Counting-sort the particles into cells of edge >= h and reorder every array by
+        cell. The grid follows h and the box: it is rebuilt whenever either changed."""
+        self._ensure_grid(h, lo, hi)
+        src_pos, src_vel, src_ids, dst = self._source_and_destination()
         k.counting_sort(
             src_pos, self.grid, self.start, self.perm, self.cell, self._cell_of, self._fill
         )
@@ -158,6 +166,142 @@ class NumbaBackend:
         )
         return float(vmax2), int(bad)
 
+    # --- Position Based Fluids (see numba_pbf) ------------------------------------------------
+
+    def pbf_predict_bin(self, dt: float, c, h: float, lo: np.ndarray, hi: np.ndarray) -> None:
+        """Predict x* = x + dt (v + dt g) and bin the particles by x* (counting sort, then
+        reorder): the start-of-step positions go to ``cur.pos``, x* to the projection's
+        buffer. The neighbourhood found here serves every projection pass of the step."""
+        if self._pbf is None:
+            self._pbf = _PBFBuffers(self.n, self.dtype)
+        w = self._pbf
+        self._ensure_grid(h, lo, hi)
+        src_pos, src_vel, src_ids, dst = self._source_and_destination()
+        numba_pbf.pbf_predict(src_pos, src_vel, self.f(dt), c, w.xs_src)
+        k.counting_sort(
+            w.xs_src, self.grid, self.start, self.perm, self.cell, self._cell_of, self._fill
+        )
+        numba_pbf.gather_pbf(self.perm, src_pos, src_ids, w.xs_src, c, dst.pos, dst.ids, w.xs)
+        self.cur = dst
+
+    def pbf_project(
+        self,
+        c,
+        iterations: int,
+        dt: float,
+        lo: np.ndarray,
+        hi: np.ndarray,
+        h: float,
+        spacing: float,
+    ) -> None:
+        """``iterations`` Jacobi projections of the density constraint on x*; the last also
+        writes v = (x* - x) / dt into ``cur.vel``."""
+        w = self._pbf
+        F, G = numba_walls.wall_tables(round(spacing / h, 6))
+        inv_h = 1.0 / h
+        for it in range(iterations):
+            numba_pbf.pbf_lambda(
+                w.xs,
+                self.start,
+                self.cell,
+                self.grid,
+                c,
+                lo,
+                hi,
+                inv_h,
+                F,
+                G,
+                self.rho,
+                self.inv_rho,
+                w.lam,
+                w.lam_sum,
+                it == 0,
+            )
+            numba_pbf.pbf_delta(
+                w.xs,
+                w.lam,
+                self.start,
+                self.cell,
+                self.grid,
+                c,
+                lo,
+                hi,
+                inv_h,
+                F,
+                G,
+                w.xs2,
+                self.cur.pos,
+                self.cur.vel,
+                self.f(1.0 / dt),
+                it == iterations - 1,
+            )
+            w.xs, w.xs2 = w.xs2, w.xs
+
+    def pbf_velocity(
+        self,
+        c,
+        xsph_c: float,
+        vorticity_epsilon: float,
+        dt: float,
+        lo: np.ndarray,
+        hi: np.ndarray,
+        h: float,
+        spacing: float,
+    ) -> None:
+        """XSPH viscosity and (if epsilon > 0) vorticity confinement on the new velocities;
+        the density at the final positions; then x = x*."""
+        w = self._pbf
+        F, G = numba_walls.wall_tables(round(spacing / h, 6))
+        vort = vorticity_epsilon > 0.0
+        numba_pbf.pbf_xsph(
+            w.xs,
+            self.cur.vel,
+            self.inv_rho,
+            self.start,
+            self.cell,
+            self.grid,
+            c,
+            self.f(xsph_c),
+            lo,
+            hi,
+            1.0 / h,
+            F,
+            G,
+            vort,
+            w.vel2,
+            w.rho2,
+            w.omega,
+            w.omega_mag,
+        )
+        if vort:
+            numba_pbf.pbf_vorticity(
+                w.xs,
+                w.omega,
+                w.omega_mag,
+                self.inv_rho,
+                self.start,
+                self.cell,
+                self.grid,
+                c,
+                self.f(dt * vorticity_epsilon),
+                w.vel2,
+            )
+        cur = self.cur
+        cur.vel, w.vel2 = w.vel2, cur.vel
+        cur.pos, w.xs = w.xs, cur.pos
+        self.rho, w.rho2 = w.rho2, self.rho
+
+    def pbf_pressure(self, rest_density: float, dt: float) -> None:
+        """p_i = -rho0 sum_passes lambda_i / dt^2: the pressure whose force
+        -dt^2 grad p / rho would move the particle as the projections did (matching
+        delta_p = m/rho0 sum_j (lambda_i + lambda_j) gradW with the WCSPH pressure force)."""
+        np.multiply(self._pbf.lam_sum, self.f(-rest_density / (dt * dt)), out=self.p)
+
+    def speed_check(self, limit: float) -> tuple[float, int]:
+        """(largest |v|^2, count of particles non-finite or faster than ``limit``)."""
+        vmax2, bad = numba_pbf.speed_check(self.cur.vel, self.f(limit * limit))
+        return float(vmax2), int(bad)
+
     def finish(self) -> None:
         """Write the sorted arrays back into the state, in stable particle order."""
         st = self._state
@@ -202,3 +346,20 @@ class NumbaBackend:
                 velocity,
             )
         )
+
+
+class _PBFBuffers:
+    """The work arrays of the PBF step (sorted order): x* and its Jacobi twin, x* in the
+    source order (to sort by), lambda and its sum over the passes, the XSPH output, the
+    final density, the vorticity."""
+
+    def __init__(self, n: int, dtype: np.dtype) -> None:
+        self.xs = np.zeros((3, n), dtype=dtype)
+        self.xs2 = np.zeros((3, n), dtype=dtype)
+        self.xs_src = np.zeros((3, n), dtype=dtype)
+        self.vel2 = np.zeros((3, n), dtype=dtype)
+        self.lam = np.zeros(n, dtype=dtype)
+        self.lam_sum = np.zeros(n, dtype=dtype)
+        self.rho2 = np.zeros(n, dtype=dtype)
+        self.omega = np.zeros((3, n), dtype=dtype)
+        self.omega_mag = np.zeros(n, dtype=dtype)

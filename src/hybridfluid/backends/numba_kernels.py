@@ -198,8 +198,8 @@ def _store8(dst, k, v):
 @njit(cache=True, nogil=True, inline="always")
 def _append_block(buf, m, cb, nx, nxy, start, x, y, z, vx, vy, vz, p_rho2, inv_rho):
     """Copy the 9 cells ``cb + dz nxy + dy nx`` (the block of x-cell ``cb``) to
-    ``buf[:, m:]``: x, y, z, and if ``buf`` has 8 rows vx, vy, vz, p/rho^2, 1/rho; returns
-    the new end.
+    ``buf[:, m:]``: x, y, z; if ``buf`` has 4 rows also vx (the PBF projection passes its
+    lambda there); if 8 rows vx, vy, vz, p/rho^2, 1/rho. Returns the new end.
 
     Cells are copied in whole chunks of 8 slots (the overshoot is overwritten by the next
     cell or the dummies), except where that would read past the particle arrays. A chunk's
@@ -226,8 +226,9 @@ def _append_block(buf, m, cb, nx, nxy, start, x, y, z, vx, vy, vz, p_rho2, inv_r
                     _store8(buf[0], d, _load8(x, k))
                     _store8(buf[1], d, _load8(y, k))
                     _store8(buf[2], d, _load8(z, k))
-                    if buf.shape[0] == 8:
+                    if buf.shape[0] >= 4:
                         _store8(buf[3], d, _load8(vx, k))
+                    if buf.shape[0] == 8:
                         _store8(buf[4], d, _load8(vy, k))
                         _store8(buf[5], d, _load8(vz, k))
                         _store8(buf[6], d, _load8(p_rho2, k))
@@ -238,8 +239,9 @@ def _append_block(buf, m, cb, nx, nxy, start, x, y, z, vx, vy, vz, p_rho2, inv_r
                     buf[0, mu + t] = x[k]
                     buf[1, mu + t] = y[k]
                     buf[2, mu + t] = z[k]
-                    if buf.shape[0] == 8:
+                    if buf.shape[0] >= 4:
                         buf[3, mu + t] = vx[k]
+                    if buf.shape[0] == 8:
                         buf[4, mu + t] = vy[k]
                         buf[5, mu + t] = vz[k]
                         buf[6, mu + t] = p_rho2[k]

@@ -30,7 +30,13 @@ from numba import njit, prange
 
 from ..kernels import lattice_kernel_sum, poly6_coefficient, w_poly6
 
-__all__ = ["WALL_TABLE_SIZE", "wall_tables", "wall_density", "wall_pressure_force"]
+__all__ = [
+    "WALL_TABLE_SIZE",
+    "wall_fraction_gradient",
+    "wall_tables",
+    "wall_density",
+    "wall_pressure_force",
+]
 
 WALL_TABLE_SIZE = 257
 
@@ -138,3 +144,37 @@ def wall_pressure_force(pos, lo, hi, inv_h, rest_density, F, G, p, inv_rho, acc)
                 lo_term = _lookup(G, d[2 * a] * inv_h) * f[2 * a + 1]
                 hi_term = _lookup(G, d[2 * a + 1] * inv_h) * f[2 * a]
                 acc[a, i] += k * others * (lo_term - hi_term)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def wall_fraction_gradient(pos, i, lo, hi, inv_h, F, G):
+    """(w, dw/dx, dw/dy, dw/dz) at particle i, w = rho_wall / rho0 = 1 - prod_walls f_w
+    (:func:`wall_density`) and its gradient in 1/m, along each axis
+    -prod_{w off the axis} f_w (G(d_lo/h) f_hi - G(d_hi/h) f_lo) / h
+    (the gradient that :func:`wall_pressure_force` weights by p/rho^2). For the PBF density
+    constraint: the walls' part of rho_i and of grad_i C_i."""
+    d = _distances(pos, i, lo, hi)
+    f = _inside_fractions(F, d, inv_h)
+    w = 1.0 - f[0] * f[1] * f[2] * f[3] * f[4] * f[5]
+    gx = (
+        -f[2]
+        * f[3]
+        * f[4]
+        * f[5]
+        * (_lookup(G, d[0] * inv_h) * f[1] - _lookup(G, d[1] * inv_h) * f[0])
+    )
+    gy = (
+        -f[0]
+        * f[1]
+        * f[4]
+        * f[5]
+        * (_lookup(G, d[2] * inv_h) * f[3] - _lookup(G, d[3] * inv_h) * f[2])
+    )
+    gz = (
+        -f[0]
+        * f[1]
+        * f[2]
+        * f[3]
+        * (_lookup(G, d[4] * inv_h) * f[5] - _lookup(G, d[5] * inv_h) * f[4])
+    )
+    return w, gx * inv_h, gy * inv_h, gz * inv_h

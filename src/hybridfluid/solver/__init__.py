@@ -2,9 +2,20 @@
 
 from __future__ import annotations
 
-from .timestep import StepLimits, step_limits
+from .pbf import PBF
+from .timestep import PBFLimits, StepLimits, SubstepResult, pbf_step_limits, step_limits
 from .wcsph import WCSPH
 
-__all__ = ["SOLVERS", "StepLimits", "WCSPH", "step_limits"]
+__all__ = [
+    "PBF",
+    "PBFLimits",
+    "SOLVERS",
+    "StepLimits",
+    "SubstepResult",
+    "WCSPH",
+    "pbf_step_limits",
+    "step_limits",
+]
 
-SOLVERS = {"wcsph": WCSPH}
+SOLVERS = {"wcsph": WCSPH, "pbf": PBF}
+"""Solver classes by the name the ``solver`` parameter takes."""

@@ -1,5 +1,6 @@
-"""Stable time-step limits of the explicit WCSPH step (a pure function of the parameters
-and the current top speed and acceleration)."""
+"""Time-step limits: of the explicit WCSPH step (a pure function of the parameters and the
+current top speed and acceleration) and of the PBF step (time_step, capped so that no
+particle moves more than a fraction of h per step)."""
 
 from __future__ import annotations
 
@@ -8,7 +9,16 @@ from dataclasses import dataclass
 
 from ..params import FluidParams
 
-__all__ = ["StepLimits", "sound_speed", "step_limits", "wall_stiffness"]
+__all__ = [
+    "PBFLimits",
+    "StepLimits",
+    "SubstepResult",
+    "landing_step",
+    "pbf_step_limits",
+    "sound_speed",
+    "step_limits",
+    "wall_stiffness",
+]
 
 
 def sound_speed(params: FluidParams) -> float:
@@ -67,3 +77,54 @@ def step_limits(params: FluidParams, vmax: float, amax: float) -> StepLimits:
     else:
         dt = min(params.time_step, acoustic, force, viscous, wall)
     return StepLimits(acoustic, force, viscous, wall, params.time_step, dt)
+
+
+@dataclass(frozen=True)
+class PBFLimits:
+    """The PBF step's limits, s; ``dt`` is the step the solver takes. Position Based Fluids
+    is stable at any step (the constraint is projected, not integrated); these caps keep
+    neighbourhoods valid: the neighbours are found once per step at the predicted
+    positions, so a particle must not cross more than a fraction of h in one step."""
+
+    cfl: float
+    """cfl h / |v|max: at the top speed a particle moves at most cfl_number h."""
+    force: float
+    """sqrt(cfl h / |g|): from rest, gravity moves a particle at most cfl_number h."""
+    cap: float
+    """time_step."""
+    dt: float
+
+    def as_dict(self) -> dict[str, float]:
+        """The limits by name."""
+        return {"cfl": self.cfl, "force": self.force}
+
+
+def pbf_step_limits(params: FluidParams, vmax: float) -> PBFLimits:
+    """The PBF step for the current top speed ``vmax``: time_step, capped by the CFL limits."""
+    h = params.smoothing_length
+    cfl = params.cfl_number
+    speed = cfl * h / vmax if vmax > 0 else math.inf
+    g = math.sqrt(sum(c * c for c in params.gravity))
+    force = math.sqrt(cfl * h / g) if g > 0 else math.inf
+    return PBFLimits(speed, force, params.time_step, min(params.time_step, speed, force))
+
+
+def landing_step(dt: float, max_dt: float) -> float:
+    """The step to take with ``max_dt`` left until a requested time: the rest split into
+    equal steps of at most ``dt`` (to a relative 1e-9), so no sliver of a step is left for
+    the last one. PBF needs this: its v = (x* - x) / dt turns the small position
+    correction of a sliver step into a large speed."""
+    if not math.isfinite(max_dt) or max_dt <= dt:
+        return min(dt, max_dt)
+    return max_dt / max(1, math.ceil(max_dt / dt - 1e-9))
+
+
+@dataclass(frozen=True)
+class SubstepResult:
+    """What one substep did: its time step and limits, the top speed after it, and how many
+    particles went non-finite or past the speed limit (0 unless it blew up)."""
+
+    dt: float
+    limits: StepLimits | PBFLimits
+    vmax: float
+    bad: int

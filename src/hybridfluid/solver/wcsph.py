@@ -5,27 +5,15 @@ pressure -> time_step -> integrate``."""
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 
 from ..backends import numba_kernels as k
 from ..kernels import poly6_coefficient, spiky_gradient_coefficient, viscosity_laplacian_coefficient
 from ..params import FluidParams
-from .timestep import StepLimits, sound_speed, step_limits, wall_stiffness
+from .timestep import SubstepResult, sound_speed, step_limits, wall_stiffness
 
 __all__ = ["SubstepResult", "WCSPH"]
-
-
-@dataclass(frozen=True)
-class SubstepResult:
-    """What one substep did: its time step and limits, the top speed after it, and how many
-    particles went non-finite or past the speed limit (0 unless it blew up)."""
-
-    dt: float
-    limits: StepLimits
-    vmax: float
-    bad: int
 
 
 class WCSPH:
@@ -33,8 +21,8 @@ class WCSPH:
 
     name = "wcsph"
 
-    def __init__(self, backend) -> None:
-        self.backend = backend
+    def __init__(self, backend, params: FluidParams | None = None) -> None:
+        self.backend = backend  # (params: the solvers' common signature; WCSPH needs none)
         self._consts_key: tuple | None = None
         self._consts: tuple | None = None
 

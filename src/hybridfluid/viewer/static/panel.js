@@ -240,7 +240,26 @@ export class Panel {
     for (const [group, folder] of Object.entries(folders)) {
       if (['pointer', 'walls', 'time'].includes(group)) folder.close();
     }
+    this.folders = folders;
+    this.showSolver(this.values.solver);
     return gui;
+  }
+
+  /**
+   * Show the parameters the solver in use reads (spec.solver '' or equal to `solver`) and
+   * hide the others; a group left with nothing to show is hidden whole.
+   */
+  showSolver(solver) {
+    this.solver = solver;
+    const shown = {};
+    for (const spec of this.specs) {
+      const ctrls = this.controllers[spec.name];
+      if (!ctrls) continue;
+      const on = !spec.solver || !solver || spec.solver === solver;
+      for (const c of ctrls) c.show(on);
+      shown[spec.group] = (shown[spec.group] ?? false) || on;
+    }
+    for (const [group, folder] of Object.entries(this.folders ?? {})) folder.show(shown[group] ?? true);
   }
 
   addSpec(folder, spec) {
@@ -368,6 +387,7 @@ export class Panel {
     for (const t of Object.values(this.throttles)) t.forget();
     this.editedAt = {};
     this.setParams(params, { force: true });
+    if (params && 'solver' in params && params.solver !== this.solver) this.showSolver(params.solver);
     if (running !== undefined) this.setRunning(running);
   }
 

@@ -1,0 +1,165 @@
+"""Position Based Fluids (Macklin & Müller 2013, "Position Based Fluids", ACM TOG 32(4)):
+incompressibility as a density constraint C_i = rho_i/rho0 - 1 projected on the predicted
+positions, so the step is not limited by a sound speed. One substep is
+``predict -> bin x* -> pbf_iterations x (lambda -> delta_p) -> velocity (XSPH, vorticity)``;
+the kernels and their formulas are in :mod:`hybridfluid.backends.numba_pbf`.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import numpy as np
+
+from ..backends import numba_pbf
+from ..kernels import lattice_gradient_sum2, poly6_coefficient, spiky_gradient_coefficient
+from ..params import FluidParams
+from .timestep import SubstepResult, landing_step, pbf_step_limits
+
+__all__ = ["MAX_MOVE", "PBF", "full_neighbourhood_gradient2"]
+
+MAX_MOVE = 0.5
+"""The most one projection pass may move a particle, in h. Normal flow needs less than a
+third of it (measured: <= 0.16 h a pass in the 20k double dam break's collision, <= 0.12 h
+in the dam break); in a strongly compressed, one-sided clump (|g| = 124 m/s^2 slamming the
+fluid into a corner, relaxation 0.008) the Jacobi sum of the neighbours' corrections moved
+particles by up to 9 h a pass and the step ended at 130 m/s."""
+
+
+@functools.lru_cache(maxsize=64)
+def _lattice_gradient_sum2(spacing: float, h: float) -> float:
+    return lattice_gradient_sum2(spacing, h)
+
+
+def full_neighbourhood_gradient2(params: FluidParams, spacing: float) -> float:
+    """sum_k |grad_k C_i|^2 of an interior particle of the initial lattice, 1/m^2:
+    (m/rho0)^2 sum_j |gradW_spiky(x_j)|^2. The scale of the relaxation eps and of s_corr."""
+    m_over_rho0 = params.particle_mass / params.rest_density
+    return m_over_rho0**2 * _lattice_gradient_sum2(float(spacing), params.smoothing_length)
+
+
+class PBF:
+    """The Position Based Fluids solver over one backend."""
+
+    name = "pbf"
+
+    def __init__(self, backend, params: FluidParams) -> None:
+        self.backend = backend
+        self.reference_dt = params.time_step
+        """The time step the relaxation is a compliance of (the scene's time_step): a
+        shorter step, shortened by the CFL cap, a landing or a lower time_step set live,
+        corrects with eps (reference_dt / dt)^2."""
+        self._consts_key: tuple | None = None
+        self._consts: numba_pbf.PBFConsts | None = None
+
+    def _constants(
+        self, params: FluidParams, lo: np.ndarray, hi: np.ndarray, spacing: float
+    ) -> numba_pbf.PBFConsts:
+        key = (params, tuple(lo), tuple(hi), spacing)
+        if key == self._consts_key:
+            return self._consts
+        f = self.backend.f
+        h = params.smoothing_length
+        m = params.particle_mass
+        rho0 = params.rest_density
+        s0 = full_neighbourhood_gradient2(params, spacing)
+        n = params.scorr_n
+        # Contact with the walls at the particles' radius (Macklin & Müller 2013, sec. 5):
+        # centres stay half a spacing inside, where the lattice starts them and the walls'
+        # lattice-summed density is exact. (At the wall plane itself the walls' density
+        # barely changes once the fluid above moves down with the particle: the floor layer
+        # of a pool sank onto the plane, reading 1.03 rho0.)
+        margin = 0.5 * spacing
+        gx, gy, gz = params.gravity
+        self._consts = numba_pbf.PBFConsts(
+            inv_h2=f(1.0 / (h * h)),
+            r_min2=f(1e-12),
+            m_poly6=f(m * poly6_coefficient(h) * h**6),
+            k_grad=f(m / rho0 * spiky_gradient_coefficient(h) * h),
+            m_grad=f(m * spiky_gradient_coefficient(h) * h),
+            rho0=f(rho0),
+            inv_rho0=f(1.0 / rho0),
+            eps=f(params.pbf_relaxation * s0),
+            # s_corr in units of the lambda of a unit constraint error: -1 / (S0 + eps)
+            s_corr_k=f(params.scorr_k / (s0 * (1.0 + params.pbf_relaxation))),
+            max_move=f(MAX_MOVE * h),
+            inv_w_dq=f(1.0 / (1.0 - params.scorr_dq**2) ** 3),
+            n_bit0=f(n & 1),
+            n_bit1=f((n >> 1) & 1),
+            n_bit2=f((n >> 2) & 1),
+            n_bit3=f((n >> 3) & 1),
+            gx=f(gx),
+            gy=f(gy),
+            gz=f(gz),
+            lo_x=f(lo[0] + margin),
+            lo_y=f(lo[1] + margin),
+            lo_z=f(lo[2] + margin),
+            hi_x=f(hi[0] - margin),
+            hi_y=f(hi[1] - margin),
+            hi_z=f(hi[2] - margin),
+        )
+        self._consts_key = key
+        return self._consts
+
+    def substep(
+        self,
+        params: FluidParams,
+        lo: np.ndarray,
+        hi: np.ndarray,
+        *,
+        vmax: float,
+        max_dt: float,
+        spacing: float,
+    ) -> SubstepResult:
+        """One substep; ``vmax`` is the top speed before it, ``max_dt`` the time left until
+        a requested time (split into equal steps: :func:`~.timestep.landing_step`),
+        ``spacing`` the initial particle spacing (walls and the relaxation's scale)."""
+        b = self.backend
+        limits = pbf_step_limits(params, vmax)
+        dt = landing_step(limits.dt, max_dt)
+        c = self._constants(params, lo, hi, spacing)
+        if dt < self.reference_dt:
+            c = self._shortened(c, params, dt, spacing)
+        h = params.smoothing_length
+        b.pbf_predict_bin(dt, c, h, lo, hi)
+        b.pbf_project(c, params.pbf_iterations, dt, lo, hi, h, spacing)
+        b.pbf_velocity(c, params.xsph_c, params.vorticity_epsilon, dt, lo, hi, h, spacing)
+        b.pbf_pressure(params.rest_density, dt)
+        vmax2, bad = b.speed_check(params.max_speed)
+        return SubstepResult(dt=dt, limits=limits, vmax=math.sqrt(vmax2), bad=bad)
+
+    def _shortened(
+        self, c: numba_pbf.PBFConsts, params: FluidParams, dt: float, spacing: float
+    ) -> numba_pbf.PBFConsts:
+        """The constants of a step shorter than the reference (shortened by the CFL cap, by a
+        landing, or by a lower time_step set live): the relaxation raised so that the step's
+        K passes remove g = g0 (dt / reference_dt)^2 of the constraint error, g0 = 1 -
+        (r / (1 + r))^K being what a reference step removes (r = pbf_relaxation, one mode of
+        a full neighbourhood). Then the fluid responds to a compression C with the same
+        acceleration, ~ g0 C / reference_dt^2, whatever the step: a spring of fixed
+        stiffness, as XPBD's compliance (Macklin, Müller & Chentanez 2016).
+
+        Why: with eps fixed, the same correction over a shorter step is a larger speed.
+        Measured: after the CFL cap shortened the steps of a dam break the speeds ran away
+        within 10 steps; a live time_step of 1e-5 s turned the compression left by 1/240 s
+        steps into 650 m/s; eps scaled by (reference_dt / dt)^2 alone (a spring whose
+        stiffness grows with K / r) released 2 % of compression at 20 m/s with 16 passes at
+        r = 0.003. s_corr, in units of lambda, follows."""
+        r = params.pbf_relaxation
+        k = params.pbf_iterations
+        g0 = 1.0 - (r / (1.0 + r)) ** k
+        g = g0 * (dt / self.reference_dt) ** 2
+        per_pass = -math.expm1(math.log1p(-g) / k)  # 1 - (1 - g)^(1/K), also for tiny g
+        rel = 1.0 / per_pass - 1.0  # eps / S0
+        s0 = full_neighbourhood_gradient2(params, spacing)
+        f = self.backend.f
+        return c._replace(eps=f(rel * s0), s_corr_k=f(params.scorr_k / (s0 * (1.0 + rel))))
+
+    @staticmethod
+    def describe(params: FluidParams) -> str:
+        """One line on the model in use."""
+        return (
+            f"PBF, {params.pbf_iterations} iterations, dt <= {params.time_step:.3g} s, "
+            f"h = {params.smoothing_length:.4g} m, XSPH c = {params.xsph_c:g}"
+        )
