@@ -14,7 +14,6 @@ import signal
 import subprocess
 import sys
 import time
-import types
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
@@ -378,27 +377,20 @@ def test_help(capsys) -> None:
     assert "--set KEY=VALUE" in out and "exit codes" in out
 
 
-def test_bench_calls_engine_bench(monkeypatch, capsys) -> None:
-    """bench passes its options to hybridfluid.bench and prints format_table's text
-    (a stand-in module: the real benchmark takes seconds per size)."""
-    calls = []
-
-    def run_engine_bench(sizes, *, scene, precision, seconds, progress=None):
-        calls.append((tuple(sizes), scene, precision, seconds))
-        if progress is not None:
-            progress("warming up")
-        return ["row"]
-
-    fake = types.ModuleType("hybridfluid.bench")
-    fake.run_engine_bench = run_engine_bench
-    fake.format_table = lambda rows: f"TABLE {rows}"
-    monkeypatch.setitem(sys.modules, "hybridfluid.bench", fake)
-    argv = ["bench", "--sizes", "1000, 2_000", "--seconds", "0.5", "--precision", "f64"]
+def test_bench_prints_the_engine_table(capsys) -> None:
+    """bench runs the real benchmark (one small size, briefly) with its --set applied."""
+    argv = ["bench", "--sizes", "1000", "--seconds", "0.2", "--set", "solver=wcsph"]
     assert main(argv) == 0
     captured = capsys.readouterr()
-    assert calls == [((1000, 2000), "dam_break", "f64", 0.5)]
-    assert captured.out.strip() == "TABLE ['row']"
-    assert "warming up" in captured.err
+    assert "solver=wcsph" in captured.err  # the status line names the override
+    rows = [line.split() for line in captured.out.splitlines() if line.strip()[:1].isdigit()]
+    assert len(rows) == 1, captured.out
+    assert abs(int(rows[0][0].replace(",", "")) - 1000) < 300  # the particle count
+
+
+def test_bench_refuses_a_particle_override(capsys) -> None:
+    assert main(["bench", "--set", "particles=5000"]) == 2
+    assert "--sizes" in capsys.readouterr().err
 
 
 def test_python_dash_m_version() -> None:

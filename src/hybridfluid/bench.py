@@ -1,5 +1,6 @@
-"""Engine benchmark: wall time of full substeps (bin, density, pressure, forces, integrate,
-finish) at a few particle counts, robust to a shared, noisy machine.
+"""Engine benchmark: wall time of full substeps of the scene's solver (WCSPH: bin, density,
+pressure, forces, integrate; PBF: predict and bin, the projections, XSPH) and the finish, at a
+few particle counts, robust to a shared, noisy machine.
 
 Each size is warmed up first (the compile and the dam break's first ~100 steps are not
 timed), then timed in chunks of substeps. Per chunk, the whole machine's CPU use is read from
@@ -15,6 +16,7 @@ import statistics
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 __all__ = ["BenchRow", "format_table", "run_engine_bench"]
 
@@ -80,11 +82,18 @@ def _timed_chunk(sim, k: int) -> tuple[float, float]:
 
 
 def _bench_one(
-    n: int, scene: str, precision: str, seconds: float, say: Callable[[str], None]
+    n: int,
+    scene: str,
+    precision: str,
+    seconds: float,
+    overrides: dict[str, Any],
+    say: Callable[[str], None],
 ) -> BenchRow:
     import hybridfluid
 
-    sim = hybridfluid.Simulation(hybridfluid.load_scene(scene, particles=n), precision=precision)
+    sim = hybridfluid.Simulation(
+        hybridfluid.load_scene(scene, **overrides, particles=n), precision=precision
+    )
     n_real = sim.n
     say(f"{n_real} particles: compiling and warming up ({WARMUP_STEPS} steps)")
     sim.step(2)  # compile (or load from the cache) every kernel
@@ -132,16 +141,19 @@ def run_engine_bench(
     scene: str = "dam_break",
     precision: str = "f32",
     seconds: float = 3.0,
+    overrides: dict[str, Any] | None = None,
     progress: Callable[[str], None] | None = None,
 ) -> list[BenchRow]:
-    """Time full substeps of ``scene`` at each particle count in ``sizes`` for about
-    ``seconds`` each; one :class:`BenchRow` per size. ``progress(line)`` gets status lines."""
+    """Time full substeps of ``scene`` (with ``overrides`` of its parameters, e.g.
+    ``{"solver": "wcsph"}``) at each particle count in ``sizes`` for about ``seconds`` each;
+    one :class:`BenchRow` per size. ``progress(line)`` gets status lines."""
 
     def say(line: str) -> None:
         if progress is not None:
             progress(line)
 
-    return [_bench_one(int(n), scene, precision, float(seconds), say) for n in sizes]
+    extra = dict(overrides or {})
+    return [_bench_one(int(n), scene, precision, float(seconds), extra, say) for n in sizes]
 
 
 def _rate(value: float) -> str:

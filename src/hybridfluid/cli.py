@@ -243,6 +243,15 @@ def build_parser() -> argparse.ArgumentParser:
         "--precision", choices=("f32", "f64"), default="f32", help="precision (default f32)"
     )
     bench.add_argument("--scene", default="dam_break", help="scene to time (default dam_break)")
+    bench.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        dest="overrides",
+        help="override a parameter of the scene, e.g. --set solver=wcsph (the sizes set the "
+        "particle count)",
+    )
     bench.add_argument("--quiet", "-q", action="store_true", help="no status lines on stderr")
     bench.set_defaults(func=_cmd_bench)
 
@@ -855,14 +864,22 @@ def _cmd_bench(args: argparse.Namespace, argv: Sequence[str]) -> int:
     sizes = _parse_sizes(args.sizes)
     if not (math.isfinite(args.seconds) and args.seconds > 0):
         raise UserError(f"--seconds {args.seconds:g}: expected a number of seconds > 0")
-    load_scene(args.scene)  # a bad name fails here, not after the benchmark module loads
+    overrides = parse_overrides(args.overrides)
+    if "particles" in overrides:
+        raise UserError("--set particles: the benchmark's --sizes set the particle counts")
+    try:  # a bad name or value fails here, not after the benchmark module loads
+        load_scene(args.scene, **overrides)
+    except (SceneError, ParamError) as exc:
+        raise UserError(str(exc)) from None
     # Imported here: the benchmark module pulls in more than the other commands need.
     from .bench import format_table, run_engine_bench
 
     if not args.quiet:
         counts = ", ".join(f"{n:,}" for n in sizes)
         _say(
-            f"benchmarking {args.scene} ({args.precision}) at {counts} particles, "
+            f"benchmarking {args.scene} ({args.precision}"
+            + "".join(f", {k}={v}" for k, v in overrides.items())
+            + f") at {counts} particles, "
             f"about {args.seconds:g} s each..."
         )
     try:
@@ -871,6 +888,7 @@ def _cmd_bench(args: argparse.Namespace, argv: Sequence[str]) -> int:
             scene=args.scene,
             precision=args.precision,
             seconds=args.seconds,
+            overrides=overrides,
             progress=None if args.quiet else _say,
         )
     except (SceneError, ParamError) as exc:

@@ -239,7 +239,7 @@ function updateStats() {
   const errMax = Array.isArray(s.density_error) ? s.density_error[1] : s.density_error_max;
   parts.push(`ρ err ${err != null ? (100 * err).toFixed(2) : '–'} %`
     + (errMax != null ? ` (max ${(100 * errMax).toFixed(1)} %)` : ''));
-  parts.push(`RTF ${s.rtf != null ? formatNumber(s.rtf) : '–'}`);
+  parts.push(`RTF ${s.rtf != null ? s.rtf.toPrecision(2) : '–'}`);
   parts.push(state.running ? 'running' : 'paused');
   let conn_ = state.connState;
   if (conn_ === 'connected' && state.latencyMs != null) conn_ += ` (${Math.round(state.latencyMs)} ms)`;
