@@ -486,6 +486,7 @@ def test_pause_step_reset(static_dir: Path) -> None:
             status = await next_event(ws, "status")
             assert status["running"] is False and status["time"] == t1
             assert status["steps_per_s"] == status["frames_per_s"] == status["rtf"] == 0
+            assert status["batch_s"] == 0.0  # no batch in progress
             await acked(ws, "control", "s", action="step")  # one frame's worth
             assert runner.sim.steps == steps1 + runner.sim.params.substeps
             assert runner.sim.time > t1
@@ -504,6 +505,25 @@ def test_pause_step_reset(static_dir: Path) -> None:
             await ws.close()
 
     with viewer(static_dir) as v:
+        run(scenario(v))
+
+
+def test_status_tells_how_long_a_batch_in_progress_has_run(static_dir: Path) -> None:
+    # (the page explains a long first batch: the kernels compiling on a first run)
+    async def scenario(v: Viewer) -> None:
+        async with session() as s:
+            ws = await connect(s, v)
+            status = await next_event(ws, "status", where=lambda e: e["batch_s"] > 0.5)
+            assert status["running"] is True and status["batch_s"] < 60, status
+            # the batch ends: its steps are counted
+            done = status["steps"] + 400
+            await next_event(ws, "status", where=lambda e: e["steps"] >= done)
+            await acked(ws, "control", "p", action="pause")
+            assert (await next_event(ws, "status"))["batch_s"] == 0.0
+            await ws.close()
+
+    # one displayed frame of 400 substeps at 1,500 particles: about a second of stepping
+    with viewer(static_dir, overrides={"substeps": 400}) as v:
         run(scenario(v))
 
 

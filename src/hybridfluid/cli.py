@@ -737,28 +737,51 @@ def _run_loop(
     write_frame()
     k = 1
     chunk = 1  # the first batch may include compiling the kernels: keep it to one step
-    while sim.time < end_time and sim.steps < end_steps:
-        target = min(frame_time(k), end_time)
-        max_steps = int(min(chunk, end_steps - sim.steps))
-        steps0, wall0 = sim.steps, time.perf_counter()
-        sim.advance_to(target, max_steps=max_steps)
-        done, took = sim.steps - steps0, time.perf_counter() - wall0
-        record.mark_warm()
-        if done and took > 0:
-            chunk = max(1, min(_MAX_CHUNK_STEPS, int(done / took * _CHUNK_SECONDS)))
-        if sim.time >= frame_time(k):
-            write_frame()
-            k += 1
-            # several grid times can fall inside one shortened step only if fps is huge;
-            # skip any the simulation has already passed
-            while frame_time(k) <= sim.time:
+    # a first step still running after a few seconds is compiling: say so (once)
+    note = None
+    if bar is not None:
+        note = threading.Timer(
+            COMPILE_NOTE_S, bar.write, args=(COMPILE_NOTE,), kwargs={"file": sys.stderr}
+        )
+        note.daemon = True
+        note.start()
+    try:
+        while sim.time < end_time and sim.steps < end_steps:
+            target = min(frame_time(k), end_time)
+            max_steps = int(min(chunk, end_steps - sim.steps))
+            steps0, wall0 = sim.steps, time.perf_counter()
+            sim.advance_to(target, max_steps=max_steps)
+            done, took = sim.steps - steps0, time.perf_counter() - wall0
+            if note is not None:
+                note.cancel()
+                note = None
+            record.mark_warm()
+            if done and took > 0:
+                chunk = max(1, min(_MAX_CHUNK_STEPS, int(done / took * _CHUNK_SECONDS)))
+            if sim.time >= frame_time(k):
+                write_frame()
                 k += 1
-        if bar is not None:
-            _update_bar(bar, sim, record, args)
-        if stop.requested:
-            raise _StopRequestedError
+                # several grid times can fall inside one shortened step only if fps is huge;
+                # skip any the simulation has already passed
+                while frame_time(k) <= sim.time:
+                    k += 1
+            if bar is not None:
+                _update_bar(bar, sim, record, args)
+            if stop.requested:
+                raise _StopRequestedError
+    finally:
+        if note is not None:  # the first step failed or was interrupted
+            note.cancel()
     if sim.time > last_written:
         write_frame()  # the final state, when it is not on the 1/fps grid
+
+
+COMPILE_NOTE_S = 3.0
+"""A first step still running after this long, s, is taken to be compiling the kernels."""
+COMPILE_NOTE = (
+    "compiling the simulation kernels (the first run only: about 2-3 minutes on 2 cores; "
+    "later runs load them from Numba's cache in a second)..."
+)
 
 
 def _progress_bar(sim: Any, args: argparse.Namespace) -> Any:

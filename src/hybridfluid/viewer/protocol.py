@@ -36,8 +36,11 @@ Server -> client events (:func:`event`):
     scene       {scene, params, running}        after load_scene / reset, to every client
     params      {params, changed: [names]}      after any set_params, to every client
     status      {running, time, steps, steps_per_s, frames_per_s, rtf, density_error,
-                 density_error_max, n, clients} a few times a second, to every client;
-                                                density errors are fractions (mean, max)
+                 density_error_max, n, batch_s, clients}
+                                                a few times a second, to every client;
+                                                density errors are fractions (mean, max);
+                                                batch_s: seconds the batch of substeps in
+                                                progress has run (0 between batches)
     blowup      {message, cause, step, time}    the simulation paused itself
     error       {message, ref}                  reply to a message that was refused (ref
                                                 null: the simulation itself failed)

@@ -128,6 +128,7 @@ class SimRunner:
         # statistics: running totals and (wall, steps, sim_seconds, frames) samples
         self._stats_lock = threading.Lock()
         self._total_steps = 0
+        self._batch_started: float | None = None  # perf_counter at the start of a batch
         self._total_sim_seconds = 0.0
         self._total_frames = 0
         self._samples: collections.deque[tuple[float, int, float, int]] = collections.deque()
@@ -260,8 +261,11 @@ class SimRunner:
         the window per frame still gets its true rate. Paused, the rates are 0.
         ``density_error`` is the mean compression error max(rho/rho0 - 1, 0) (a fraction,
         0.01 = 1 %), ``density_error_max`` its maximum, both as of the last publish.
+        ``batch_s``: how long the batch of substeps in progress has run, s (0 between
+        batches); a first batch that compiles the kernels runs for minutes.
         """
         now = _time.perf_counter()
+        started = self._batch_started
         with self._stats_lock:
             self._prune(now)
             first = self._samples[0] if self._samples else None
@@ -284,6 +288,7 @@ class SimRunner:
             "density_error": _finite(mean_err),
             "density_error_max": _finite(max_err),
             "n": sim.n,
+            "batch_s": 0.0 if started is None else max(0.0, now - started),
         }
 
     # --- the simulation thread ---------------------------------------------------------------
@@ -344,6 +349,7 @@ class SimRunner:
         """Step and publish; on a blow-up pause and emit the event. Returns success."""
         sim = self.sim
         t0 = sim.time
+        self._batch_started = _time.perf_counter()
         try:
             sim.step(substeps)
         except BlowUpError as exc:
@@ -354,6 +360,8 @@ class SimRunner:
             self._running = False
             self._emit(protocol.error_event(f"internal error while stepping: {exc!r}"))
             return False
+        finally:
+            self._batch_started = None
         with self._stats_lock:
             self._total_steps += substeps
             self._total_sim_seconds += sim.time - t0

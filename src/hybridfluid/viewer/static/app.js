@@ -222,6 +222,8 @@ function fmtCount(n) {
   return Number(n).toLocaleString('en-US');
 }
 
+const BUSY_NOTE_S = 2; // a batch running this long gets a note in the stats line
+
 function updateStats() {
   const s = state.status || {};
   const parts = [];
@@ -241,6 +243,16 @@ function updateStats() {
     + (errMax != null ? ` (max ${(100 * errMax).toFixed(1)} %)` : ''));
   parts.push(`RTF ${s.rtf != null ? s.rtf.toPrecision(2) : '–'}`);
   parts.push(state.running ? 'running' : 'paused');
+  // a batch running for seconds: before the first step, the kernels are being compiled
+  const busy = state.connected && s.batch_s > BUSY_NOTE_S;
+  $('busy').hidden = !busy;
+  if (busy) {
+    $('busy').textContent = s.steps === 0
+      ? `Compiling the simulation kernels (the first run only: about 2-3 minutes on 2 cores, `
+        + `then they load from the cache in a second) — ${Math.round(s.batch_s)} s`
+      : `Stepping: this frame's ${state.params?.substeps ?? ''} substeps have taken `
+        + `${Math.round(s.batch_s)} s so far`;
+  }
   let conn_ = state.connState;
   if (conn_ === 'connected' && state.latencyMs != null) conn_ += ` (${Math.round(state.latencyMs)} ms)`;
   if (!state.connected && conn.failures > 0) {
