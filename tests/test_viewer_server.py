@@ -513,17 +513,20 @@ def test_status_tells_how_long_a_batch_in_progress_has_run(static_dir: Path) -> 
     async def scenario(v: Viewer) -> None:
         async with session() as s:
             ws = await connect(s, v)
-            status = await next_event(ws, "status", where=lambda e: e["batch_s"] > 0.5)
+            status = await next_event(ws, "status", where=lambda e: e["batch_s"] > 0.2)
             assert status["running"] is True and status["batch_s"] < 60, status
             # the batch ends: its steps are counted
-            done = status["steps"] + 400
+            done = status["steps"] + 1000
             await next_event(ws, "status", where=lambda e: e["steps"] >= done)
             await acked(ws, "control", "p", action="pause")
-            assert (await next_event(ws, "status"))["batch_s"] == 0.0
+            # a status computed before the pause may still arrive after its ack: the first
+            # paused one counts
+            paused = await next_event(ws, "status", where=lambda e: not e["running"])
+            assert paused["batch_s"] == 0.0
             await ws.close()
 
-    # one displayed frame of 400 substeps at 1,500 particles: about a second of stepping
-    with viewer(static_dir, overrides={"substeps": 400}) as v:
+    # one displayed frame of 1,000 substeps at 1,500 particles: ~1.5 s of stepping here
+    with viewer(static_dir, overrides={"substeps": 1000}) as v:
         run(scenario(v))
 
 
