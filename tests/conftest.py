@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+import hybridfluid as hf
 from hybridfluid.backends.numba_backend import NumbaBackend
 from hybridfluid.state import ParticleState
 
@@ -29,3 +30,16 @@ def binned_backend(x: np.ndarray, v: np.ndarray, h: float, lo, hi, dtype=np.floa
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(12345)
+
+
+@pytest.fixture(scope="session")
+def warm_kernels() -> None:
+    """Compile (or load from Numba's cache) the kernels of both solvers, a push's too, in
+    this process before a test starts a subprocess or a server: on a cold cache that takes
+    minutes on 2 cores (measured: 2m05s for PBF, 1m06s more for WCSPH), longer than the
+    tests' waits, which are for the command or the page, not the compiler. A subprocess
+    then loads them from the cache."""
+    for solver in ("pbf", "wcsph"):
+        sim = hf.Simulation(hf.load_scene("dam_break", particles=500, solver=solver))
+        sim.push([0.15, 0.79, 0.2], [0.0, -1.0, 0.0], [1.0, 0.0, 0.0], 0.05)
+        sim.step(2)

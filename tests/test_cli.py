@@ -27,6 +27,9 @@ from hybridfluid.io import read_frames
 from hybridfluid.params import PARAM_SPECS
 from hybridfluid.scenes import builtin_scene_names, resolve
 
+# every test here may start a subprocess or a server: the kernels are compiled first
+pytestmark = pytest.mark.usefixtures("warm_kernels")
+
 SMALL = ["--set", "particles=2000"]
 # A fixed step far above the acoustic limit: dam_break blows up within a few steps. At 200
 # frames per second every step ends on a frame time, so the frames of the good steps before

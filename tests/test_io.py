@@ -27,6 +27,9 @@ from hybridfluid.io import (
     write_text,
 )
 
+# every test here may start a subprocess or a server: the kernels are compiled first
+pytestmark = pytest.mark.usefixtures("warm_kernels")
+
 FIELDS = ("x", "v", "rho", "p")
 
 

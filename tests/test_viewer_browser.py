@@ -33,7 +33,6 @@ import aiohttp
 import numpy as np
 import pytest
 
-from hybridfluid import Simulation, load_scene
 from hybridfluid.viewer import protocol
 from hybridfluid.viewer.runner import SimRunner
 from hybridfluid.viewer.server import ServerThread, ViewerServer
@@ -103,16 +102,6 @@ def in_thread(coro_fn: Callable[[], Any]) -> Any:
 
 
 # --- fixtures ----------------------------------------------------------------------------------
-
-
-@pytest.fixture(scope="module")
-def warm_kernels() -> None:
-    """Compile the kernels (a push's too) before any server runs: minutes on a cold cache and
-    busy cores, and a command queued behind the first step waits that long; the waits in the
-    tests are for the page and the server, not for the compiler."""
-    sim = Simulation(load_scene(SCENE, particles=500))
-    sim.push([0.15, 0.79, 0.2], [0.0, -1.0, 0.0], [1.0, 0.0, 0.0], 0.05)
-    sim.step(2)
 
 
 @pytest.fixture(scope="module")

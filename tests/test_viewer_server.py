@@ -28,7 +28,6 @@ import numpy as np
 import pytest
 import yarl
 
-from hybridfluid import Simulation, load_scene
 from hybridfluid.cli import main
 from hybridfluid.params import PARAM_SPECS
 from hybridfluid.viewer import protocol
@@ -41,6 +40,9 @@ from hybridfluid.viewer.server import (
     ViewerServer,
     make_app,
 )
+
+# every test here may start a subprocess or a server: the kernels are compiled first
+pytestmark = pytest.mark.usefixtures("warm_kernels")
 
 TOKEN = "test-token-0123456789"
 SECRET = "TOP SECRET: outside the static folder"
@@ -57,14 +59,6 @@ class Viewer(ServerThread):
     @property
     def origin(self) -> str:
         return self.base
-
-
-@pytest.fixture(scope="module", autouse=True)
-def warm_kernels() -> None:
-    """Compile the kernels once, before any server runs (seconds on a cold cache): the waits
-    in the tests are for messages, not for the compiler."""
-    sim = Simulation(load_scene("dam_break", particles=500))
-    sim.step(2)
 
 
 @pytest.fixture
