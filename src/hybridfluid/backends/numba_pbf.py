@@ -37,8 +37,9 @@ from the current x*. The candidates are fixed by the binning (a particle that mo
 range from outside the 27 cells during the iterations is missed, as with a list built once),
 the cut-off at h is re-evaluated each pass. Why windows rather than an explicit neighbour
 list built once per substep: measured at 20k particles (the dam break at t = 4 s, 2 threads;
-136 candidates and 29 neighbours within h per particle), a lambda pass over a list of the
-neighbours (int32 rows, gathered loads) took 0.76 ms against 1.20 ms over the windows, but
+167 candidates in the 27 cells and 29 neighbours within h per particle), a lambda pass over
+a list of the neighbours (int32 rows, gathered loads) took 0.76 ms against 1.20 ms over the
+windows, but
 building the list took 5.7 ms (a scan of the 27 cells with a branch per candidate; 4.6 ms
 branch-free, on a loaded machine where the window pass took 1.6 ms): more than the 4 or 5
 passes of a step that could reuse it save. The windows' vector loop over every candidate
