@@ -39,11 +39,10 @@ the cut-off at h is re-evaluated each pass. Why windows rather than an explicit 
 list built once per substep: measured at 20k particles (the dam break at t = 4 s, 2 threads;
 167 candidates in the 27 cells and 29 neighbours within h per particle), a lambda pass over
 a list of the neighbours (int32 rows, gathered loads) took 0.76 ms against 1.20 ms over the
-windows, but
-building the list took 5.7 ms (a scan of the 27 cells with a branch per candidate; 4.6 ms
-branch-free, on a loaded machine where the window pass took 1.6 ms): more than the 4 or 5
-passes of a step that could reuse it save. The windows' vector loop over every candidate
-beats a compaction that cannot vectorise.
+windows, but building the list took 5.7 ms (a scan of the 27 cells with a branch per
+candidate; 4.6 ms branch-free, on a loaded machine where the window pass took 1.6 ms): more
+than the 4 or 5 passes of a step that could reuse it save. The windows' vector loop over
+every candidate beats a compaction that cannot vectorise.
 
 Jacobi throughout (every pass reads one array and writes another), each particle's sums in
 window order: bit-identical results run to run and for any thread count.
