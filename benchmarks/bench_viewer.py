@@ -1,7 +1,7 @@
 """Viewer benchmark: the real server streaming a running simulation to one WebSocket client.
 
 Usage: ``python benchmarks/bench_viewer.py [--sizes 20000,50000] [--seconds 5]
-[--trials 7] [--scene dam_break] [--browser]``. Prints one table row per size.
+[--trials 7] [--scene dam_break] [--set key=value ...] [--browser]``. Prints one table row per size.
 
 For each size, a :class:`~hybridfluid.viewer.runner.SimRunner` of the scene (its own particle
 count replaced by the size) is served by the real :class:`~hybridfluid.viewer.server.
@@ -63,6 +63,7 @@ import aiohttp
 import numpy as np
 
 from hybridfluid import Simulation, load_scene
+from hybridfluid.cli import parse_overrides
 from hybridfluid.viewer import protocol
 from hybridfluid.viewer.runner import SimRunner
 from hybridfluid.viewer.server import ServerThread, ViewerServer
@@ -206,10 +207,12 @@ async def push_latency(
     return math.nan
 
 
-async def measure(size: int, scene: str, seconds: float, trials: int) -> tuple[Row, Any]:
-    """Serve ``scene`` at ``size`` particles and measure it; returns the row and the still
-    running server (for the page's figures)."""
-    runner = SimRunner(scene, overrides={"particles": size})
+async def measure(
+    size: int, scene: str, seconds: float, trials: int, overrides: dict[str, Any]
+) -> tuple[Row, Any]:
+    """Serve ``scene`` at ``size`` particles (and ``overrides``) and measure it; returns the
+    row and the still running server (for the page's figures)."""
+    runner = SimRunner(scene, overrides={**overrides, "particles": size})
     row = Row(particles=runner.sim.n, substeps=runner.sim.params.substeps)
     server = ServerThread(ViewerServer(runner, token=TOKEN)).start()
     try:
@@ -340,16 +343,25 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--trials", type=int, default=7, help="push latency trials per size")
     ap.add_argument("--scene", default="dam_break")
     ap.add_argument("--browser", action="store_true", help="also open the page in Chromium")
+    ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        dest="overrides",
+        help="override a parameter of the scene, e.g. --set solver=wcsph",
+    )
     args = ap.parse_args(argv)
+    overrides = parse_overrides(args.overrides)
 
     log("compiling the kernels...")
-    warm = Simulation(load_scene(args.scene, particles=500))
+    warm = Simulation(load_scene(args.scene, **{**overrides, "particles": 500}))
     warm.push([0.1, 5.0, 0.1], [0.0, -1.0, 0.0], [1.0, 0.0, 0.0])
     warm.step(2)
     rows = []
     for size in args.sizes:
         log(f"{size} particles: streaming for {args.seconds:g} s, {args.trials} push trials")
-        row, server = asyncio.run(measure(size, args.scene, args.seconds, args.trials))
+        row, server = asyncio.run(measure(size, args.scene, args.seconds, args.trials, overrides))
         try:
             if args.browser:
                 log("  the page in Chromium...")
@@ -359,7 +371,9 @@ def main(argv: list[str] | None = None) -> int:
         rows.append(row)
     print(format_table(rows))
     print(
-        f"(RTF 1 = real time; scene {args.scene}; frames carry {protocol.FRAME_HEADER.size} "
+        f"(RTF 1 = real time; scene {args.scene}"
+        + "".join(f", {k}={v}" for k, v in overrides.items())
+        + f"; frames carry {protocol.FRAME_HEADER.size} "
         f"header bytes + 8 per particle; latency: push sent -> first frame showing it)"
     )
     return 0 if all(r.payload_ok for r in rows) else 1
