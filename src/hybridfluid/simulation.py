@@ -356,10 +356,10 @@ def _check_combination(
             f"spacing {spacing:.4g} m; it must be {lo:g} to {hi:g} x the spacing "
             f"({lo * spacing:.4g} to {hi * spacing:.4g} m)"
         )
-    packed = params.particle_mass * lattice_kernel_sum(spacing, h) / params.rest_density
+    fit = params.particle_mass * lattice_kernel_sum(spacing, h)  # the lattice's density
+    packed = fit / params.rest_density
     lo, hi = LATTICE_DENSITY_RATIO
     if not lo <= packed <= hi:
-        fit = params.particle_mass * lattice_kernel_sum(spacing, h)
         raise ParamError(
             f"rest_density = {params.rest_density:.4g} kg/m^3 with particle_mass = "
             f"{params.particle_mass:.4g} kg and smoothing_length = {h:.4g} m: the particles "
@@ -439,10 +439,7 @@ def _likely_cause(
         reasons.append(
             f"{advice}{mode} (dt = {dt:.3g} s is {ratios[worst]:.1f} x the {worst} limit)"
         )
-    recent = [ch for ch in changes if time - ch[0] < 0.5]
-    if recent:
-        t, name, old, new = recent[-1]
-        reasons.append(f"{name} changed from {old!r} to {new!r} at t = {t:.3g} s")
+    reasons.extend(_recent_change(changes, time))
     if cfl > 0.6:
         reasons.append(f"cfl_number = {cfl:g} is high: try 0.4 or less")
     if not reasons:
@@ -454,6 +451,7 @@ def _likely_cause(
 
 
 def _recent_change(changes: list[tuple[float, str, Any, Any]], time: float) -> list[str]:
+    """The last parameter change within 0.5 s before ``time``, in words (or nothing)."""
     recent = [ch for ch in changes if time - ch[0] < 0.5]
     if not recent:
         return []
