@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from conftest import binned_backend, brute_pairs
-from hybridfluid.grid import MAX_CELLS, make_grid, neighbour_pairs
+from hybridfluid.grid import MAX_CELLS, counting_sort, make_grid, neighbour_pairs
 
 
 def grid_pairs(x: np.ndarray, h: float, lo, hi) -> set[tuple[int, int]]:
@@ -84,6 +84,31 @@ def test_counting_sort_is_a_stable_permutation(rng):
         members = b.perm[b.start[c] : b.start[c + 1]]
         assert np.all(np.diff(members) > 0)
     np.testing.assert_array_equal(b.cur.pos, x[b.perm].T)
+
+
+def test_counting_sort_gives_the_same_slots_whatever_the_row_order(rng):
+    """Within a cell the slots are in particle-id order, so sorting rows that come in another
+    order (the previous step's sorted order) gives the same particle in every slot: the
+    engine's sums, to the bit, do not depend on where a call into it began."""
+    x = rng.uniform(0, 1, (2000, 3))
+    g = make_grid(np.zeros(3), np.ones(3), 0.1)
+
+    def slots(pos, ids):
+        n = pos.shape[1]
+        start = np.zeros(g.n_cells + 1, dtype=np.uint32)
+        perm, cell, cell_of, by_id = (np.zeros(n, dtype=np.int64) for _ in range(4))
+        fill = np.zeros(g.n_cells, dtype=np.uint32)
+        counting_sort(pos, ids, g, start, perm, cell, cell_of, fill, by_id)
+        return ids[perm], start.copy()
+
+    ids = np.arange(2000, dtype=np.int64)
+    shuffle = rng.permutation(2000)
+    a, start_a = slots(np.ascontiguousarray(x.T), ids)
+    b, start_b = slots(np.ascontiguousarray(x[shuffle].T), ids[shuffle])
+    np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(start_a, start_b)
+    for c in range(g.n_cells):
+        assert np.all(np.diff(a[start_a[c] : start_a[c + 1]]) > 0)
 
 
 @pytest.mark.parametrize("h", [0.01, 0.1, 0.33, 2.0])

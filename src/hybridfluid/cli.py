@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import math
 import os
 import platform
@@ -126,10 +127,32 @@ exit codes:
   130 interrupted (Ctrl-C: the run stops after the current batch of steps; the frames
   written so far stay intact; a second Ctrl-C stops at once)
 
+checkpoints (--checkpoint-every T, --resume DIR):
+  checkpoints/checkpoint.npz holds the state at a frame time; 'hybridfluid run --resume DIR'
+  after a Ctrl-C, a kill or a crash drops the frames written after it and goes on to the
+  run's requested end, giving the frames an uninterrupted run gives (same backend).
+
 examples:
   hybridfluid run dam_break --seconds 2 --out runs/dam
   hybridfluid run drop --set particles=50000 --set viscosity=0.2 --out runs/drop --fps 60
   hybridfluid run runs/dam/scene.toml --steps 500 --precision f64
+"""
+
+
+_EXPORT_EPILOG = """\
+formats (RUN_DIR/export/FORMAT/frame_NNNNNN.*):
+  vtk   .vtu per frame and run.pvd (the collection, with times) for ParaView
+  ply   binary PLY point sets for Blender and Houdini: x, y, z and the fields as vertex
+        properties (vx, vy, vz, speed, density, pressure)
+  csv   a header row and one particle per row
+  npz   NumPy arrays: time, x and the fields
+surface meshes (--surface): RUN_DIR/surface/frame_NNNNNN.ply (or .obj), one watertight
+  triangle mesh per frame, reconstructed by splashsurf (pysplashsurf)
+
+examples:
+  hybridfluid export runs/dam --format ply
+  hybridfluid export runs/dam --format vtk,csv --fields speed,pressure
+  hybridfluid export runs/dam --surface --surface-cube-size 0.75
 """
 
 
@@ -157,7 +180,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument(
         "scene",
         metavar="SCENE",
-        help="a built-in scene name (see 'hybridfluid scenes') or a scene file path (.toml)",
+        nargs="?",
+        help="a built-in scene name (see 'hybridfluid scenes') or a scene file path (.toml); "
+        "not with --resume",
     )
     length = run.add_mutually_exclusive_group()
     length.add_argument(
@@ -201,8 +226,101 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument(
         "--no-vtk", action="store_true", help="write .npz frames only, no VTK files for ParaView"
     )
+    run.add_argument(
+        "--export",
+        metavar="FORMATS",
+        help="also export each frame as it is written, into DIR/export/FORMAT/: "
+        "vtk, ply, csv or npz, comma-separated (see 'hybridfluid export')",
+    )
+    run.add_argument(
+        "--fields",
+        metavar="LIST",
+        help="fields of --export besides the positions: velocity, speed, density, pressure "
+        "(comma-separated; default all)",
+    )
+    run.add_argument(
+        "--checkpoint-every",
+        type=float,
+        metavar="T",
+        help="with --out: save a checkpoint at the first frame after every T simulated "
+        "seconds (DIR/checkpoints/checkpoint.npz), for --resume",
+    )
+    run.add_argument(
+        "--resume",
+        metavar="DIR",
+        help="continue the interrupted run in DIR from its checkpoint, with the run's own "
+        "settings (its scene, length, fps, exports): the frames come out as an uninterrupted "
+        "run's would, bit for bit",
+    )
     run.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
     run.set_defaults(func=_cmd_run)
+
+    export = sub.add_parser(
+        "export",
+        help="export a run's frames for ParaView, Blender, Houdini, spreadsheets",
+        description="Export the frames of a run folder (written by 'hybridfluid run --out')\n"
+        "into RUN_DIR/export/FORMAT/, one file per frame. Frames already exported with the\n"
+        "same fields are skipped, so an interrupted export can simply be run again.",
+        epilog=_EXPORT_EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    export.add_argument("run_dir", metavar="RUN_DIR", help="a run folder")
+    export.add_argument(
+        "--format",
+        dest="formats",
+        metavar="FORMATS",
+        help="vtk, ply, csv or npz; comma-separated for several (e.g. ply,vtk)",
+    )
+    export.add_argument(
+        "--fields",
+        metavar="LIST",
+        help="per-particle fields besides the positions: velocity, speed, density, pressure "
+        "(comma-separated; default all)",
+    )
+    surf = export.add_argument_group(
+        "surface meshes (splashsurf)",
+        "--surface reconstructs each frame's fluid surface into RUN_DIR/surface/, so the "
+        "run renders as water, not dots. Lengths are in particle radii (half the run's "
+        "particle spacing); the defaults are splashsurf's recommended settings.",
+    )
+    surf.add_argument("--surface", action="store_true", help="write surface meshes")
+    surf.add_argument(
+        "--surface-format",
+        choices=("ply", "obj"),
+        default="ply",
+        help="mesh file format (default ply: binary, ~70x faster to write than obj)",
+    )
+    surf.add_argument(
+        "--surface-smoothing-length",
+        type=float,
+        default=2.0,
+        metavar="L",
+        help="kernel smoothing length, radii (default 2.0: the simulation's own kernel "
+        "support; higher: blobbier, fine splashes merged)",
+    )
+    surf.add_argument(
+        "--surface-cube-size",
+        type=float,
+        default=0.5,
+        metavar="C",
+        help="marching-cubes cell, radii (default 0.5; 0.75 is ~5x faster and coarser)",
+    )
+    surf.add_argument(
+        "--surface-threshold",
+        type=float,
+        default=0.6,
+        metavar="T",
+        help="iso-surface threshold (default 0.6; higher: a thinner fluid)",
+    )
+    surf.add_argument(
+        "--surface-smoothing-iterations",
+        type=int,
+        default=25,
+        metavar="N",
+        help="mesh smoothing iterations (default 25; 0: off)",
+    )
+    export.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
+    export.set_defaults(func=_cmd_export)
 
     scenes = sub.add_parser(
         "scenes",
@@ -319,7 +437,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _exit_code(exc.code)
     if args.command is None:
         _error(
-            "no command given: choose one of view, run, scenes, params, bench "
+            "no command given: choose one of view, run, export, scenes, params, bench "
             "(see hybridfluid --help)"
         )
         return EXIT_USAGE
@@ -411,11 +529,19 @@ def _check_run_args(args: argparse.Namespace) -> None:
         raise UserError(f"--seconds {args.seconds:g}: expected a number of seconds > 0")
     if not (math.isfinite(args.fps) and args.fps >= 0):
         raise UserError(f"--fps {args.fps:g}: expected a frame rate >= 0 (0: first and last only)")
+    every = args.checkpoint_every
+    if every is not None and not (math.isfinite(every) and every > 0):
+        raise UserError(f"--checkpoint-every {every:g}: expected a number of seconds > 0")
+    for flag, value in (("--export", args.export), ("--checkpoint-every", every)):
+        if value is not None and not args.out:
+            raise UserError(f"{flag} writes into the run folder: give --out DIR too")
 
 
 def _prepare_out_dir(out: Path, overwrite: bool) -> None:
     """Create the output folder; refuse one that holds a run unless ``overwrite``, in which
     case that run's files (only those) are removed first."""
+    from .io.checkpoint import checkpoint_path
+    from .io.export import EXPORT_DIR
     from .io.frames import FRAMES_DIR, PVD_NAME, VTK_DIR
 
     if out.exists() and not out.is_dir():
@@ -431,9 +557,15 @@ def _prepare_out_dir(out: Path, overwrite: bool) -> None:
     try:
         if overwrite:
             # Only the files a run writes: the folder may hold the user's own files too.
-            doomed = [*frames, manifest, out / "scene.toml", out / VTK_DIR / PVD_NAME]
-            if (out / VTK_DIR).is_dir():
-                doomed += (out / VTK_DIR).glob("frame_*.vtu")
+            doomed = [
+                *frames,
+                manifest,
+                out / "scene.toml",
+                out / VTK_DIR / PVD_NAME,
+                checkpoint_path(out),
+                *(out / VTK_DIR).glob("frame_*.vtu"),
+                *(out / EXPORT_DIR).glob("*/frame_*"),
+            ]
             for path in doomed:
                 path.unlink(missing_ok=True)
         out.mkdir(parents=True, exist_ok=True)
@@ -515,6 +647,8 @@ class _RunRecord:
         self.error: str | None = None
         self.blow_up: dict[str, Any] | None = None
         self.frames = 0
+        self.resumed: list[dict[str, Any]] = []
+        """One entry per --resume: when, and from which simulated time and step."""
         self.wall_start = time.perf_counter()
         self.wall_seconds = 0.0
         # Engine counters after the first step, which includes compiling the kernels (seconds
@@ -572,6 +706,10 @@ class _RunRecord:
             "requested": requested,
             "fps": args.fps,
             "vtk": not args.no_vtk,
+            "export": args.export.split(",") if args.export else [],
+            "fields": args.fields.split(",") if args.fields else None,
+            "checkpoint_every": args.checkpoint_every,
+            "resumed": self.resumed,
             "frames": self.frames,
             "steps": sim.steps,
             "simulated_seconds": sim.time,
@@ -617,10 +755,21 @@ def _cmd_run(args: argparse.Namespace, argv: Sequence[str]) -> int:
     """``hybridfluid run``."""
     from .simulation import BlowUpError, Simulation
 
-    _check_run_args(args)
-    overrides = parse_overrides(args.overrides)
+    resume = None
+    if args.resume is not None:
+        resume = _resume_settings(args, argv)
+        scene_source: str = str(Path(args.resume) / "scene.toml")
+        overrides: dict[str, Any] = {}
+    else:
+        if args.scene is None:
+            raise UserError(
+                "no SCENE given: name a built-in scene (see 'hybridfluid scenes') or a scene "
+                "file, or continue a run with --resume DIR"
+            )
+        _check_run_args(args)
+        scene_source, overrides = args.scene, parse_overrides(args.overrides)
     try:
-        scene = load_scene(args.scene, **overrides)
+        scene = load_scene(scene_source, **overrides)
         sim = Simulation(scene, backend=args.backend, precision=args.precision)
     except (SceneError, ParamError, ValueError) as exc:
         raise UserError(str(exc)) from None
@@ -629,15 +778,19 @@ def _cmd_run(args: argparse.Namespace, argv: Sequence[str]) -> int:
 
     out = Path(args.out) if args.out else None
     record = _RunRecord(sim, args, argv)
-    writer = None
+    outputs = None
+    start = None
     if out is not None:
-        _prepare_out_dir(out, args.overwrite)
         from .io import FrameWriter, write_text
 
         try:
-            write_text(out / "scene.toml", sim.scene.to_toml(derived=sim.derived))
+            if resume is None:
+                _prepare_out_dir(out, args.overwrite)
+                write_text(out / "scene.toml", sim.scene.to_toml(derived=sim.derived))
+            else:
+                start = _restore_run(sim, out, resume, record)
             _write_manifest(out, record)
-            writer = FrameWriter(out, vtk=not args.no_vtk)
+            outputs = _Outputs(sim, out, record, FrameWriter(out, vtk=not args.no_vtk), args)
         except OSError as exc:
             raise UserError(f"--out {str(out)!r}: {exc.strerror or exc}") from None
 
@@ -645,7 +798,7 @@ def _cmd_run(args: argparse.Namespace, argv: Sequence[str]) -> int:
     bar = _progress_bar(sim, args)
     try:
         with _StopRequest() as stop:
-            _run_loop(sim, args, writer, record, bar, stop)
+            _run_loop(sim, args, outputs, record, bar, stop, start)
         record.finish(STATUS_COMPLETE)
     except BlowUpError as exc:
         record.blow_up = {"step": exc.step, "time": exc.time, "cause": exc.cause}
@@ -672,8 +825,8 @@ def _cmd_run(args: argparse.Namespace, argv: Sequence[str]) -> int:
     finally:
         if bar is not None:
             bar.close()
-        if writer is not None:
-            writer.close()
+        if outputs is not None:
+            outputs.close()
 
     if out is not None:
         try:
@@ -685,12 +838,154 @@ def _cmd_run(args: argparse.Namespace, argv: Sequence[str]) -> int:
     if code in (EXIT_BLEW_UP, EXIT_FAILED):
         _error(record.error or "")
     elif code == EXIT_INTERRUPTED:
+        again = (
+            f"; 'hybridfluid run --resume {out}' continues it"
+            if out is not None and args.checkpoint_every
+            else ""
+        )
         print(
             f"{PROG}: interrupted at t = {sim.time:.4g} s (step {sim.steps}); "
-            f"{record.frames} frame(s) written",
+            f"{record.frames} frame(s) written{again}",
             file=sys.stderr,
         )
     return code
+
+
+# What a resumed run takes from its manifest rather than from the command line.
+_RESUME_OWN = (
+    ("scene", "SCENE"),
+    ("overrides", "--set"),
+    ("seconds", "--seconds"),
+    ("steps", "--steps"),
+    ("out", "--out"),
+    ("overwrite", "--overwrite"),
+    ("precision", "--precision"),
+    ("export", "--export"),
+    ("fields", "--fields"),
+    ("checkpoint_every", "--checkpoint-every"),
+)
+
+
+def _resume_settings(args: argparse.Namespace, argv: Sequence[str]) -> dict[str, Any]:
+    """Fill ``args`` with the settings of the run in ``args.resume`` (its manifest) and
+    return its checkpoint; refuse settings given on the command line as well."""
+    import json
+
+    from .io.checkpoint import read_checkpoint
+
+    given = [flag for name, flag in _RESUME_OWN if getattr(args, name) not in (None, [], False)]
+    given += [f for f in ("--fps", "--no-vtk", "--backend") if any(a.startswith(f) for a in argv)]
+    if given:
+        raise UserError(
+            f"--resume continues the run with its own settings: drop {', '.join(given)}"
+        )
+    run_dir = Path(args.resume)
+    try:
+        manifest = json.loads((run_dir / "manifest.json").read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise UserError(
+            f"--resume {str(run_dir)!r}: no manifest.json there: not a run folder"
+        ) from None
+    except ValueError as exc:
+        raise UserError(f"--resume {str(run_dir)!r}: manifest.json is unreadable: {exc}") from None
+    if manifest.get("status") == STATUS_COMPLETE:
+        raise UserError(f"--resume {str(run_dir)!r}: that run is complete; nothing to resume")
+    try:
+        checkpoint = read_checkpoint(run_dir)
+    except (FileNotFoundError, ValueError) as exc:
+        raise UserError(f"--resume {str(run_dir)!r}: {exc}") from None
+    requested = manifest["requested"]
+    args.seconds, args.steps = requested.get("seconds"), requested.get("steps")
+    args.fps = manifest["fps"]
+    args.no_vtk = not manifest["vtk"]
+    args.backend = manifest["backend"]
+    args.precision = manifest["precision"]
+    args.export = ",".join(manifest.get("export") or []) or None
+    args.fields = ",".join(manifest["fields"]) if manifest.get("fields") is not None else None
+    args.checkpoint_every = manifest.get("checkpoint_every")
+    args.out = str(run_dir)
+    args.resumed_manifest = manifest
+    return checkpoint
+
+
+def _restore_run(sim: Any, out: Path, checkpoint: dict[str, Any], record: _RunRecord) -> tuple:
+    """Put ``sim`` and the run folder back where ``checkpoint`` was taken: the state, the
+    frames written up to then (later ones are removed: they are written again, identically);
+    returns the run loop's start (next frame index, time of the last frame written)."""
+    from .io.frames import FRAMES_DIR, VTK_DIR, frame_files
+
+    try:
+        sim.restore(checkpoint)
+    except ValueError as exc:
+        raise UserError(f"--resume {str(out)!r}: {exc}") from None
+    kept = checkpoint["frames"]
+    for index, path in frame_files(out):
+        if index >= kept:
+            path.unlink()
+            (out / VTK_DIR / path.with_suffix(".vtu").name).unlink(missing_ok=True)
+    if not (out / FRAMES_DIR / f"frame_{kept - 1:06d}.npz").is_file():
+        raise UserError(
+            f"--resume {str(out)!r}: frame {kept - 1}, written with the checkpoint, is missing"
+        )
+    manifest = record.args.resumed_manifest
+    record.command_line = manifest["command_line"]
+    record.started_at = manifest["started_at"]
+    record.resumed = [
+        *manifest.get("resumed", []),
+        {"at": _now(), "from_time": sim.time, "from_step": sim.steps},
+    ]
+    record.frames = kept
+    return checkpoint["next_frame"], sim.time
+
+
+class _Outputs:
+    """What a run writes at each frame: the frame, its exports, now and then a checkpoint."""
+
+    def __init__(
+        self, sim: Any, out: Path, record: _RunRecord, writer: Any, args: argparse.Namespace
+    ) -> None:
+        from .io.export import Exporter, parse_fields, parse_formats
+
+        self.sim, self.out, self.record, self.writer = sim, out, record, writer
+        try:
+            formats = parse_formats(args.export) if args.export else ()
+            fields = parse_fields(args.fields)
+        except ValueError as exc:
+            raise UserError(f"--export/--fields: {exc}") from None
+        self.exporters = [Exporter(out, fmt, fields) for fmt in formats]
+        self.every = args.checkpoint_every
+        self.next_checkpoint = sim.time + self.every if self.every else math.inf
+
+    def frame(self, next_frame: int) -> None:
+        """Write the current state as a frame (and its exports); ``next_frame`` is the index
+        of the next frame time, kept in a checkpoint taken now."""
+        from .io.checkpoint import write_checkpoint
+        from .io.frames import Frame
+
+        sim = self.sim
+        st = sim.state
+        try:
+            index = self.writer.write(sim.time, st.x, st.v, st.rho, st.p)
+        except ValueError as exc:
+            # A NaN/inf the engine's speed check let through (in density or pressure, say):
+            # the writer refused the frame, so it is a blow-up all the same.
+            raise _NonFiniteFrameError(sim, str(exc)) from None
+        self.record.frames += 1
+        if self.exporters:
+            frame = Frame(index, sim.time, st.x, st.v, st.rho, st.p)
+            for exporter in self.exporters:
+                exporter.write(frame)
+        if sim.time >= self.next_checkpoint - 1e-12:
+            write_checkpoint(
+                self.out, sim.checkpoint(), frames=self.record.frames, next_frame=next_frame
+            )
+            self.next_checkpoint = sim.time + self.every
+
+    def close(self) -> None:
+        """Finish the exports (ParaView's collection) and the frame writer."""
+        for exporter in self.exporters:
+            exporter.close()
+        self.writer.close()
 
 
 def _write_manifest(out: Path, record: _RunRecord) -> None:
@@ -703,12 +998,15 @@ def _write_manifest(out: Path, record: _RunRecord) -> None:
 def _run_loop(
     sim: Any,
     args: argparse.Namespace,
-    writer: Any,
+    outputs: _Outputs | None,
     record: _RunRecord,
     bar: Any,
     stop: _StopRequest,
+    start: tuple[int, float] | None = None,
 ) -> None:
-    """Step the simulation to the end of the run, writing frames on the way.
+    """Step the simulation to the end of the run, writing frames on the way (from frame time
+    ``start[0]`` with the last frame written at ``start[1]``, when resuming; else from t = 0,
+    which is written first).
 
     The engine is called in batches of about :data:`_CHUNK_SECONDS` of wall time, each
     ending early on the next frame time, so that the progress bar moves and a stop request
@@ -718,24 +1016,19 @@ def _run_loop(
     frame_time = _frame_times(args.fps)
     end_time = args.seconds if args.steps is None else math.inf
     end_steps = args.steps if args.steps is not None else math.inf
-    k = 0  # index of the next frame on the 1/fps grid
-    last_written = -math.inf  # time of the last frame written
 
-    def write_frame() -> None:
+    def write_frame(next_k: int) -> None:
         nonlocal last_written
-        if writer is not None:
-            st = sim.state
-            try:
-                writer.write(sim.time, st.x, st.v, st.rho, st.p)
-            except ValueError as exc:
-                # A NaN/inf the engine's speed check let through (in density or pressure,
-                # say): the writer refused the frame, so it is a blow-up all the same.
-                raise _NonFiniteFrameError(sim, str(exc)) from None
-            record.frames += 1
+        if outputs is not None:
+            outputs.frame(next_k)
         last_written = sim.time
 
-    write_frame()
-    k = 1
+    if start is None:
+        last_written = -math.inf  # time of the last frame written
+        write_frame(1)
+        k = 1  # index of the next frame on the 1/fps grid
+    else:
+        k, last_written = start
     chunk = 1  # the first batch may include compiling the kernels: keep it to one step
     # a first step still running after a few seconds is compiling: say so (once)
     note = None
@@ -759,12 +1052,12 @@ def _run_loop(
             if done and took > 0:
                 chunk = max(1, min(_MAX_CHUNK_STEPS, int(done / took * _CHUNK_SECONDS)))
             if sim.time >= frame_time(k):
-                write_frame()
                 k += 1
                 # several grid times can fall inside one shortened step only if fps is huge;
                 # skip any the simulation has already passed
                 while frame_time(k) <= sim.time:
                     k += 1
+                write_frame(k)
             if bar is not None:
                 _update_bar(bar, sim, record, args)
             if stop.requested:
@@ -773,7 +1066,7 @@ def _run_loop(
         if note is not None:  # the first step failed or was interrupted
             note.cancel()
     if sim.time > last_written:
-        write_frame()  # the final state, when it is not on the 1/fps grid
+        write_frame(k)  # the final state, when it is not on the 1/fps grid
 
 
 COMPILE_NOTE_S = 3.0
@@ -817,6 +1110,78 @@ def _update_bar(bar: Any, sim: Any, record: _RunRecord, args: argparse.Namespace
     )
     position = sim.steps if args.steps is not None else min(sim.time, args.seconds)
     bar.update(position - bar.n)
+
+
+# --- export ------------------------------------------------------------------------------
+
+
+def _cmd_export(args: argparse.Namespace, argv: Sequence[str]) -> int:
+    """``hybridfluid export``."""
+    from .io.export import export_run, parse_fields, parse_formats
+    from .io.frames import frame_files
+
+    if args.formats is None and not args.surface:
+        raise UserError(
+            "--format is required: vtk, ply, csv or npz (comma-separated); or --surface"
+        )
+    try:
+        formats = parse_formats(args.formats) if args.formats else ()
+        fields = parse_fields(args.fields)
+    except ValueError as exc:
+        raise UserError(f"--format/--fields: {exc}") from None
+    run_dir = Path(args.run_dir)
+    try:
+        n_frames = len(frame_files(run_dir))
+    except FileNotFoundError as exc:
+        raise UserError(f"RUN_DIR {str(run_dir)!r}: {exc}") from None
+    if n_frames == 0:
+        raise UserError(f"RUN_DIR {str(run_dir)!r} has no finished frames to export")
+    jobs: list[tuple[str, Callable[..., Any]]] = [
+        (fmt, functools.partial(export_run, run_dir, fmt, fields=fields)) for fmt in formats
+    ]
+    if args.surface:
+        jobs.append(("surface", _surface_job(args, run_dir)))
+    for name, job in jobs:
+        bar = None
+        if not args.quiet:
+            from tqdm import tqdm
+
+            bar = tqdm(total=n_frames, desc=f"export {name}", unit="frame", file=sys.stderr)
+        try:
+            result = job(on_frame=None if bar is None else functools.partial(_bar_to, bar))
+        finally:
+            if bar is not None:
+                bar.close()
+        print(
+            f"{name}: {result.written} frame(s) written, {result.skipped} already done -> "
+            f"{result.out_dir}",
+            flush=True,
+        )
+    return EXIT_OK
+
+
+def _surface_job(args: argparse.Namespace, run_dir: Path) -> Callable[..., Any]:
+    """The surface export of ``hybridfluid export --surface``, its options checked first."""
+    from .io.export import export_surfaces
+
+    try:
+        from .io.surface import options_for_run
+
+        options = options_for_run(
+            run_dir,
+            smoothing_length=args.surface_smoothing_length,
+            cube_size=args.surface_cube_size,
+            iso_surface_threshold=args.surface_threshold,
+            smoothing_iterations=args.surface_smoothing_iterations,
+        )
+    except (ValueError, TypeError, FileNotFoundError) as exc:
+        raise UserError(f"--surface: {exc}") from None
+    return functools.partial(export_surfaces, run_dir, options, suffix="." + args.surface_format)
+
+
+def _bar_to(bar: Any, done: int, total: int) -> None:
+    """Move a tqdm bar to ``done`` (of ``total``)."""
+    bar.update(done - bar.n)
 
 
 # --- scenes, params, bench -----------------------------------------------------------------

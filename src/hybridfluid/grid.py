@@ -70,13 +70,18 @@ def cell_index(x, y, z, g):
 
 
 @njit(cache=True, nogil=True)
-def counting_sort(pos, g, start, perm, cell_sorted, cell_of, fill):
-    """Sort particle indices by cell.
+def counting_sort(pos, ids, g, start, perm, cell_sorted, cell_of, fill, by_id):
+    """Sort particle indices by cell, and within a cell by particle id.
 
-    Writes ``perm`` (sorted slot -> particle), ``cell_sorted`` (the cell of each slot) and
-    ``start`` (uint32, length n_cells + 1: particles of cell c are slots start[c]:start[c+1]).
-    ``cell_of`` (length N) and ``fill`` (length n_cells) are scratch. Stable, so equal input
-    gives equal output.
+    ``ids[i]`` is the particle id (0..N-1) of row i of ``pos``. Writes ``perm`` (sorted slot
+    -> row), ``cell_sorted`` (the cell of each slot) and ``start`` (uint32, length n_cells +
+    1: particles of cell c are slots start[c]:start[c+1]). ``cell_of``, ``by_id`` (length N)
+    and ``fill`` (length n_cells) are scratch.
+
+    The order depends on the positions and ids only, not on the order the rows come in: a
+    step sorted from the previous step's order and one sorted from the user's state give the
+    same slots, so the sums over neighbours (and the results, to the bit) do not depend on
+    where the calls into the engine began (checkpoints, replays, the run loop's batches).
     """
     n = pos.shape[1]
     n_cells = g.nx * g.ny * g.nz
@@ -89,6 +94,9 @@ def counting_sort(pos, g, start, perm, cell_sorted, cell_of, fill):
         start[c + 1] += start[c]
         fill[c] = start[c]
     for i in range(n):
+        by_id[ids[i]] = i
+    for j in range(n):
+        i = by_id[j]
         c = cell_of[i]
         k = fill[c]
         perm[k] = i

@@ -167,6 +167,51 @@ class Simulation:
             self.wall_seconds = 0.0
             """Wall-clock time spent stepping since the reset, s."""
 
+    def checkpoint(self) -> dict[str, Any]:
+        """Everything the next steps depend on, as plain values and array copies: time, step
+        count, the particle arrays (``pos``, ``vel``, ``rho``, ``p``, component-major, in the
+        state's dtype) and the live parameters that differ from the scene's (``params``).
+        :meth:`restore` on a simulation of the same scene continues bit for bit as this one
+        would (the solvers keep nothing else between calls)."""
+        with self._lock:
+            if self._pushes:
+                raise RuntimeError("checkpoint with pointer pushes pending: step first")
+            st = self._state
+            changed = {
+                name: getattr(self._params, name)
+                for name in PARAM_SPECS
+                if getattr(self._params, name) != getattr(self._initial_params, name)
+            }
+            return {
+                "time": self._time,
+                "steps": self._steps,
+                "pos": st.pos.copy(),
+                "vel": st.vel.copy(),
+                "rho": st.rho.copy(),
+                "p": st.p.copy(),
+                "params": changed,
+            }
+
+    def restore(self, checkpoint: dict[str, Any]) -> None:
+        """Continue from a :meth:`checkpoint` of a simulation of the same scene, particle
+        count and precision (``ValueError`` naming the mismatch otherwise)."""
+        n, dtype = self._state.n, self._state.dtype
+        pos = np.asarray(checkpoint["pos"])
+        if pos.shape != (3, n) or pos.dtype != dtype:
+            raise ValueError(
+                f"the checkpoint holds {pos.shape[1] if pos.ndim == 2 else '?'} particles in "
+                f"{pos.dtype}; this simulation has {n} in {dtype}: not the same scene"
+            )
+        with self._lock:
+            self.reset()
+            if checkpoint["params"]:
+                self.set_params(**checkpoint["params"])
+            st = self._state
+            for name in ("pos", "vel", "rho", "p"):
+                getattr(st, name)[...] = checkpoint[name]
+            self._time = float(checkpoint["time"])
+            self._steps = int(checkpoint["steps"])
+
     def set_params(self, **live: Any) -> FluidParams:
         """Change live parameters; they take effect at the next step. Each value is
         validated first: a bad name or value raises :class:`ParamError` and changes nothing.
@@ -323,8 +368,10 @@ class Simulation:
         g = make_grid(self._lo, self._hi, self._params.smoothing_length)
         n = self.n
         start = np.zeros(g.n_cells + 1, dtype=np.uint32)
-        perm, cell, tmp = (np.zeros(n, dtype=np.int64) for _ in range(3))
-        counting_sort(self._state.pos, g, start, perm, cell, tmp, np.zeros(g.n_cells, np.uint32))
+        perm, cell, tmp, by_id = (np.zeros(n, dtype=np.int64) for _ in range(4))
+        ids = np.arange(n, dtype=np.int64)
+        fill = np.zeros(g.n_cells, np.uint32)
+        counting_sort(self._state.pos, ids, g, start, perm, cell, tmp, fill, by_id)
         pos = np.ascontiguousarray(self._state.pos[:, perm])
         pi, _ = neighbour_pairs(pos, g, start, cell, self._params.smoothing_length**2)
         return len(pi) / n

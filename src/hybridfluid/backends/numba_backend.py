@@ -50,6 +50,7 @@ class NumbaBackend:
         self.perm = np.zeros(n, dtype=np.int64)
         self.cell = np.zeros(n, dtype=np.int64)
         self._cell_of = np.zeros(n, dtype=np.int64)
+        self._by_id = np.zeros(n, dtype=np.int64)
         self._grid_key: tuple | None = None
         self.grid: GridSpec | None = None
         self.start = np.zeros(1, dtype=np.uint32)
@@ -92,7 +93,15 @@ class NumbaBackend:
         self._ensure_grid(h, lo, hi)
         src_pos, src_vel, src_ids, dst = self._source_and_destination()
         k.counting_sort(
-            src_pos, self.grid, self.start, self.perm, self.cell, self._cell_of, self._fill
+            src_pos,
+            src_ids,
+            self.grid,
+            self.start,
+            self.perm,
+            self.cell,
+            self._cell_of,
+            self._fill,
+            self._by_id,
         )
         k.gather(self.perm, src_pos, src_vel, src_ids, dst.pos, dst.vel, dst.ids)
         self.cur = dst
@@ -179,7 +188,15 @@ class NumbaBackend:
         src_pos, src_vel, src_ids, dst = self._source_and_destination()
         numba_pbf.pbf_predict(src_pos, src_vel, self.f(dt), c, w.xs_src)
         k.counting_sort(
-            w.xs_src, self.grid, self.start, self.perm, self.cell, self._cell_of, self._fill
+            w.xs_src,
+            src_ids,
+            self.grid,
+            self.start,
+            self.perm,
+            self.cell,
+            self._cell_of,
+            self._fill,
+            self._by_id,
         )
         numba_pbf.gather_pbf(self.perm, src_pos, src_ids, w.xs_src, c, dst.pos, dst.ids, w.xs)
         self.cur = dst

@@ -33,9 +33,11 @@ __all__ = [
     "VTK_DIR",
     "Frame",
     "FrameWriter",
+    "frame_files",
     "frame_name",
     "read_frame",
     "read_frames",
+    "remove_tmp_files",
 ]
 
 #: Sub-folder of a run folder holding the ``.npz`` frames.
@@ -135,6 +137,12 @@ def read_frame(path: str | os.PathLike[str]) -> Frame:
         )
 
 
+def frame_files(run_dir: str | os.PathLike[str]) -> list[tuple[int, Path]]:
+    """The finished frame files of a run folder as sorted ``(index, path)`` pairs (temporary
+    files of a killed writer left out). ``FileNotFoundError`` without a ``frames/`` folder."""
+    return _list_indexed(_frames_dir(run_dir), _NPZ_RE)
+
+
 def read_frames(run_dir: str | os.PathLike[str]) -> list[Frame]:
     """Read every finished frame of a run folder, sorted by index.
 
@@ -142,7 +150,7 @@ def read_frames(run_dir: str | os.PathLike[str]) -> list[Frame]:
     ``FileNotFoundError`` when ``run_dir`` has no ``frames/`` folder; an existing but empty
     folder gives an empty list.
     """
-    return [read_frame(path) for _, path in _list_indexed(_frames_dir(run_dir), _NPZ_RE)]
+    return [read_frame(path) for _, path in frame_files(run_dir)]
 
 
 def _check_field(
@@ -196,13 +204,13 @@ class FrameWriter:
         self.vtk_dir: Path | None = self.run_dir / VTK_DIR if vtk else None
         self._closed = False
         self.frames_dir.mkdir(parents=True, exist_ok=True)
-        _remove_tmp_files(self.frames_dir)
+        remove_tmp_files(self.frames_dir)
         finished = _list_indexed(self.frames_dir, _NPZ_RE)
         self._next_index = finished[-1][0] + 1 if finished else 0
         self._pvd_entries: list[tuple[float, str]] = []
         if self.vtk_dir is not None:
             self.vtk_dir.mkdir(parents=True, exist_ok=True)
-            _remove_tmp_files(self.vtk_dir)
+            remove_tmp_files(self.vtk_dir)
             self._resume_collection(finished)
 
     def _resume_collection(self, finished: list[tuple[int, Path]]) -> None:
@@ -308,7 +316,7 @@ class FrameWriter:
         )
 
 
-def _remove_tmp_files(folder: Path) -> None:
+def remove_tmp_files(folder: Path) -> None:
     """Remove temporary files a killed writer left in ``folder``."""
     for entry in os.scandir(folder):
         if is_tmp_name(entry.name) and entry.is_file():

@@ -15,7 +15,7 @@ import numpy as np
 
 from hybridfluid.io.atomic import atomic_path, write_atomic
 
-__all__ = ["write_pvd", "write_vtu"]
+__all__ = ["write_points_vtu", "write_pvd", "write_vtu"]
 
 
 def write_vtu(
@@ -26,13 +26,19 @@ def write_vtu(
     rho: np.ndarray,
     p: np.ndarray,
 ) -> None:
-    """Write one particle frame as a VTK unstructured grid, atomically.
+    """Write one particle frame as a VTK unstructured grid, atomically: the point data
+    ``velocity`` (N, 3), ``density`` (N,) and ``pressure`` (N,) in the dtypes given (see
+    :func:`write_points_vtu`). The arrays are not checked here;
+    :class:`hybridfluid.io.FrameWriter` validates them first."""
+    write_points_vtu(path, x, {"velocity": v, "density": rho, "pressure": p})
 
-    Every particle is a ``VTK_VERTEX`` cell at position ``x`` (N, 3), carrying the point data
-    ``velocity`` (N, 3), ``density`` (N,) and ``pressure`` (N,) in the dtypes given. The file
-    is binary (zlib-compressed, base64-encoded inline data, as meshio writes it). The arrays
-    are not checked here; :class:`hybridfluid.io.FrameWriter` validates them first.
-    """
+
+def write_points_vtu(
+    path: str | os.PathLike[str], x: np.ndarray, point_data: dict[str, np.ndarray]
+) -> None:
+    """Write particles at ``x`` (N, 3) with ``point_data`` (name -> (N,) or (N, 3) array) as
+    a VTK unstructured grid, atomically. Every particle is a ``VTK_VERTEX`` cell. The file is
+    binary (zlib-compressed, base64-encoded inline data, as meshio writes it)."""
     # Lazy: meshio is a heavy import and only needed by runs that export VTK.
     import meshio
 
@@ -40,11 +46,7 @@ def write_vtu(
     # One vertex cell per particle: ParaView shows point clouds without cells poorly (the
     # "Points" representation needs cells to render, filters such as Glyph need points only).
     vertices = np.arange(n, dtype=np.int64).reshape(n, 1)
-    mesh = meshio.Mesh(
-        points=x,
-        cells=[("vertex", vertices)],
-        point_data={"velocity": v, "density": rho, "pressure": p},
-    )
+    mesh = meshio.Mesh(points=x, cells=[("vertex", vertices)], point_data=dict(point_data))
     with atomic_path(path) as tmp:
         # The temporary name ends in .tmp, so the format cannot be guessed from it.
         meshio.write(tmp, mesh, file_format="vtu", binary=True, compression="zlib")
