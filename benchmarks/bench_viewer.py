@@ -232,7 +232,7 @@ async def measure(
                 while True:
                     try:
                         newer, _ = await next_frame(ws, 0.005)
-                    except asyncio.TimeoutError:
+                    except TimeoutError:
                         break
                     prev, last = last, newer
                 latency = await push_latency(ws, runner, prev, last, rng)

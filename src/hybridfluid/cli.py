@@ -1,5 +1,5 @@
-"""The ``hybridfluid`` command line: the live viewer, headless runs, the scene and parameter
-references, the engine benchmark.
+"""The ``hybridfluid`` command line: the live viewer, headless runs, exports and renders of
+runs, the scene and parameter references, the engine benchmark.
 
 Every command is a function ``_cmd_NAME(args, argv) -> int`` behind :func:`main`, which
 turns user mistakes into one ``hybridfluid: error: ...`` line and exit code 2. Exit codes:
@@ -26,7 +26,7 @@ import textwrap
 import threading
 import time
 from collections.abc import Callable, Sequence
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from importlib.metadata import PackageNotFoundError
 from importlib.metadata import version as _dist_version
 from pathlib import Path
@@ -322,6 +322,14 @@ def build_parser() -> argparse.ArgumentParser:
     export.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
     export.set_defaults(func=_cmd_export)
 
+    from . import render  # light: Playwright and imageio are imported when a render starts
+
+    render_cmd = sub.add_parser(
+        "render", help="render a run folder to an MP4 movie or PNG stills, with the viewer's look"
+    )
+    render.add_arguments(render_cmd)
+    render_cmd.set_defaults(func=_cmd_render)
+
     scenes = sub.add_parser(
         "scenes",
         help="list the built-in scenes",
@@ -437,7 +445,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _exit_code(exc.code)
     if args.command is None:
         _error(
-            "no command given: choose one of view, run, export, scenes, params, bench "
+            "no command given: choose one of view, run, export, render, scenes, params, bench "
             "(see hybridfluid --help)"
         )
         return EXIT_USAGE
@@ -626,7 +634,7 @@ class _NonFiniteFrameError(Exception):
 
 def _now() -> str:
     """The current time, ISO 8601 in UTC, to the second."""
-    return datetime.now(timezone.utc).isoformat(timespec="seconds")
+    return datetime.now(UTC).isoformat(timespec="seconds")
 
 
 def _finite(x: float) -> float | None:
@@ -1177,6 +1185,13 @@ def _surface_job(args: argparse.Namespace, run_dir: Path) -> Callable[..., Any]:
     except (ValueError, TypeError, FileNotFoundError) as exc:
         raise UserError(f"--surface: {exc}") from None
     return functools.partial(export_surfaces, run_dir, options, suffix="." + args.surface_format)
+
+
+def _cmd_render(args: argparse.Namespace, argv: Sequence[str]) -> int:
+    """``hybridfluid render`` (the command lives in :mod:`hybridfluid.render`)."""
+    from . import render
+
+    return render.main(args)
 
 
 def _bar_to(bar: Any, done: int, total: int) -> None:

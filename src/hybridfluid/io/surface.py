@@ -24,12 +24,12 @@ from __future__ import annotations
 
 import math
 import os
+import tomllib
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
-import tomllib
 
 from hybridfluid.io.atomic import atomic_path
 from hybridfluid.io.frames import Frame, frame_name, read_frame

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -19,7 +20,6 @@ from typing import Any
 
 import numpy as np
 import tomli_w
-import tomllib
 
 from ..kernels import lattice_kernel_sum
 from ..params import (
