@@ -172,7 +172,7 @@ class _Client:
         CLOSE_TIMEOUT_S (it stopped reading) has its connection cut instead."""
         try:
             await asyncio.wait_for(self.ws.close(code=code, message=message), CLOSE_TIMEOUT_S)
-        except (asyncio.TimeoutError, ConnectionError, RuntimeError):
+        except (TimeoutError, ConnectionError, RuntimeError):
             if self._transport is not None:
                 self._transport.abort()
 
