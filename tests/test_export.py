@@ -239,11 +239,14 @@ def _cli() -> list[str]:
 
 
 @pytest.mark.skipif(sys.platform == "win32", reason="POSIX signals")
-def test_resume_after_a_kill_gives_the_uninterrupted_frames(tmp_path: Path, capsys) -> None:
+def test_resume_after_a_kill_gives_the_uninterrupted_frames(tmp_path: Path) -> None:
+    # Every run in its own process, each loading the kernels from Numba's cache (written by
+    # warm_kernels): the process that compiles a kernel runs it from the JIT's own code,
+    # and its density output can differ in the last bit from the cached code's (measured:
+    # x and v equal, rho differing by 1 ulp in 68 of 1,496 particles after one step).
     argv = ["run", "dam_break", *SMALL, "--seconds", "1.5", "--fps", "20", "-q"]
     whole = tmp_path / "whole"
-    assert main([*argv, "--out", str(whole)]) == 0
-    capsys.readouterr()
+    subprocess.run([*_cli(), *argv, "--out", str(whole)], check=True, timeout=300)
 
     cut = tmp_path / "cut"
     cmd = [*_cli(), *argv, "--out", str(cut), "--checkpoint-every", "0.3", "--export", "ply"]
@@ -264,13 +267,15 @@ def test_resume_after_a_kill_gives_the_uninterrupted_frames(tmp_path: Path, caps
     n_before = len(read_frames(cut))
     assert n_before < 31
 
-    assert main(["run", "--resume", str(cut), "-q"]) == 0
+    subprocess.run([*_cli(), "run", "--resume", str(cut), "-q"], check=True, timeout=300)
     a, b = read_frames(whole), read_frames(cut)
     assert len(a) == len(b) == 31
     for fa, fb in zip(a, b, strict=True):
         assert fa.time == fb.time
         for name in ("x", "v", "rho", "p"):
-            np.testing.assert_array_equal(getattr(fa, name), getattr(fb, name), err_msg=name)
+            np.testing.assert_array_equal(
+                getattr(fa, name), getattr(fb, name), err_msg=f"{name} of frame {fa.index}"
+            )
     manifest = json.loads((cut / "manifest.json").read_text(encoding="utf-8"))
     assert manifest["status"] == "complete" and manifest["frames"] == 31
     assert manifest["resumed"][0]["from_time"] >= 0.3

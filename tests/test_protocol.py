@@ -430,3 +430,30 @@ def test_wrong_hello_version_is_refused(version) -> None:
         f"server speaks version {PROTOCOL_VERSION}",
         "reload the page",
     )
+
+
+# --- record (the viewer's Record button) ----------------------------------------------------
+
+
+@pytest.mark.parametrize("action", protocol.RECORD_ACTIONS)
+def test_record_message_is_accepted(action) -> None:
+    out = _parse({"type": "record", "action": action, "id": 5})
+    assert out == {"type": "record", "id": 5, "action": action}
+
+
+@pytest.mark.parametrize(
+    ("msg", "needle"),
+    [
+        ({"type": "record"}, "record: action must be one of start, stop"),
+        ({"type": "record", "action": "pause"}, "record: action must be one of"),
+        ({"type": "record", "action": ["start"]}, "record: action must be one of"),
+        ({"type": "record", "action": None}, "record: action must be one of"),
+        ({"type": "record", "action": "start", "path": "/etc/x"}, "unknown field(s) path"),
+    ],
+)
+def test_bad_record_message_is_refused(msg, needle) -> None:
+    _refused(msg, needle)
+
+
+def test_record_is_listed_among_the_known_types() -> None:
+    assert "record" in _refused({"type": "recrod"}, "unknown message type")

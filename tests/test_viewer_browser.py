@@ -22,6 +22,7 @@ import json
 import os
 import shutil
 import socket
+import tempfile
 import time
 import urllib.error
 import urllib.request
@@ -33,6 +34,7 @@ import aiohttp
 import numpy as np
 import pytest
 
+from hybridfluid.session import read_session
 from hybridfluid.viewer import protocol
 from hybridfluid.viewer.runner import SimRunner
 from hybridfluid.viewer.server import ServerThread, ViewerServer
@@ -77,8 +79,10 @@ def url_of(thread: ServerThread) -> str:
     return f"{thread.base}/?token={TOKEN}"
 
 
-def start_server(particles: int = PARTICLES) -> ServerThread:
-    runner = SimRunner(SCENE, overrides={"particles": particles})
+def start_server(particles: int = PARTICLES, record_dir: Path | None = None) -> ServerThread:
+    # sessions (the Record button) into a temporary folder, never the working directory
+    record_dir = record_dir or Path(tempfile.mkdtemp(prefix="hf-sessions-"))
+    runner = SimRunner(SCENE, overrides={"particles": particles}, record_dir=record_dir)
     return ServerThread(ViewerServer(runner, token=TOKEN)).start()
 
 
@@ -105,9 +109,9 @@ def in_thread(coro_fn: Callable[[], Any]) -> Any:
 
 
 @pytest.fixture(scope="module")
-def viewer(warm_kernels: None) -> Iterator[ServerThread]:
+def viewer(warm_kernels: None, tmp_path_factory) -> Iterator[ServerThread]:
     """The module's server (the simulation thread starts running at once)."""
-    v = start_server()
+    v = start_server(record_dir=tmp_path_factory.mktemp("sessions"))
     try:
         yield v
     finally:
@@ -486,6 +490,29 @@ def test_scene_picker_loads_another_scene(page: Page, viewer: ServerThread) -> N
         timeout=WAIT_MS,
     )
     assert picker.input_value() == "drop"
+
+
+def test_record_button_writes_a_session_and_shows_its_path(
+    page: Page, viewer: ServerThread
+) -> None:
+    runner = viewer.runner
+    record = page.locator("#panel [data-action=record] button")
+    assert record.inner_text().endswith("Record")
+    assert page.locator("#rec").is_hidden()
+    record.click()
+    page.wait_for_function("hf.state().recording?.active === true", timeout=WAIT_MS)
+    path = Path(state(page)["recording"]["path"])
+    assert runner.recording_info()["path"] == str(path)
+    indicator = page.locator("#rec")
+    assert indicator.is_visible() and "REC" in indicator.inner_text()
+    assert record.inner_text().endswith("Stop recording")
+    wait_until(lambda: runner.recording_info()["lines"] > 5, "some batches recorded")
+    record.click()
+    page.wait_for_function("hf.state().recording?.active === false", timeout=WAIT_MS)
+    assert indicator.inner_text() == f"session saved: {path}"
+    assert record.inner_text().endswith("Record")
+    session = read_session(path)  # a whole session, ending with its stop line
+    assert session.complete and session.batches > 0
 
 
 # --- 8-10: the server's guards, bad messages, shutdown -----------------------------------------

@@ -82,8 +82,13 @@ def viewer(
     overrides: dict[str, Any] | None = None,
     port: int = 0,
     max_fps: float = server_module.MAX_FPS,
+    record_dir: Path | None = None,
 ) -> Iterator[Viewer]:
-    runner = SimRunner(scene, overrides={"particles": PARTICLES, **(overrides or {})})
+    # sessions (the Record button) into the test's folder, never the working directory
+    record_dir = record_dir or static_dir.parent / "sessions"
+    runner = SimRunner(
+        scene, overrides={"particles": PARTICLES, **(overrides or {})}, record_dir=record_dir
+    )
     server = ViewerServer(runner, token=TOKEN, static_dir=static_dir, max_fps=max_fps)
     v = Viewer(server).start(port)
     try:
@@ -649,6 +654,75 @@ def test_blow_up_pauses_with_finite_positions(static_dir: Path) -> None:
 
     # WCSPH pinned: a fixed step past its acoustic limit blows up (PBF is stable there)
     with viewer(static_dir, overrides={"solver": "wcsph"}) as v:
+        run(scenario(v))
+
+
+def test_record_start_and_stop_write_a_session_and_tell_every_client(
+    static_dir: Path, tmp_path: Path
+) -> None:
+    from hybridfluid.session import read_session
+
+    folder = tmp_path / "my-sessions"
+
+    async def scenario(v: Viewer) -> None:
+        async with session() as s:
+            a = await connect(s, v)
+            b = await connect(s, v)
+            assert a.welcome["recording"] == {"active": False, "path": None, "lines": 0}
+            # bad payloads are refused, and the server goes on
+            error = await reply(a, "record", "r0", action="rewind")
+            assert error["type"] == "error" and "record: action must be one of" in error["message"]
+            error = await reply(a, "record", "r1", action="stop")
+            assert error["type"] == "error" and error["message"] == "not recording"
+            await acked(a, "record", "r2", action="start")
+            for ws in (a, b):
+                event = await next_event(ws, "recording")
+                assert event["active"] is True and event["error"] is None
+                path = Path(event["path"])
+                assert path.parent == folder.absolute() and path.name.startswith("dam_break-")
+            error = await reply(b, "record", "r3", action="start")
+            assert error["type"] == "error" and "already recording to" in error["message"]
+            # a page that connects now is told it is recording
+            c = await connect(s, v)
+            assert c.welcome["recording"]["active"] is True
+            assert c.welcome["recording"]["path"] == str(path)
+            await acked(a, "set_params", "p", params={"viscosity": 1.25})
+            await acked(
+                a, "push", "x", origin=[0.15, 0.79, 0.2], direction=[0, -1, 0], velocity=[1, 0, 0]
+            )
+            await next_frame(a)
+            await acked(b, "record", "r4", action="stop")
+            for ws in (a, b, c):
+                event = await next_event(ws, "recording", where=lambda e: not e["active"])
+                assert event["path"] == str(path) and event["lines"] > 3
+            await send(a, "ping", t=7)
+            assert (await next_event(a, "pong"))["t"] == 7
+            for ws in (a, b, c):
+                await ws.close()
+        recorded = read_session(path)
+        kinds = [r.kind for r in recorded.records]
+        assert recorded.complete and "set_params" in kinds and "push" in kinds
+
+    with viewer(static_dir, record_dir=folder) as v:
+        run(scenario(v))
+
+
+def test_record_into_a_folder_that_cannot_be_made_is_an_error_reply(
+    static_dir: Path, tmp_path: Path
+) -> None:
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+
+    async def scenario(v: Viewer) -> None:
+        async with session() as s:
+            ws = await connect(s, v)
+            error = await reply(ws, "record", "r", action="start")
+            assert error["type"] == "error"
+            assert "cannot create the session folder" in error["message"]
+            await next_frame(ws)  # still serving
+            await ws.close()
+
+    with viewer(static_dir, record_dir=blocker / "sessions") as v:
         run(scenario(v))
 
 

@@ -428,7 +428,33 @@ def build_parser() -> argparse.ArgumentParser:
         help="override a scene key or parameter, as for 'run' (kept when the page loads "
         "another scene); repeatable",
     )
+    view.add_argument(
+        "--record-dir",
+        default="sessions",
+        metavar="DIR",
+        help="where the page's Record button writes sessions (default ./sessions); replay "
+        "one with 'hybridfluid replay FILE'",
+    )
     view.set_defaults(func=_cmd_view)
+
+    from . import replay  # light: the engine is imported when a replay starts
+
+    replay_cmd = sub.add_parser(
+        "replay",
+        help="re-run a session recorded in the viewer, headless, at any resolution",
+        description="Re-run a session the viewer recorded (its Record button): the scene and\n"
+        "every parameter change, pointer push, pause, step and reset, at the simulation\n"
+        "steps where the live run applied them. At the recorded particle count the replay\n"
+        "reproduces the live run bit for bit (checked batch by batch against digests kept in\n"
+        "the session); with --particles N the scene is rebuilt at N particles and the\n"
+        "pushes act at the same places and simulated times.",
+        epilog="examples:\n"
+        "  hybridfluid replay sessions/dam_break-20261215-051200.session.jsonl --out runs/live\n"
+        "  hybridfluid replay SESSION --particles 200000 --out runs/hi --export ply",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    replay.add_arguments(replay_cmd)
+    replay_cmd.set_defaults(func=_cmd_replay)
     return parser
 
 
@@ -445,8 +471,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _exit_code(exc.code)
     if args.command is None:
         _error(
-            "no command given: choose one of view, run, export, render, scenes, params, bench "
-            "(see hybridfluid --help)"
+            "no command given: choose one of view, run, export, render, replay, scenes, "
+            "params, bench (see hybridfluid --help)"
         )
         return EXIT_USAGE
     try:
@@ -1187,6 +1213,13 @@ def _surface_job(args: argparse.Namespace, run_dir: Path) -> Callable[..., Any]:
     return functools.partial(export_surfaces, run_dir, options, suffix="." + args.surface_format)
 
 
+def _cmd_replay(args: argparse.Namespace, argv: Sequence[str]) -> int:
+    """``hybridfluid replay`` (the command lives in :mod:`hybridfluid.replay`)."""
+    from . import replay
+
+    return replay.main(args)
+
+
 def _cmd_render(args: argparse.Namespace, argv: Sequence[str]) -> int:
     """``hybridfluid render`` (the command lives in :mod:`hybridfluid.render`)."""
     from . import render
@@ -1315,6 +1348,7 @@ def _cmd_view(args: argparse.Namespace, argv: Sequence[str]) -> int:
             port=args.port,
             open_browser=not args.no_browser,
             overrides=overrides,
+            record_dir=args.record_dir,
         )
     except server.ViewerError as exc:  # no free port, an address it cannot bind, ...
         raise UserError(str(exc)) from None

@@ -27,12 +27,19 @@ Client -> server events (validated by :func:`parse_client_message`):
                                                 pointer_strength and uses pointer_radius)
     load_scene  {scene, particles|null}         a built-in scene, optionally resized
     view        {colour_by: speed|density|pressure|plain}   this client's colouring
+    record      {action: start|stop}            start or finish a session file (the run
+                                                since its last reset, then everything that
+                                                changes the simulation; see
+                                                hybridfluid.session); one for all clients
     ping        {t}                             answered by pong {t} (latency probe)
 
 Server -> client events (:func:`event`):
 
-    welcome     {version, scene, params, specs, scenes, running, token_required}
+    welcome     {version, scene, params, specs, scenes, running, recording,
+                 token_required}
                 scene = {name, description, particles, n, lo, hi, spacing}
+                recording = {active, path, lines}: the session file being written, or
+                the last one finished (path null before the first)
     scene       {scene, params, running}        after load_scene / reset, to every client
     params      {params, changed: [names]}      after any set_params, to every client
     status      {running, time, steps, steps_per_s, frames_per_s, rtf, density_error,
@@ -42,6 +49,11 @@ Server -> client events (:func:`event`):
                                                 batch_s: seconds the batch of substeps in
                                                 progress has run (0 between batches)
     blowup      {message, cause, step, time}    the simulation paused itself
+    recording   {active, path, lines, time, steps, error}
+                                                recording started or stopped, to every
+                                                client; path: the session file (absolute);
+                                                error: why it stopped by itself (a write
+                                                failed), else null
     error       {message, ref}                  reply to a message that was refused (ref
                                                 null: the simulation itself failed)
     ack         {ref}                           reply to an accepted message that has an id
@@ -70,6 +82,7 @@ __all__ = [
     "FRAME_HEADER",
     "MAX_MESSAGE_BYTES",
     "PROTOCOL_VERSION",
+    "RECORD_ACTIONS",
     "DecodedFrame",
     "ProtocolError",
     "decode_frame",
@@ -85,6 +98,7 @@ MAX_MESSAGE_BYTES = 16 * 1024
 """Client messages larger than this are refused before they are parsed."""
 COLOUR_MODES = ("speed", "density", "pressure", "plain")
 CONTROL_ACTIONS = ("start", "pause", "step", "reset")
+RECORD_ACTIONS = ("start", "stop")
 MAX_PARTICLES = 2_000_000
 """The most particles the viewer's particle-count control may ask for."""
 
@@ -299,6 +313,12 @@ def parse_client_message(text: str | bytes, *, scene_names: list[str]) -> dict[s
         if mode not in COLOUR_MODES:
             raise ProtocolError(f"view: colour_by must be one of {', '.join(COLOUR_MODES)}")
         out["colour_by"] = mode
+    elif kind == "record":
+        _only(msg, ("action",))
+        action = msg.get("action")
+        if action not in RECORD_ACTIONS:
+            raise ProtocolError(f"record: action must be one of {', '.join(RECORD_ACTIONS)}")
+        out["action"] = action
     elif kind == "ping":
         _only(msg, ("t",))
         t = msg.get("t")
@@ -306,6 +326,6 @@ def parse_client_message(text: str | bytes, *, scene_names: list[str]) -> dict[s
             raise ProtocolError("ping: t must be a finite number")
         out["t"] = t
     else:
-        known = "hello, set_params, control, push, load_scene, view, ping"
+        known = "hello, set_params, control, push, load_scene, view, record, ping"
         raise ProtocolError(f"unknown message type {kind!r}: expected one of {known}")
     return out

@@ -3,9 +3,19 @@ pace, publishing latest-wins frames for the viewer's server.
 
 The simulation never waits for clients. Its thread loops::
 
-    run the queued commands (set_params, push, reset, load_scene, ...)
-    if running: sim.step(params.substeps), then publish a frame
+    apply the queued commands (set_params, push, reset, load_scene, ...)   <- the application point
+    if running: sim.step(params.substeps), then publish a frame            <- one batch
     else:       sleep on a condition variable until a command arrives (no busy wait)
+
+**The application point.** Commands take effect only there (:meth:`SimRunner._apply_commands`),
+between two batches, on the state the last batch left: the simulation's step count and time
+at that moment are where the command took effect (a push acts at the start of the next
+batch, :meth:`Simulation.push`). Every command that changes the simulation, and every batch
+(its substep count, the step and time it ended on, a digest of the state), is logged with
+that stamp by a :class:`~hybridfluid.session.SessionRecorder`: kept in a temporary history
+since the last reset or scene load, and written to a session file while recording
+(:meth:`SimRunner.start_recording`). ``hybridfluid replay`` calls the Simulation API in the
+same sequence, so that it reproduces the live run bit for bit.
 
 Publishing encodes the state once per colour mode that some client uses (always at least
 :data:`DEFAULT_COLOUR_MODE`, so that a client gets a frame the moment it connects) with
@@ -20,7 +30,7 @@ call ``.result()``) that holds the command's result or its exception (a
 
 The asyncio side is told about new frames and events with ``loop.call_soon_threadsafe``
 (see :meth:`SimRunner.attach`); events are protocol JSON text (``params``, ``scene``,
-``blowup``, ``error``).
+``blowup``, ``recording``, ``error``).
 """
 
 from __future__ import annotations
@@ -39,15 +49,20 @@ import numpy as np
 
 from ..params import ParamError
 from ..scenes import Scene, SceneError, load_scene
+from ..session import RecordingError, SessionRecorder, scene_fields, state_digest
 from ..simulation import BlowUpError, Simulation
 from . import protocol
 
-__all__ = ["DEFAULT_COLOUR_MODE", "RunnerStoppedError", "SimRunner"]
+__all__ = ["DEFAULT_COLOUR_MODE", "DEFAULT_RECORD_DIR", "RunnerStoppedError", "SimRunner"]
 
 log = logging.getLogger(__name__)
 
 DEFAULT_COLOUR_MODE = "speed"
 """The colour mode of a client that has not sent a ``view`` message; always encoded."""
+
+DEFAULT_RECORD_DIR = Path("sessions")
+"""Where session files go unless the runner is given another folder (relative: to the
+working directory when recording starts)."""
 
 STATS_WINDOW_S = 1.0
 """The rates (steps/s, frames/s, real-time factor) are measured over this much wall time."""
@@ -79,12 +94,12 @@ def scene_info(sim: Simulation) -> dict[str, Any]:
 class SimRunner:
     """Steps a simulation in a worker thread and publishes latest-wins frames.
 
-    ``SimRunner(scene, *, overrides=None, backend="numba")``: ``scene`` is a
-    :class:`~hybridfluid.scenes.Scene`, a built-in scene name or a scene file path;
-    ``overrides`` (scene keys and parameters, as ``--set`` gives them) are applied to it and
-    to every scene loaded later with :meth:`load_scene`. The simulation is built here, so a
-    bad scene or override raises (SceneError, ParamError, ValueError) before any thread
-    starts.
+    ``SimRunner(scene, *, overrides=None, backend="numba", record_dir="sessions")``:
+    ``scene`` is a :class:`~hybridfluid.scenes.Scene`, a built-in scene name or a scene file
+    path; ``overrides`` (scene keys and parameters, as ``--set`` gives them) are applied to it
+    and to every scene loaded later with :meth:`load_scene`. The simulation is built here, so
+    a bad scene or override raises (SceneError, ParamError, ValueError) before any thread
+    starts. Session files (:meth:`start_recording`) go to ``record_dir``.
 
     The thread starts with the first command: ``runner.start()`` runs the simulation (the
     viewer does this, so that the page shows water moving when it opens), ``runner.pause()``
@@ -92,7 +107,8 @@ class SimRunner:
 
     Thread safety: every public method may be called from any thread. The commands
     (:meth:`start`, :meth:`pause`, :meth:`step_once`, :meth:`reset`, :meth:`set_params`,
-    :meth:`push`, :meth:`load_scene`) return a Future resolved by the simulation thread.
+    :meth:`push`, :meth:`load_scene`, :meth:`start_recording`, :meth:`stop_recording`) return
+    a Future resolved by the simulation thread.
     """
 
     def __init__(
@@ -101,6 +117,7 @@ class SimRunner:
         *,
         overrides: dict[str, Any] | None = None,
         backend: str = "numba",
+        record_dir: str | Path = DEFAULT_RECORD_DIR,
     ) -> None:
         self._overrides = dict(overrides or {})
         self._backend = backend
@@ -134,6 +151,10 @@ class SimRunner:
         self._samples: collections.deque[tuple[float, int, float, int]] = collections.deque()
         self._density_error = (0.0, 0.0)
         self._info = self._describe()
+
+        # the session log (simulation thread only; recording_info() reads two attributes)
+        self._recorder = SessionRecorder(record_dir)
+        self._recorder.new_run(self.sim)
 
         # the asyncio side
         self._loop: Any = None
@@ -240,7 +261,31 @@ class SimRunner:
         raises and keeps the old one. Publishes the new state, emits a ``scene`` event."""
         return self._submit(lambda: self._do_load_scene(name, particles))
 
+    def start_recording(self) -> concurrent.futures.Future:
+        """Start writing a session file (in ``record_dir``, named after the scene and the
+        time): the run since its last reset or scene load, then every command and batch as
+        it happens. Resolves to the file's path (str); emits a ``recording`` event. Raises
+        :class:`~hybridfluid.session.RecordingError` (already recording, a folder that
+        cannot be written)."""
+        return self._submit(self._do_start_recording)
+
+    def stop_recording(self) -> concurrent.futures.Future:
+        """Finish the session file (``record stop``, flushed to disk); resolves to its path;
+        emits a ``recording`` event. RecordingError when not recording."""
+        return self._submit(self._do_stop_recording)
+
     # --- queries ---------------------------------------------------------------------------
+
+    def recording_info(self) -> dict[str, Any]:
+        """``{"active": bool, "path": str | None, "lines": int}``: the file being written, or
+        the last one finished (None before the first)."""
+        rec = self._recorder
+        path = rec.path if rec.path is not None else rec.last_path
+        return {
+            "active": rec.active,
+            "path": None if path is None else str(path),
+            "lines": rec.lines,
+        }
 
     def describe(self) -> dict[str, Any]:
         """``{"scene": scene_info, "params": {...}, "running": bool}`` as of the last
@@ -319,8 +364,7 @@ class SimRunner:
                         break
                     commands = list(self._commands)
                     self._commands.clear()
-                for fn, fut in commands:
-                    self._run_command(fn, fut)
+                self._apply_commands(commands)
                 if self._running:
                     self._advance(self.sim.params.substeps)
         finally:
@@ -328,9 +372,41 @@ class SimRunner:
                 self._stopping = True
                 left = list(self._commands)
                 self._commands.clear()
+            self._recorder.close(self.sim)  # a recording in progress ends with its stop line
             for _, fut in left:
                 if fut.set_running_or_notify_cancel():
                     fut.set_exception(RunnerStoppedError("the simulation runner has stopped"))
+
+    def _apply_commands(
+        self, commands: list[tuple[Callable[[], Any], concurrent.futures.Future]]
+    ) -> None:
+        """The application point: run the queued commands, in order, between two batches.
+        Nothing steps meanwhile, so each one takes effect at ``sim.steps`` / ``sim.time`` as
+        they are now, the stamp it is logged with (see the module docstring)."""
+        for fn, fut in commands:
+            self._run_command(fn, fut)
+
+    def _log(self, kind: str, *, stamp: tuple[int, float] | None = None, **fields: Any) -> None:
+        """Log one line of the session (stamped with the simulation's step and time, or
+        ``stamp``); a recording whose file fails is stopped and the clients told so."""
+        try:
+            self._recorder.log(kind, self.sim, stamp=stamp, **fields)
+        except RecordingError as exc:
+            log.warning("%s", exc)
+            self._emit(protocol.error_event(str(exc)))
+            self._emit_recording(error=str(exc))
+
+    def _emit_recording(self, *, error: str | None = None) -> None:
+        sim = self.sim
+        self._emit(
+            protocol.event(
+                "recording",
+                **self.recording_info(),
+                time=_finite(sim.time),
+                steps=sim.steps,
+                error=error,
+            )
+        )
 
     def _run_command(self, fn: Callable[[], Any], fut: concurrent.futures.Future) -> None:
         if not fut.set_running_or_notify_cancel():
@@ -349,23 +425,40 @@ class SimRunner:
         """Step and publish; on a blow-up pause and emit the event. Returns success."""
         sim = self.sim
         t0 = sim.time
+        stamp = (sim.steps, sim.time)
         self._batch_started = _time.perf_counter()
         try:
             sim.step(substeps)
         except BlowUpError as exc:
+            # the state stays at the batch's start (Simulation drops the call's work)
+            self._log_batch(stamp, substeps, "blew_up")
             self._blow_up(str(exc), cause=exc.cause, step=exc.step, time=exc.time)
             return False
         except Exception as exc:  # a bug in the engine: pause rather than spin on it
             log.exception("simulation step failed")
+            self._log_batch(stamp, substeps, "failed")
             self._running = False
             self._emit(protocol.error_event(f"internal error while stepping: {exc!r}"))
             return False
         finally:
             self._batch_started = None
+        self._log_batch(stamp, substeps, "ok")
         with self._stats_lock:
             self._total_steps += substeps
             self._total_sim_seconds += sim.time - t0
         return self._publish()
+
+    def _log_batch(self, stamp: tuple[int, float], substeps: int, outcome: str) -> None:
+        sim = self.sim
+        self._log(
+            "batch",
+            stamp=stamp,
+            n=substeps,
+            end_step=sim.steps,
+            end_t=sim.time,
+            outcome=outcome,
+            digest=state_digest(sim.state) if outcome == "ok" else None,
+        )
 
     def _blow_up(self, message: str, *, cause: str, step: int, time: float) -> None:
         self._running = False
@@ -442,16 +535,22 @@ class SimRunner:
 
     def _do_play(self) -> None:
         self._running = True
+        self._log("control", action="start")
 
     def _do_pause(self) -> None:
         self._running = False
+        self._log("control", action="pause")
 
     def _do_step_once(self) -> bool:
         self._running = False
+        self._log("control", action="step")
         return self._advance(self.sim.params.substeps)
 
     def _do_reset(self) -> None:
+        stamp = (self.sim.steps, self.sim.time)
         self.sim.reset()
+        self._log("reset", stamp=stamp)
+        self._recorder.new_run(self.sim)
         self._after_new_state()
 
     def _do_set_params(self, params: dict[str, Any]) -> Any:
@@ -460,22 +559,49 @@ class SimRunner:
         now = new.to_dict()
         self._info = self._describe()
         changed = [name for name in params if now[name] != old[name]]
+        self._log("set_params", params={name: getattr(new, name) for name in params})
         self._emit(protocol.event("params", params=now, changed=changed))
         return new
 
     def _do_push(self, origin, direction, velocity) -> bool:
         params = self.sim.params
-        vel = np.asarray(velocity, dtype=np.float64) * params.pointer_strength
-        return self.sim.push(origin, direction, vel, params.pointer_radius)
+        # as the engine receives them, and as the session logs them (float64 3-vectors)
+        origin = np.asarray(origin, dtype=np.float64).reshape(3)
+        direction = np.asarray(direction, dtype=np.float64).reshape(3)
+        vel = np.asarray(velocity, dtype=np.float64).reshape(3) * params.pointer_strength
+        radius = float(params.pointer_radius)
+        hit = self.sim.push(origin, direction, vel, radius)
+        self._log(
+            "push",
+            origin=origin.tolist(),
+            direction=direction.tolist(),
+            velocity=vel.tolist(),
+            radius=radius,
+            depth=None,  # Simulation.push's default: 2 x radius
+        )
+        return hit
 
     def _do_load_scene(self, name: str | Path, particles: int | None) -> dict[str, Any]:
         overrides = dict(self._overrides)
         if particles is not None:
             overrides["particles"] = particles
         scene = load_scene(name, **overrides)
+        stamp = (self.sim.steps, self.sim.time)
         self.sim = Simulation(scene, backend=self._backend)
+        self._log("scene", stamp=stamp, **scene_fields(self.sim))
+        self._recorder.new_run(self.sim)
         self._after_new_state()
         return self._info["scene"]
+
+    def _do_start_recording(self) -> str:
+        path = self._recorder.start(self.sim)
+        self._emit_recording()
+        return str(path)
+
+    def _do_stop_recording(self) -> str:
+        path = self._recorder.stop(self.sim)
+        self._emit_recording()
+        return str(path)
 
     def _after_new_state(self) -> None:
         with self._stats_lock:

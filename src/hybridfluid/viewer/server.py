@@ -51,7 +51,7 @@ from aiohttp import WSMsgType, web
 from ..params import ParamError, spec_dicts
 from ..scenes import SceneError, builtin_scene_names
 from . import protocol
-from .runner import DEFAULT_COLOUR_MODE, RunnerStoppedError, SimRunner
+from .runner import DEFAULT_COLOUR_MODE, DEFAULT_RECORD_DIR, RunnerStoppedError, SimRunner
 
 __all__ = [
     "COOKIE_NAME",
@@ -392,6 +392,7 @@ class ViewerServer:
                     specs=spec_dicts(),
                     scenes=self._scene_names,
                     running=info["running"],
+                    recording=runner.recording_info(),
                     token_required=True,
                 )
             )
@@ -426,6 +427,12 @@ class ViewerServer:
             await asyncio.wrap_future(
                 runner.load_scene(request["scene"], particles=request["particles"])
             )
+        elif kind == "record":
+            # the runner emits the recording event (with the file's path) to every client
+            command = (
+                runner.start_recording if request["action"] == "start" else runner.stop_recording
+            )
+            await asyncio.wrap_future(command())
         elif kind == "view":
             client.mode = request["colour_by"]
             client.last_sent = None
@@ -603,9 +610,12 @@ def serve(
     token: str | None = None,
     static_dir: Path | str = STATIC_DIR,
     say: Callable[[str], None] | None = None,
+    record_dir: Path | str = DEFAULT_RECORD_DIR,
 ) -> None:
     """Serve ``scene`` (a name, path or Scene, with ``overrides``) until Ctrl-C or SIGTERM,
-    then shut down cleanly (runner thread stopped, sockets closed, port freed) and return.
+    then shut down cleanly (runner thread stopped, sockets closed, port freed, a recording
+    in progress finished) and return. The page's Record button writes sessions to
+    ``record_dir`` (default ./sessions).
 
     Prints the URL with the token (``say``, default: stdout) and opens it in the browser
     unless ``open_browser`` is false. A scene problem raises SceneError/ParamError (the
@@ -614,7 +624,7 @@ def serve(
     """
     say = say or (lambda line: print(line, flush=True))
     try:
-        runner = SimRunner(scene, overrides=overrides)
+        runner = SimRunner(scene, overrides=overrides, record_dir=record_dir)
     except (SceneError, ParamError):
         raise
     except ValueError as exc:  # a setting the simulation refuses (as 'run' reports it)

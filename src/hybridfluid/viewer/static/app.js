@@ -26,6 +26,7 @@ const state = {
   colourBy: 'speed',
   frameColour: null, // {mode, lo, hi} of the latest frame
   blowup: null,
+  recording: null, // {active, path, lines}: the session file being written, or the last one
   lastError: null,
   latencyMs: null,
 };
@@ -51,6 +52,30 @@ function showBlowup(msg) {
 function hideBlowup() {
   state.blowup = null;
   $('blowup').hidden = true;
+}
+
+/** The recording indicator: '● REC file' while recording, 'session saved: path' after. */
+function showRecording(rec, { announce = false } = {}) {
+  state.recording = rec ? { active: !!rec.active, path: rec.path ?? null, lines: rec.lines ?? 0 } : null;
+  const el = $('rec');
+  const text = $('rec-text');
+  if (!rec || (!rec.active && !rec.path)) {
+    el.hidden = true;
+    return;
+  }
+  el.hidden = false;
+  el.classList.toggle('active', !!rec.active);
+  el.title = rec.path ?? '';
+  if (rec.active) {
+    text.textContent = `● REC ${rec.path ?? ''}`;
+  } else {
+    text.textContent = `session saved: ${rec.path}`;
+    if (announce) {
+      showMessage(`Session saved: ${rec.path} — replay it with: hybridfluid replay ${rec.path}`,
+        { level: 'info', ms: 15000 });
+    }
+  }
+  panel.setRecording(!!rec.active);
 }
 
 // --- the view ------------------------------------------------------------------------------
@@ -84,6 +109,7 @@ const panel = new Panel({
     if (id != null) sceneRequests.add(id);
   },
   control: (action) => send({ type: 'control', action }),
+  record: (action) => send({ type: 'record', action }, { withId: true }),
   particleSize: (f) => view?.setParticleSize(f),
 });
 
@@ -148,6 +174,7 @@ function onEvent(msg) {
       view?.setInset(panel.gui.domElement.getBoundingClientRect().width + 20);
       applyScene(msg.scene);
       hideBlowup();
+      showRecording(msg.recording);
       // this client's colouring: keep the page's choice across reconnects
       send({ type: 'view', colour_by: state.colourBy });
       break;
@@ -169,6 +196,10 @@ function onEvent(msg) {
         panel.setRunning(state.running);
       }
       if (state.running && state.blowup) hideBlowup();
+      break;
+    case 'recording':
+      if (msg.error) showMessage(msg.error, { level: 'warn', ms: 15000 });
+      showRecording(msg, { announce: !msg.active });
       break;
     case 'blowup':
       state.running = false;
@@ -332,6 +363,7 @@ window.hf = {
     colourBy: state.colourBy,
     frameColourMode: state.frameColour?.mode ?? null,
     blowup: state.blowup,
+    recording: state.recording,
     lastError: state.lastError,
     drawFps: drawFps(),
     pushes: pointer?.pushes ?? 0,

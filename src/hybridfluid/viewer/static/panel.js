@@ -150,7 +150,7 @@ function addNumberRow(folder, name, { low, high, log, get, set }) {
 export class Panel {
   /**
    * actions: setParams(partial) -> id|null, view(mode), loadScene(name, particles|null),
-   * control(action), particleSize(factor).
+   * control(action), record(action), particleSize(factor).
    */
   constructor(actions) {
     this.actions = actions;
@@ -163,6 +163,7 @@ export class Panel {
     this.pendingIds = new Map(); // set_params id -> names, to undo a refused change
     this.view = { particleSize: 1.0, colourBy: 'speed', scene: '', particles: 20000 };
     this.running = false;
+    this.recording = false;
   }
 
   /** (Re)build everything from a welcome event. */
@@ -177,6 +178,7 @@ export class Panel {
     this.server = structuredClone(welcome.params || {});
     this.values = structuredClone(welcome.params || {});
     this.running = !!welcome.running;
+    this.recording = !!welcome.recording?.active;
 
     const gui = new GUI({ title: 'hybridfluid', width: 330 });
     gui.domElement.id = 'panel';
@@ -188,12 +190,19 @@ export class Panel {
       toggle: () => this.actions.control(this.running ? 'pause' : 'start'),
       step: () => this.actions.control('step'),
       reset: () => this.reset(),
+      record: () => this.actions.record(this.recording ? 'stop' : 'start'),
     };
     this.runButton = sim.add(buttons, 'toggle').name(this.running ? 'Pause' : 'Start');
     this.runButton.domElement.title = 'Start or pause the simulation';
     sim.add(buttons, 'step').name('Step').domElement.title = 'Advance one displayed frame (substeps steps)';
     sim.add(buttons, 'reset').name('Reset').domElement.title =
       'Back to the start of the scene; a changed particle count is applied here (reloads the scene)';
+    this.recordButton = sim.add(buttons, 'record');
+    this.recordButton.domElement.dataset.action = 'record';
+    this.recordButton.domElement.title = 'Record a session file (the run since its last reset, '
+      + 'then every change you make) to replay it headless, at any particle count: '
+      + 'hybridfluid replay FILE --particles N --out DIR';
+    this.setRecording(this.recording);
     const scenes = (welcome.scenes || []).map((s) => (typeof s === 'string' ? s : s.name));
     this.view.scene = welcome.scene?.name ?? scenes[0] ?? '';
     this.view.particles = welcome.scene?.particles ?? welcome.scene?.n ?? 20000;
@@ -394,6 +403,12 @@ export class Panel {
   setRunning(running) {
     this.running = !!running;
     this.runButton?.name(this.running ? 'Pause' : 'Start');
+  }
+
+  setRecording(active) {
+    this.recording = !!active;
+    this.recordButton?.name(this.recording ? '■ Stop recording' : '● Record');
+    this.recordButton?.domElement.classList.toggle('recording', this.recording);
   }
 
   setColourBy(mode) {
