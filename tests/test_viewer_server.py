@@ -495,9 +495,18 @@ def test_pause_step_reset(static_dir: Path) -> None:
             assert runner.sim.steps == steps1 + runner.sim.params.substeps  # still paused
             await acked(ws, "control", "r", action="reset")
             assert (runner.sim.time, runner.sim.steps) == (0.0, 0)
-            scene = await next_event(ws, "scene")
+            # the scene event and the reset state's frame, in whichever order they come (the
+            # events and the latest-wins frames travel by separate queues)
+            scene, frame = None, None
+            deadline = time.monotonic() + TIMEOUT
+            while scene is None or frame is None:
+                msg = await receive(ws, max(0.01, deadline - time.monotonic()))
+                if msg.type == aiohttp.WSMsgType.BINARY:
+                    decoded = protocol.decode_frame(msg.data)
+                    frame = decoded if decoded.time == 0.0 else frame
+                elif json.loads(msg.data)["type"] == "scene":
+                    scene = json.loads(msg.data)
             assert scene["scene"]["n"] == runner.sim.n and scene["running"] is False
-            assert (await next_frame(ws, where=lambda f: f.time == 0.0)).time == 0.0
             await acked(ws, "control", "g", action="start")
             assert runner.running is True
             await next_frame(ws, where=lambda f: f.time > 0)
