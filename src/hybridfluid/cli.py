@@ -34,6 +34,7 @@ from types import FrameType
 from typing import Any, NoReturn
 
 from . import __version__
+from .backends import resolve_backend
 from .params import (
     PARAM_SPECS,
     ParamError,
@@ -216,7 +217,11 @@ def build_parser() -> argparse.ArgumentParser:
         "last frame only)",
     )
     run.add_argument(
-        "--backend", choices=BACKENDS, default="numba", help="compute backend (default numba)"
+        "--backend",
+        choices=("auto", *BACKENDS),
+        default="auto",
+        help="compute backend: numba (CPU), warp (NVIDIA Warp: CUDA GPU, else its CPU device, "
+        "for tests), auto (default: warp where a CUDA GPU and warp-lang are present, else numba)",
     )
     run.add_argument(
         "--precision",
@@ -427,6 +432,12 @@ def build_parser() -> argparse.ArgumentParser:
         dest="overrides",
         help="override a scene key or parameter, as for 'run' (kept when the page loads "
         "another scene); repeatable",
+    )
+    view.add_argument(
+        "--backend",
+        choices=("auto", *BACKENDS),
+        default="auto",
+        help="compute backend, as for 'run' (default auto: warp on a CUDA GPU, else numba)",
     )
     view.add_argument(
         "--record-dir",
@@ -767,6 +778,7 @@ class _RunRecord:
             where = f"{out} ({self.frames} frame(s))"
         rows = [
             ("particles", f"{sim.n:,}"),
+            ("backend", sim.backend_name),
             ("steps", f"{sim.steps:,}"),
             ("simulated time", f"{sim.time:.4g} s"),
             ("wall time", f"{self.wall_seconds:.3g} s (stepping {sim.wall_seconds:.3g} s)"),
@@ -804,7 +816,7 @@ def _cmd_run(args: argparse.Namespace, argv: Sequence[str]) -> int:
         scene_source, overrides = args.scene, parse_overrides(args.overrides)
     try:
         scene = load_scene(scene_source, **overrides)
-        sim = Simulation(scene, backend=args.backend, precision=args.precision)
+        sim = Simulation(scene, backend=resolve_backend(args.backend), precision=args.precision)
     except (SceneError, ParamError, ValueError) as exc:
         raise UserError(str(exc)) from None
     if args.seconds is None and args.steps is None:
@@ -997,7 +1009,7 @@ class _Outputs:
         from .io.frames import Frame
 
         sim = self.sim
-        st = sim.state
+        st = sim.read_state()
         try:
             index = self.writer.write(sim.time, st.x, st.v, st.rho, st.p)
         except ValueError as exc:
@@ -1349,6 +1361,7 @@ def _cmd_view(args: argparse.Namespace, argv: Sequence[str]) -> int:
             open_browser=not args.no_browser,
             overrides=overrides,
             record_dir=args.record_dir,
+            backend=resolve_backend(args.backend),
         )
     except server.ViewerError as exc:  # no free port, an address it cannot bind, ...
         raise UserError(str(exc)) from None

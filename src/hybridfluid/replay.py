@@ -420,7 +420,7 @@ class _Run:
         if self.writer is None:
             self.writer = FrameWriter(self.out, vtk=not self.args.no_vtk)
             self.write_manifest()
-        st = sim.state
+        st = sim.read_state()
         try:
             self.writer.write(sim.time, st.x, st.v, st.rho, st.p)
         except ValueError as exc:

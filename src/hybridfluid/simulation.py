@@ -108,7 +108,30 @@ class Simulation:
     @property
     def state(self) -> ParticleState:
         """The particles: ``state.x`` (N,3), ``state.v`` (N,3), ``state.rho``, ``state.p``;
-        NumPy views, in stable particle order, valid across steps."""
+        NumPy views, in stable particle order, valid across steps. (With a device-resident
+        backend, ``warp``, the arrays are refreshed when this property is read, and what is
+        written through them is uploaded at the next step: read ``sim.state`` again after
+        stepping.)"""
+        with self._lock:
+            return self._host_state(writable=True)
+
+    def read_state(self) -> ParticleState:
+        """:attr:`state` for reading only (frames, the viewer, digests): the same arrays,
+        but a device-resident backend does not upload them again at the next step, so a
+        frame costs one device-to-host copy and no copy back. Do not write through it."""
+        with self._lock:
+            return self._host_state(writable=False)
+
+    def _host_state(self, *, writable: bool) -> ParticleState:
+        """The particles on the host, current. A device-resident backend keeps the state
+        on its device between steps and copies it back only when it is read (here);
+        ``writable`` (handed out, or about to be written) makes the host copy the master
+        until the next step, which uploads it."""
+        b = self._backend
+        if getattr(b, "resident", False):
+            b.download(self._state)
+            if writable:
+                b.host_changed()
         return self._state
 
     @property
@@ -158,6 +181,8 @@ class Simulation:
             self._lo = np.array(self.scene.domain_lo, dtype=np.float64)
             self._hi = np.array(self.scene.domain_hi, dtype=np.float64)
             self._backend = make_backend(self.backend_name, self._state.n, dtype)
+            if getattr(self._backend, "resident", False):  # its host mirror (pinned on CUDA)
+                self._state = self._backend.adopt_state(self._state)
             self._solver = SOLVERS[self._params.solver](self._backend, self._params)
             self._time = 0.0
             self._steps = 0
@@ -176,7 +201,7 @@ class Simulation:
         with self._lock:
             if self._pushes:
                 raise RuntimeError("checkpoint with pointer pushes pending: step first")
-            st = self._state
+            st = self._host_state(writable=False)
             changed = {
                 name: getattr(self._params, name)
                 for name in PARAM_SPECS
@@ -206,7 +231,7 @@ class Simulation:
             self.reset()
             if checkpoint["params"]:
                 self.set_params(**checkpoint["params"])
-            st = self._state
+            st = self._host_state(writable=True)
             for name in ("pos", "vel", "rho", "p"):
                 getattr(st, name)[...] = checkpoint[name]
             self._time = float(checkpoint["time"])
@@ -226,7 +251,7 @@ class Simulation:
                 )
         with self._lock:
             new = self._params.replace(**live)
-            vel = self._state.vel.astype(np.float64)
+            vel = self._host_state(writable=False).vel.astype(np.float64)
             vmax = float(np.sqrt((vel * vel).sum(axis=0).max()))
             _check_combination(new, self.spacing, self._box_diagonal, vmax)
             for name in live:
@@ -357,7 +382,9 @@ class Simulation:
         """Compression error (mean, max) of max(rho/rho0 - 1, 0) over the particles, as a
         fraction (0.01 = 1 %). Only compression counts: particles at a free surface have
         fewer neighbours and read low density without any error in the flow."""
-        ratio = self._state.rho.astype(np.float64) / self._params.rest_density - 1.0
+        with self._lock:
+            rho = self._host_state(writable=False).rho.astype(np.float64)
+        ratio = rho / self._params.rest_density - 1.0
         err = np.clip(ratio, 0.0, None)
         return float(err.mean()), float(err.max())
 
@@ -371,8 +398,10 @@ class Simulation:
         perm, cell, tmp, by_id = (np.zeros(n, dtype=np.int64) for _ in range(4))
         ids = np.arange(n, dtype=np.int64)
         fill = np.zeros(g.n_cells, np.uint32)
-        counting_sort(self._state.pos, ids, g, start, perm, cell, tmp, fill, by_id)
-        pos = np.ascontiguousarray(self._state.pos[:, perm])
+        with self._lock:
+            pos = self._host_state(writable=False).pos
+        counting_sort(pos, ids, g, start, perm, cell, tmp, fill, by_id)
+        pos = np.ascontiguousarray(pos[:, perm])
         pi, _ = neighbour_pairs(pos, g, start, cell, self._params.smoothing_length**2)
         return len(pi) / n
 

@@ -457,7 +457,7 @@ class SimRunner:
             end_step=sim.steps,
             end_t=sim.time,
             outcome=outcome,
-            digest=state_digest(sim.state) if outcome == "ok" else None,
+            digest=state_digest(sim.read_state()) if outcome == "ok" else None,
         )
 
     def _blow_up(self, message: str, *, cause: str, step: int, time: float) -> None:
@@ -472,7 +472,7 @@ class SimRunner:
         """Encode the current state for every colour mode in use and make it the newest
         frame; a state with NaN/inf in it is never published (it counts as a blow-up)."""
         sim = self.sim
-        st = sim.state
+        st = sim.read_state()
         if not all(np.isfinite(a).all() for a in (st.pos, st.vel, st.rho, st.p)):
             self._blow_up(
                 f"simulation blew up at step {sim.steps}, t = {sim.time:.4g} s: the state "
@@ -502,7 +502,7 @@ class SimRunner:
 
     def _encode(self, mode: str, seq: int) -> bytes:
         sim = self.sim
-        st = sim.state
+        st = sim.read_state()
         lo, hi = sim.domain
         colour = protocol.colour_scalar(mode, st.v, st.rho, st.p)
         return protocol.encode_frame(

@@ -611,11 +611,12 @@ def serve(
     static_dir: Path | str = STATIC_DIR,
     say: Callable[[str], None] | None = None,
     record_dir: Path | str = DEFAULT_RECORD_DIR,
+    backend: str = "numba",
 ) -> None:
     """Serve ``scene`` (a name, path or Scene, with ``overrides``) until Ctrl-C or SIGTERM,
     then shut down cleanly (runner thread stopped, sockets closed, port freed, a recording
     in progress finished) and return. The page's Record button writes sessions to
-    ``record_dir`` (default ./sessions).
+    ``record_dir`` (default ./sessions). ``backend``: the compute backend by name.
 
     Prints the URL with the token (``say``, default: stdout) and opens it in the browser
     unless ``open_browser`` is false. A scene problem raises SceneError/ParamError (the
@@ -624,7 +625,7 @@ def serve(
     """
     say = say or (lambda line: print(line, flush=True))
     try:
-        runner = SimRunner(scene, overrides=overrides, record_dir=record_dir)
+        runner = SimRunner(scene, overrides=overrides, record_dir=record_dir, backend=backend)
     except (SceneError, ParamError):
         raise
     except ValueError as exc:  # a setting the simulation refuses (as 'run' reports it)
@@ -669,7 +670,8 @@ async def _serve(
                 f"machines (there: http://<this machine>:{bound}/?token=...); anyone with the "
                 f"token can steer the simulation, and the connection is not encrypted"
             )
-        say(f"hybridfluid view: {info['name']} ({info['n']:,} particles)")
+        backend = runner.sim.backend_name
+        say(f"hybridfluid view: {info['name']} ({info['n']:,} particles, {backend} backend)")
         say(f"  open {server.url}")
         say("  Ctrl-C to stop")
         if open_browser:
