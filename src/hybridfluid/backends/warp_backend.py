@@ -31,7 +31,8 @@ host :class:`~hybridfluid.state.ParticleState` is a mirror:
   the host one while it is the master), so they never move the state across.
 
 So a script that steps and reads ``sim.state`` every frame pays one copy each way per
-frame (the state read back, the handed-out state uploaded), and a run that steps many
+frame (the state read back, the handed-out state uploaded); ``sim.read_state()`` (what
+frames, the viewer and session digests use) pays the copy back only; a run that steps many
 frames between reads pays nothing in between. Write through a ``sim.state`` fetched since
 the last step: arrays fetched before it are neither refreshed nor uploaded again.
 
