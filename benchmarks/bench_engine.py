@@ -9,27 +9,13 @@ from __future__ import annotations
 import argparse
 import sys
 
-from hybridfluid.bench import format_table, run_engine_bench
-
-
-def _sizes(text: str) -> tuple[int, ...]:
-    """'10000,50000' or '10k,50k' -> (10000, 50000)."""
-    out = []
-    for part in text.split(","):
-        part = part.strip().lower()
-        scale = 1
-        if part.endswith("k"):
-            part, scale = part[:-1], 1000
-        elif part.endswith("m"):
-            part, scale = part[:-1], 1_000_000
-        out.append(int(float(part) * scale))
-    return tuple(out)
+from hybridfluid.bench import format_table, parse_sizes, run_engine_bench
 
 
 def main(argv: list[str] | None = None) -> int:
     """Run the benchmark and print its table."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--sizes", type=_sizes, default=(10_000, 50_000, 100_000))
+    ap.add_argument("--sizes", type=parse_sizes, default=(10_000, 50_000, 100_000))
     ap.add_argument("--seconds", type=float, default=3.0, help="timed seconds per size")
     ap.add_argument("--precision", choices=("f32", "f64"), default="f32")
     ap.add_argument("--scene", default="dam_break")

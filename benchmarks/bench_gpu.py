@@ -58,16 +58,6 @@ STAGES = (
 )
 
 
-def _sizes(text: str) -> list[int]:
-    """'100k,1M,4e6' -> [100000, 1000000, 4000000]."""
-    out = []
-    for part in text.split(","):
-        part = part.strip().lower()
-        scale = {"k": 1e3, "m": 1e6}.get(part[-1:], 1.0)
-        out.append(int(float(part.rstrip("km")) * scale))
-    return out
-
-
 def _time_steps(sim, wp, device, seconds: float, chunk: int) -> tuple[int, float]:
     """Substeps in chunks until ``seconds`` of wall time: (substeps, wall seconds)."""
     wp.synchronize_device(device)
@@ -152,6 +142,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cpu", action="store_true", help="smoke run on Warp's CPU device")
     ap.add_argument("--json", default=None, help="write the rows to this file")
     args = ap.parse_args(argv)
+    from hybridfluid.bench import parse_sizes
 
     try:
         import warp as wp
@@ -163,7 +154,7 @@ def main(argv: list[str] | None = None) -> int:
     wp.init()
     if args.cpu:
         os.environ["HYBRIDFLUID_WARP_DEVICE"] = "cpu"
-        sizes = _sizes(args.sizes or "2k")
+        sizes = list(parse_sizes(args.sizes or "2k"))
         args.seconds = min(args.seconds, 1.0)
         args.chunk = min(args.chunk, 2)
         args.warmup = min(args.warmup, 2)
@@ -174,7 +165,7 @@ def main(argv: list[str] | None = None) -> int:
         )
         return 0
     else:
-        sizes = _sizes(args.sizes or "100k,1M,4M")
+        sizes = list(parse_sizes(args.sizes or "100k,1M,4M"))
         dev = wp.get_device("cuda")
         print(f"device: {dev.name} ({dev.arch}), warp {wp.__version__}", flush=True)
     rows = []

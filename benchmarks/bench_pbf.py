@@ -31,20 +31,10 @@ import time
 import numpy as np
 
 import hybridfluid as hf
-from hybridfluid.bench import QUIET, _timed_chunk
+from hybridfluid.bench import QUIET, parse_sizes, timed_chunk
 from hybridfluid.scenes import scene_from_dict
 
 CHUNK_SECONDS = 0.25
-
-
-def _sizes(text: str) -> tuple[int, ...]:
-    """'20000,50000' or '20k,50k' -> (20000, 50000)."""
-    out = []
-    for part in text.split(","):
-        part = part.strip().lower()
-        scale = 1000 if part.endswith("k") else 1
-        out.append(int(float(part.rstrip("k")) * scale))
-    return tuple(out)
 
 
 def bench_dam_break(n: int, surge: float, settle: float, seconds: float) -> dict:
@@ -67,7 +57,7 @@ def bench_dam_break(n: int, surge: float, settle: float, seconds: float) -> dict
     while time.perf_counter() < t_end or len(chunks) < 3:
         k = max(1, round(CHUNK_SECONDS / per_step))
         t_sim = sim.time
-        w, foreign = _timed_chunk(sim, k)
+        w, foreign = timed_chunk(sim, k)
         chunks.append((w, sim.time - t_sim, k, foreign, sim.density_error()))
         per_step = min(per_step, w / k)
     quiet = [c for c in chunks if c[3] < QUIET]
@@ -111,7 +101,7 @@ def settled_pool_rms(n: int) -> tuple[int, float]:
 def main(argv: list[str] | None = None) -> int:
     """Run the benchmark and print its table."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--sizes", type=_sizes, default=(20_000, 50_000))
+    ap.add_argument("--sizes", type=parse_sizes, default=(20_000, 50_000))
     ap.add_argument("--surge", type=float, default=2.0, help="simulated s of the collapse")
     ap.add_argument("--settle", type=float, default=6.0, help="simulated s before timing")
     ap.add_argument("--seconds", type=float, default=3.0, help="timed wall s once settled")

@@ -476,7 +476,7 @@ def peer_worker(req_fd: int, rep_fd: int) -> int:
     """The child's loop: one JSON request per line in, one reply per line out."""
     import pysplishsplash as sph  # a crash here ends the process: the parent says so
 
-    from hybridfluid.bench import _timed_chunk
+    from hybridfluid.bench import timed_chunk
 
     requests = os.fdopen(req_fd, "r", encoding="utf-8")
     replies = os.fdopen(rep_fd, "w", encoding="utf-8")
@@ -496,7 +496,7 @@ def peer_worker(req_fd: int, rep_fd: int) -> int:
                 peer.step(msg["k"])
                 reply = {"wall": time.perf_counter() - t0}
             elif cmd == "chunk":
-                wall, foreign = _timed_chunk(peer, msg["k"])
+                wall, foreign = timed_chunk(peer, msg["k"])
                 reply = {"wall": wall, "foreign": foreign}
             elif cmd == "stats":
                 reply = peer.stats(msg["lo"], msg["hi"], msg["rest_density"])
@@ -573,7 +573,7 @@ def bench_size(
     import numpy as np
 
     import hybridfluid as hf
-    from hybridfluid.bench import WARMUP_STEPS, _timed_chunk
+    from hybridfluid.bench import WARMUP_STEPS, timed_chunk
 
     scene, dt = hybrid_scene(n, cfl=cfl)
     sim = hf.Simulation(scene)
@@ -619,7 +619,7 @@ def bench_size(
             ks.append(k)
             for code in ("hybrid", "peer") if rounds % 2 == 0 else ("peer", "hybrid"):
                 if code == "hybrid":
-                    wall, foreign = _timed_chunk(sim, k)
+                    wall, foreign = timed_chunk(sim, k)
                     samples_h.append((wall / k, foreign))
                     timed_h += wall
                     per_h = min(per_h, wall / k)
@@ -749,32 +749,20 @@ def format_table(results: list[tuple[Matched, CodeRow, CodeRow, dict[str, Any]]]
     return "\n".join(lines)
 
 
-def _sizes(text: str) -> tuple[int, ...]:
-    """'10000,30000' or '10k,30k' -> (10000, 30000)."""
-    out = []
-    for part in text.split(","):
-        part = part.strip().lower()
-        scale = 1
-        if part.endswith("k"):
-            part, scale = part[:-1], 1000
-        elif part.endswith("m"):
-            part, scale = part[:-1], 1_000_000
-        out.append(int(float(part) * scale))
-    return tuple(out)
-
-
 def main(argv: list[str] | None = None) -> int:
     """Run the comparison and print its table."""
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["--peer-worker"]:
         return peer_worker(int(argv[1]), int(argv[2]))
+    from hybridfluid.bench import parse_sizes  # not in the peer's process: no Numba there
+
     ap = argparse.ArgumentParser(
         description=__doc__.split("\n\n")[0].replace("\n", " "),
         epilog=INSTALL_HINT,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     ap.add_argument(
-        "--sizes", type=_sizes, default=(10_000, 30_000, 100_000), help="default 10k,30k,100k"
+        "--sizes", type=parse_sizes, default=(10_000, 30_000, 100_000), help="default 10k,30k,100k"
     )
     ap.add_argument(
         "--seconds",

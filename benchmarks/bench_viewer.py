@@ -63,6 +63,7 @@ import aiohttp
 import numpy as np
 
 from hybridfluid import Simulation, load_scene
+from hybridfluid.bench import parse_sizes
 from hybridfluid.cli import parse_overrides
 from hybridfluid.viewer import protocol
 from hybridfluid.viewer.runner import SimRunner
@@ -323,22 +324,10 @@ def format_table(rows: list[Row]) -> str:
     return "\n".join(lines)
 
 
-def _sizes(text: str) -> tuple[int, ...]:
-    """'20000,50000' or '20k,50k' -> (20000, 50000)."""
-    out = []
-    for part in text.split(","):
-        part = part.strip().lower()
-        scale = 1
-        if part.endswith("k"):
-            part, scale = part[:-1], 1000
-        out.append(int(float(part) * scale))
-    return tuple(out)
-
-
 def main(argv: list[str] | None = None) -> int:
     """Run the benchmark and print its table."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--sizes", type=_sizes, default=(20_000, 50_000))
+    ap.add_argument("--sizes", type=parse_sizes, default=(20_000, 50_000))
     ap.add_argument("--seconds", type=float, default=5.0, help="timed seconds of streaming")
     ap.add_argument("--trials", type=int, default=7, help="push latency trials per size")
     ap.add_argument("--scene", default="dam_break")

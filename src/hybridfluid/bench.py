@@ -11,6 +11,7 @@ when none qualify (``foreign_load`` then says how loaded they were).
 
 from __future__ import annotations
 
+import math
 import os
 import statistics
 import time
@@ -65,7 +66,7 @@ def _own_cpu() -> float:
     return t.user + t.system
 
 
-def _timed_chunk(sim, k: int) -> tuple[float, float]:
+def timed_chunk(sim, k: int) -> tuple[float, float]:
     """Run ``k`` substeps; returns (wall seconds, foreign load fraction)."""
     busy0, total0 = _machine_cpu()
     own0 = _own_cpu()
@@ -111,7 +112,7 @@ def _bench_one(
         # sized from the fastest step seen so far: a loaded warm-up must not shrink the
         # chunks below what /proc/stat's 10 ms ticks can resolve
         k = max(1, round(CHUNK_SECONDS / max(per_step, 1e-9)))
-        wall, foreign = _timed_chunk(sim, k)
+        wall, foreign = timed_chunk(sim, k)
         chunks.append((wall / k, foreign))
         sizes.append(k)
         steps += k
@@ -183,3 +184,23 @@ def format_table(rows: Sequence[BenchRow]) -> str:
     lines.append("  ".join("-" * w for w in widths))
     lines += ["  ".join(c.rjust(w) for c, w in zip(b, widths, strict=True)) for b in body]
     return "\n".join(lines)
+
+
+def parse_sizes(text: str) -> tuple[int, ...]:
+    """Particle counts from ``'10000,50000'`` or ``'10k,1m'`` (k: thousands, m: millions);
+    ``ValueError`` naming the text for anything else."""
+    out = []
+    for part in text.split(","):
+        word = part.strip().lower().replace("_", "")
+        scale = {"k": 1_000, "m": 1_000_000}.get(word[-1:], 1)
+        try:
+            number = float(word[:-1] if scale > 1 else word) * scale
+        except ValueError:
+            number = math.nan
+        if not (math.isfinite(number) and number.is_integer() and number >= 1):
+            raise ValueError(
+                f"{text!r}: expected particle counts >= 1 separated by commas, e.g. "
+                f"10000,50000 or 10k,50k"
+            )
+        out.append(int(number))
+    return tuple(out)

@@ -583,37 +583,14 @@ def _check_run_args(args: argparse.Namespace) -> None:
 
 
 def _prepare_out_dir(out: Path, overwrite: bool) -> None:
-    """Create the output folder; refuse one that holds a run unless ``overwrite``, in which
-    case that run's files (only those) are removed first."""
-    from .io.checkpoint import checkpoint_path
-    from .io.export import EXPORT_DIR
-    from .io.frames import FRAMES_DIR, PVD_NAME, VTK_DIR
+    """Create the output folder (:func:`hybridfluid.io.frames.prepare_run_dir`): one that
+    holds a run is refused unless ``overwrite``; raises :class:`UserError`."""
+    from .io.frames import prepare_run_dir
 
-    if out.exists() and not out.is_dir():
-        raise UserError(f"--out {str(out)!r} exists and is not a folder")
-    frames = sorted((out / FRAMES_DIR).glob("frame_*.npz")) if out.is_dir() else []
-    manifest = out / "manifest.json"
-    if (frames or manifest.exists()) and not overwrite:
-        what = f"{len(frames)} frame(s)" if frames else "manifest.json"
-        raise UserError(
-            f"--out {str(out)!r} already holds a run ({what}); choose another folder or pass "
-            f"--overwrite to replace it"
-        )
     try:
-        if overwrite:
-            # Only the files a run writes: the folder may hold the user's own files too.
-            doomed = [
-                *frames,
-                manifest,
-                out / "scene.toml",
-                out / VTK_DIR / PVD_NAME,
-                checkpoint_path(out),
-                *(out / VTK_DIR).glob("frame_*.vtu"),
-                *(out / EXPORT_DIR).glob("*/frame_*"),
-            ]
-            for path in doomed:
-                path.unlink(missing_ok=True)
-        out.mkdir(parents=True, exist_ok=True)
+        prepare_run_dir(out, overwrite)
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
     except OSError as exc:
         raise UserError(f"--out {str(out)!r}: {exc.strerror or exc}") from None
 
@@ -1285,21 +1262,14 @@ def _cmd_params(args: argparse.Namespace, argv: Sequence[str]) -> int:
 
 
 def _parse_sizes(text: str) -> tuple[int, ...]:
-    """``10000,50000`` as particle counts; raises :class:`UserError`."""
-    sizes = []
-    for part in text.split(","):
-        part = part.strip().replace("_", "")
-        try:
-            number = float(part)
-        except ValueError:
-            number = math.nan
-        if not (math.isfinite(number) and number.is_integer() and number >= 1):
-            raise UserError(
-                f"--sizes {text!r}: expected whole particle counts >= 1 separated "
-                f"by commas, e.g. 10000,50000"
-            )
-        sizes.append(int(number))
-    return tuple(sizes)
+    """``--sizes``: particle counts (``10000,50000`` or ``10k,50k``); raises
+    :class:`UserError`."""
+    from .bench import parse_sizes
+
+    try:
+        return parse_sizes(text)
+    except ValueError as exc:
+        raise UserError(f"--sizes {exc}") from None
 
 
 def _say(line: str) -> None:

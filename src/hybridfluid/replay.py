@@ -362,28 +362,14 @@ def _check_args(args: argparse.Namespace) -> Any:
 
 
 def _prepare_out(out: Path, overwrite: bool) -> None:
-    """Create the run folder; refuse one that holds a run unless ``overwrite`` (then only
-    the files a run writes are removed)."""
-    from .io.frames import FRAMES_DIR, PVD_NAME, VTK_DIR
+    """Create the run folder (:func:`hybridfluid.io.frames.prepare_run_dir`, as ``run
+    --out`` does); raises _UsageError."""
+    from .io.frames import prepare_run_dir
 
-    if out.exists() and not out.is_dir():
-        raise _UsageError(f"--out {str(out)!r} exists and is not a folder")
-    frames = sorted((out / FRAMES_DIR).glob("frame_*.npz")) if out.is_dir() else []
-    manifest = out / "manifest.json"
-    if (frames or manifest.exists()) and not overwrite:
-        what = f"{len(frames)} frame(s)" if frames else "manifest.json"
-        raise _UsageError(
-            f"--out {str(out)!r} already holds a run ({what}); choose another folder or pass "
-            f"--overwrite to replace it"
-        )
     try:
-        if overwrite:
-            doomed = [*frames, manifest, *out.glob("scene*.toml"), out / VTK_DIR / PVD_NAME]
-            if (out / VTK_DIR).is_dir():
-                doomed += (out / VTK_DIR).glob("frame_*.vtu")
-            for path in doomed:
-                path.unlink(missing_ok=True)
-        out.mkdir(parents=True, exist_ok=True)
+        prepare_run_dir(out, overwrite)
+    except ValueError as exc:
+        raise _UsageError(str(exc)) from None
     except OSError as exc:
         raise _UsageError(f"--out {str(out)!r}: {exc.strerror or exc}") from None
 

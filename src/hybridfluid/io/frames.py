@@ -35,6 +35,7 @@ __all__ = [
     "FrameWriter",
     "frame_files",
     "frame_name",
+    "prepare_run_dir",
     "read_frame",
     "read_frames",
     "remove_tmp_files",
@@ -321,3 +322,36 @@ def remove_tmp_files(folder: Path) -> None:
     for entry in os.scandir(folder):
         if is_tmp_name(entry.name) and entry.is_file():
             Path(entry.path).unlink(missing_ok=True)
+
+
+def prepare_run_dir(out: str | os.PathLike[str], overwrite: bool) -> None:
+    """Create the run folder ``out`` for a new run. One that already holds a run (frames or a
+    manifest) is refused with a ``ValueError`` unless ``overwrite``; then that run's files,
+    and only those (the folder may hold the user's own), are removed first: frames, the
+    manifest, ``scene*.toml``, the VTK files, the checkpoint, the exports' and surfaces'
+    frame files. ``OSError`` from the file system passes through."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {str(out)!r} exists and is not a folder")
+    frames = sorted((out / FRAMES_DIR).glob("frame_*.npz")) if out.is_dir() else []
+    manifest = out / "manifest.json"
+    if (frames or manifest.exists()) and not overwrite:
+        what = f"{len(frames)} frame(s)" if frames else "manifest.json"
+        raise ValueError(
+            f"--out {str(out)!r} already holds a run ({what}); choose another folder or pass "
+            f"--overwrite to replace it"
+        )
+    if overwrite:
+        doomed = [
+            *frames,
+            manifest,
+            *out.glob("scene*.toml"),
+            out / VTK_DIR / PVD_NAME,
+            out / "checkpoints" / "checkpoint.npz",
+            *(out / VTK_DIR).glob("frame_*.vtu"),
+            *out.glob("export/*/frame_*"),
+            *out.glob("surface/frame_*"),
+        ]
+        for path in doomed:
+            path.unlink(missing_ok=True)
+    out.mkdir(parents=True, exist_ok=True)
