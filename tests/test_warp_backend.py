@@ -368,6 +368,17 @@ def test_backend_names_resolve():
     assert resolve_backend("auto") == ("warp" if cuda_device_present() else "numba")
     with pytest.raises(ValueError, match="unknown backend 'cuda'"):
         resolve_backend("cuda")
+
+
+def test_auto_takes_the_gpu_for_f32_and_numba_for_f64(monkeypatch):
+    """No GPU here: the driver probe answers as on a GPU machine."""
+    import hybridfluid.backends as backends
+
+    backends.cuda_device_present.cache_clear()
+    monkeypatch.setattr(backends, "cuda_device_present", lambda: True)
+    assert resolve_backend("auto") == "warp"
+    assert resolve_backend("auto", precision="f32") == "warp"
+    assert resolve_backend("auto", precision="f64") == "numba"  # warp runs float32 only
     with pytest.raises(ValueError, match="unknown backend"):
         make_backend("taichi", 10, np.float32)
 

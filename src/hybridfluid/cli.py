@@ -793,7 +793,9 @@ def _cmd_run(args: argparse.Namespace, argv: Sequence[str]) -> int:
         scene_source, overrides = args.scene, parse_overrides(args.overrides)
     try:
         scene = load_scene(scene_source, **overrides)
-        sim = Simulation(scene, backend=resolve_backend(args.backend), precision=args.precision)
+        precision = args.precision or scene.params.get("precision")
+        backend = resolve_backend(args.backend, precision=precision)
+        sim = Simulation(scene, backend=backend, precision=args.precision)
     except (SceneError, ParamError, ValueError) as exc:
         raise UserError(str(exc)) from None
     if args.seconds is None and args.steps is None:
@@ -1331,7 +1333,7 @@ def _cmd_view(args: argparse.Namespace, argv: Sequence[str]) -> int:
             open_browser=not args.no_browser,
             overrides=overrides,
             record_dir=args.record_dir,
-            backend=resolve_backend(args.backend),
+            backend=resolve_backend(args.backend, precision=overrides.get("precision")),
         )
     except server.ViewerError as exc:  # no free port, an address it cannot bind, ...
         raise UserError(str(exc)) from None

@@ -74,11 +74,14 @@ def cuda_device_present() -> bool:
     return False
 
 
-def resolve_backend(name: str) -> str:
+def resolve_backend(name: str, *, precision: str | None = None) -> str:
     """A backend name from a requested one: ``"auto"`` is ``"warp"`` where Warp is
-    installed and a CUDA device is present, else ``"numba"``; the others are returned as
-    they are (ValueError for an unknown name)."""
+    installed and a CUDA device is present, else ``"numba"`` (also for ``precision="f64"``,
+    which the warp backend does not run); the others are returned as they are (ValueError
+    for an unknown name)."""
     if name == "auto":
+        if precision == "f64":
+            return "numba"
         return "warp" if warp_installed() and cuda_device_present() else "numba"
     if name not in BACKENDS:
         raise ValueError(f"unknown backend {name!r}: expected one of {', '.join(BACKENDS)} or auto")
