@@ -342,8 +342,8 @@ def _now() -> str:
     return datetime.now(UTC).isoformat(timespec="seconds")
 
 
-def _check_args(args: argparse.Namespace) -> Any:
-    """Refuse bad arguments before any work; returns the export module (or None)."""
+def _check_args(args: argparse.Namespace) -> str | None:
+    """Refuse bad arguments before any work; returns the export format (or None)."""
     spec = SCENE_SPECS["particles"]
     if args.particles is not None and not spec.low <= args.particles <= spec.high:
         raise _UsageError(f"--particles {args.particles}: expected {spec.range_text()}")
@@ -351,14 +351,15 @@ def _check_args(args: argparse.Namespace) -> Any:
         return None
     if args.out is None:
         raise _UsageError("--export needs --out DIR (it exports the frames written there)")
+    from .io.export import parse_formats
+
     try:
-        from .io import export
-    except ImportError as exc:
-        raise _UsageError(f"--export: the exporters are not available here ({exc})") from None
-    formats = getattr(export, "FORMATS", ())
-    if formats and args.export not in formats:
-        raise _UsageError(f"--export {args.export!r}: choose from {', '.join(formats)}")
-    return export
+        formats = parse_formats(args.export)
+    except ValueError as exc:
+        raise _UsageError(f"--export {args.export!r}: {exc}") from None
+    if len(formats) != 1:
+        raise _UsageError(f"--export {args.export!r}: one format (vtk, ply, csv or npz)")
+    return formats[0]
 
 
 def _prepare_out(out: Path, overwrite: bool) -> None:
@@ -520,9 +521,11 @@ def main(args: argparse.Namespace) -> int:
         _error(f"cannot write {out / 'manifest.json'}: {exc}")
         code = code or EXIT_FAILED
     if code == EXIT_OK and export is not None and out is not None:
+        from .io.export import export_run
+
         try:
-            done = export.export_run(out, args.export)
-            _say(f"exported {getattr(done, 'written', '?')} frame(s) as {args.export}")
+            done = export_run(out, export)
+            _say(f"exported {done.written} frame(s) as {export}")
         except (OSError, ValueError) as exc:
             _error(f"--export {args.export}: {exc}")
             code = EXIT_FAILED
