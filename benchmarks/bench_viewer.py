@@ -65,6 +65,7 @@ import numpy as np
 from hybridfluid import Simulation, load_scene
 from hybridfluid.bench import parse_sizes
 from hybridfluid.cli import parse_overrides
+from hybridfluid.render import CHROMIUM_ARGS as RENDER_CHROMIUM_ARGS
 from hybridfluid.viewer import protocol
 from hybridfluid.viewer.runner import SimRunner
 from hybridfluid.viewer.server import ServerThread, ViewerServer
@@ -75,16 +76,7 @@ SLOW = 0.5  # m/s: the particles pushed are chosen among those slower than this
 WARMUP_S = 1.0
 TRIAL_GAP_S = 0.4
 TRIAL_TIMEOUT_S = 10.0
-CHROMIUM_ARGS = [
-    "--no-sandbox",
-    "--use-gl=angle",
-    "--use-angle=swiftshader",
-    "--enable-unsafe-swiftshader",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-]
+CHROMIUM_ARGS = ["--no-sandbox", *RENDER_CHROMIUM_ARGS]  # software WebGL, as render uses
 
 
 def log(line: str) -> None:

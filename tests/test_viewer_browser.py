@@ -34,6 +34,7 @@ import aiohttp
 import numpy as np
 import pytest
 
+from hybridfluid.render import CHROMIUM_ARGS as RENDER_CHROMIUM_ARGS
 from hybridfluid.session import read_session
 from hybridfluid.viewer import protocol
 from hybridfluid.viewer.runner import SimRunner
@@ -50,16 +51,7 @@ PARTICLES = 3000
 VIEWPORT = {"width": 1280, "height": 800}
 WAIT_MS = 60_000  # per wait in the page: generous for 2 busy cores and cold kernels
 WAIT_S = WAIT_MS / 1000
-CHROMIUM_ARGS = [
-    "--no-sandbox",
-    "--use-gl=angle",
-    "--use-angle=swiftshader",
-    "--enable-unsafe-swiftshader",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-]
+CHROMIUM_ARGS = ["--no-sandbox", *RENDER_CHROMIUM_ARGS]  # software WebGL, as render uses
 BACKGROUND = (0x0D, 0x11, 0x17)  # render.js: renderer.setClearColor(0x0d1117)
 
 

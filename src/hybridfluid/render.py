@@ -80,7 +80,8 @@ STATIC_DIR = Path(__file__).parent / "viewer" / "static"
 # The page's origin: never resolved, every request to it is answered by the route below.
 PAGE_ORIGIN = "http://hybridfluid-render.invalid"
 _CONTENT_TYPES = {".html": "text/html", ".js": "text/javascript", ".css": "text/css"}
-# Software WebGL, as in the viewer's browser tests: the same pixels on every machine.
+# Software WebGL: the same pixels on every machine (the viewer's browser tests and benchmark
+# launch Chromium with these too).
 CHROMIUM_ARGS = (
     "--use-gl=angle",
     "--use-angle=swiftshader",

@@ -87,14 +87,12 @@ class NumbaBackend:
         dst = self._b if self.cur is self._a else self._a
         return self.cur.pos, self.cur.vel, self.cur.ids, dst
 
-    def bin(self, h: float, lo: np.ndarray, hi: np.ndarray) -> None:
-        """Counting-sort the particles into cells of edge >= h and reorder every array by
-        cell. The grid follows h and the box: it is rebuilt whenever either changed."""
-        self._ensure_grid(h, lo, hi)
-        src_pos, src_vel, src_ids, dst = self._source_and_destination()
+    def _sort_by_cell(self, pos: np.ndarray, ids: np.ndarray) -> None:
+        """Counting-sort rows ``pos`` (particle ids ``ids``) by cell, each cell in id order:
+        ``perm``, ``cell`` and ``start`` (see :func:`hybridfluid.grid.counting_sort`)."""
         k.counting_sort(
-            src_pos,
-            src_ids,
+            pos,
+            ids,
             self.grid,
             self.start,
             self.perm,
@@ -103,6 +101,13 @@ class NumbaBackend:
             self._fill,
             self._by_id,
         )
+
+    def bin(self, h: float, lo: np.ndarray, hi: np.ndarray) -> None:
+        """Counting-sort the particles into cells of edge >= h and reorder every array by
+        cell. The grid follows h and the box: it is rebuilt whenever either changed."""
+        self._ensure_grid(h, lo, hi)
+        src_pos, src_vel, src_ids, dst = self._source_and_destination()
+        self._sort_by_cell(src_pos, src_ids)
         k.gather(self.perm, src_pos, src_vel, src_ids, dst.pos, dst.vel, dst.ids)
         self.cur = dst
 
@@ -187,17 +192,7 @@ class NumbaBackend:
         self._ensure_grid(h, lo, hi)
         src_pos, src_vel, src_ids, dst = self._source_and_destination()
         numba_pbf.pbf_predict(src_pos, src_vel, self.f(dt), c, w.xs_src)
-        k.counting_sort(
-            w.xs_src,
-            src_ids,
-            self.grid,
-            self.start,
-            self.perm,
-            self.cell,
-            self._cell_of,
-            self._fill,
-            self._by_id,
-        )
+        self._sort_by_cell(w.xs_src, src_ids)
         numba_pbf.gather_pbf(self.perm, src_pos, src_ids, w.xs_src, c, dst.pos, dst.ids, w.xs)
         self.cur = dst
 
