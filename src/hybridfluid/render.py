@@ -43,7 +43,14 @@ from typing import Any
 import numpy as np
 
 from hybridfluid.io.atomic import atomic_path, is_tmp_name, write_atomic, write_json
-from hybridfluid.io.frames import FRAMES_DIR, Frame, frame_files, frame_name, read_frame
+from hybridfluid.io.frames import (
+    FRAMES_DIR,
+    Frame,
+    frame_files,
+    frame_name,
+    read_frame,
+    scene_spacing,
+)
 from hybridfluid.viewer.protocol import colour_scalar
 
 __all__ = [
@@ -187,15 +194,10 @@ def load_run(run_dir: str | os.PathLike[str]) -> RunInfo:
         ) from exc
     if len(lo) != 3 or len(hi) != 3 or not all(b > a for a, b in zip(lo, hi, strict=True)):
         raise RenderError(f"RUN_DIR {str(folder)!r}: scene.toml's domain {lo}..{hi} is not a box")
-    derived = scene.get("derived", {})
-    spacing = derived.get("particle_spacing")
-    if spacing is None and derived.get("smoothing_length") is not None:
-        spacing = 0.5 * float(derived["smoothing_length"])  # h = 2 spacings (scenes.resolve)
-    if spacing is None or not float(spacing) > 0:
-        raise RenderError(
-            f"RUN_DIR {str(folder)!r}: scene.toml's [derived] has no particle_spacing or "
-            "smoothing_length (the spheres' size)"
-        )
+    try:
+        spacing = scene_spacing(scene, "scene.toml")  # the spheres' size
+    except ValueError as exc:
+        raise RenderError(f"RUN_DIR {str(folder)!r}: {exc}") from None
     manifest: dict[str, Any] = {}
     manifest_path = folder / "manifest.json"
     if manifest_path.is_file():

@@ -16,6 +16,7 @@ on), and ``run.pvd`` lists only ``.vtu`` files that exist.
 
 from __future__ import annotations
 
+import math
 import os
 import re
 from dataclasses import dataclass
@@ -36,6 +37,7 @@ __all__ = [
     "frame_files",
     "frame_name",
     "prepare_run_dir",
+    "scene_spacing",
     "read_frame",
     "read_frames",
     "remove_tmp_files",
@@ -355,3 +357,28 @@ def prepare_run_dir(out: str | os.PathLike[str], overwrite: bool) -> None:
         for path in doomed:
             path.unlink(missing_ok=True)
     out.mkdir(parents=True, exist_ok=True)
+
+
+def scene_spacing(scene: dict, source: str) -> float:
+    """The initial particle spacing of a run, m, from its parsed ``scene.toml`` (``source``
+    names the file in messages): ``[derived] particle_spacing``, else ``smoothing_length`` / 2
+    from ``[derived]`` or, where the scene set it, ``[params]`` (h is derived as twice the
+    spacing). ``ValueError`` when none is there or one is not a length > 0."""
+    derived = scene.get("derived", {})
+    params = scene.get("params", {})
+    candidates = [
+        ("[derived] particle_spacing", derived.get("particle_spacing"), 1.0),
+        ("[derived] smoothing_length", derived.get("smoothing_length"), 2.0),
+        ("[params] smoothing_length", params.get("smoothing_length"), 2.0),
+    ]
+    for where, value, divisor in candidates:
+        if value is None:
+            continue
+        if (
+            isinstance(value, bool)
+            or not isinstance(value, (int, float))
+            or not (math.isfinite(value) and value > 0)
+        ):
+            raise ValueError(f"{source}: {where} = {value!r} is not a length > 0")
+        return float(value) / divisor
+    raise ValueError(f"{source} has no [derived] particle_spacing nor smoothing_length")

@@ -32,7 +32,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from hybridfluid.io.atomic import atomic_path
-from hybridfluid.io.frames import Frame, frame_name, read_frame
+from hybridfluid.io.frames import Frame, frame_name, read_frame, scene_spacing
 
 __all__ = [
     "MESH_SUFFIXES",
@@ -200,27 +200,10 @@ def _run_particle_radius(run_dir: Path) -> float:
         )
     with open(scene_path, "rb") as f:
         scene = tomllib.load(f)
-    derived = scene.get("derived", {})
-    params = scene.get("params", {})
-    candidates = [
-        ("[derived] particle_spacing", derived.get("particle_spacing"), 2.0),
-        ("[derived] smoothing_length", derived.get("smoothing_length"), 4.0),
-        ("[params] smoothing_length", params.get("smoothing_length"), 4.0),
-    ]
-    for where, value, divisor in candidates:
-        if value is None:
-            continue
-        if (
-            isinstance(value, bool)
-            or not isinstance(value, (int, float))
-            or not (math.isfinite(value) and value > 0)
-        ):
-            raise ValueError(f"{str(scene_path)!r}: {where} = {value!r} is not a length > 0")
-        return float(value) / divisor
-    raise ValueError(
-        f"{str(scene_path)!r} has no [derived] particle_spacing nor smoothing_length to take "
-        "the particle radius from; give particle_radius explicitly instead"
-    )
+    try:
+        return scene_spacing(scene, repr(str(scene_path))) / 2.0
+    except ValueError as exc:
+        raise ValueError(f"{exc}; give particle_radius explicitly instead") from None
 
 
 def _import_pysplashsurf() -> Any:
