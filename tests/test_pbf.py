@@ -62,8 +62,8 @@ def speeds(sim: hf.Simulation) -> np.ndarray:
 
 
 def test_solver_registry_and_param_declarations():
-    assert set(SOLVERS) == {"wcsph", "pbf"} and SOLVERS["pbf"] is PBF
-    assert PARAM_SPECS["solver"].choices == ("wcsph", "pbf")
+    assert set(SOLVERS) == {"wcsph", "pbf", "accurate"} and SOLVERS["pbf"] is PBF
+    assert PARAM_SPECS["solver"].choices == ("wcsph", "pbf", "accurate")
     pbf_names = {
         "pbf_iterations",
         "pbf_relaxation",
@@ -77,10 +77,15 @@ def test_solver_registry_and_param_declarations():
     for name in pbf_names:
         assert PARAM_SPECS[name].live and PARAM_SPECS[name].group == "pbf"
     for name in ("eos", "gas_constant", "sound_speed", "clamp_pressure", "viscosity"):
-        assert PARAM_SPECS[name].solver == "wcsph", name
+        assert PARAM_SPECS[name].solver == "wcsph,accurate", name
+        assert PARAM_SPECS[name].read_by("accurate") and not PARAM_SPECS[name].read_by("pbf")
+    for name in ("boundary", "viscosity_model", "artificial_alpha"):
+        assert PARAM_SPECS[name].solver == "accurate", name
     for name in ("rest_density", "smoothing_length", "gravity", "time_step", "cfl_number"):
         assert PARAM_SPECS[name].solver == "", name
-    assert all(s.solver in ("", *SOLVERS) for s in PARAM_SPECS.values())
+        assert all(PARAM_SPECS[name].read_by(s) for s in SOLVERS)
+    for spec in PARAM_SPECS.values():
+        assert spec.solver == "" or set(spec.solver.split(",")) <= set(SOLVERS), spec.name
     assert {d["name"]: d["solver"] for d in spec_dicts()}["scorr_k"] == "pbf"
 
 

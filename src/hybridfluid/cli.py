@@ -794,7 +794,9 @@ def _cmd_run(args: argparse.Namespace, argv: Sequence[str]) -> int:
     try:
         scene = load_scene(scene_source, **overrides)
         precision = args.precision or scene.params.get("precision")
-        backend = resolve_backend(args.backend, precision=precision)
+        backend = resolve_backend(
+            args.backend, precision=precision, solver=scene.params.get("solver")
+        )
         sim = Simulation(scene, backend=backend, precision=args.precision)
     except (SceneError, ParamError, ValueError) as exc:
         raise UserError(str(exc)) from None

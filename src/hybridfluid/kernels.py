@@ -1,5 +1,6 @@
 """SPH smoothing kernels of Müller, Charypar & Gross 2003 ("Particle-Based Fluid Simulation
-for Interactive Applications", SCA 2003), with their 3D normalisation.
+for Interactive Applications", SCA 2003), with their 3D normalisation, and the Wendland C2
+kernel (Wendland 1995; Dehnen & Aly 2012) of the accurate solver.
 
 ``h`` is the support radius: every kernel is zero for ``r >= h``. These NumPy versions are the
 reference that the tests check (normalisation, sign, support) and that the compiled backends
@@ -23,6 +24,9 @@ __all__ = [
     "grad_w_spiky",
     "w_spiky",
     "w_viscosity",
+    "w_wendland",
+    "grad_w_wendland",
+    "wendland_coefficient",
 ]
 
 
@@ -85,15 +89,42 @@ def lap_w_viscosity(r: np.ndarray | float, h: float) -> np.ndarray:
     return viscosity_laplacian_coefficient(h) * np.clip(h - r, 0.0, None)
 
 
-def lattice_kernel_sum(spacing: float, h: float) -> float:
-    """sum_j W_poly6(|x_j|, h) over a cubic lattice of the given spacing, the origin included:
-    the density of an interior lattice particle of unit mass. Dividing the rest density by it
-    gives the particle mass that starts the lattice at rest density."""
+def wendland_coefficient(h: float) -> float:
+    """``21 / (2 pi h^3)``: W_wendland(r) = coefficient * (1 - q)^4 (1 + 4 q), q = r/h."""
+    return 21.0 / (2.0 * math.pi * h**3)
+
+
+def w_wendland(r: np.ndarray | float, h: float) -> np.ndarray:
+    """The Wendland C2 kernel with support radius h: 21/(2 pi h^3) (1 - q)^4 (1 + 4 q) for
+    q = r/h < 1, else 0. Smooth (C2) at the origin, unlike the spiky kernel's cusp, so its
+    lattice sums are close to their continuum values: at h = 3 spacings the first moment of
+    its gradient over a cubic lattice is 1.0006 (the spiky kernel's at 2 spacings: 0.956),
+    which is what a pressure force balancing gravity needs."""
+    q = np.asarray(r, dtype=np.float64) / h
+    t = np.clip(1.0 - q, 0.0, None)
+    return wendland_coefficient(h) * t**4 * (1.0 + 4.0 * q)
+
+
+def grad_w_wendland(r_vec: np.ndarray, h: float) -> np.ndarray:
+    """gradW_wendland(r_vec, h) = -20 C q (1 - q)^3 / h * r_vec/|r| (C = 21/(2 pi h^3)),
+    i.e. -20 C (1 - q)^3 r_vec / h^2; ``r_vec`` (..., 3) points from j to i."""
+    r_vec = np.asarray(r_vec, dtype=np.float64)
+    q = np.linalg.norm(r_vec, axis=-1, keepdims=True) / h
+    t = np.clip(1.0 - q, 0.0, None)
+    return -20.0 * wendland_coefficient(h) * t**3 * r_vec / (h * h)
+
+
+def lattice_kernel_sum(spacing: float, h: float, kernel: str = "poly6") -> float:
+    """sum_j W(|x_j|, h) over a cubic lattice of the given spacing, the origin included, for
+    ``kernel`` 'poly6' (the deck's solvers) or 'wendland' (the accurate solver): the density
+    of an interior lattice particle of unit mass. Dividing the rest density by it gives the
+    particle mass that starts the lattice at rest density."""
     n = int(math.ceil(h / spacing))
     axis = np.arange(-n, n + 1, dtype=np.float64) * spacing
     gx, gy, gz = np.meshgrid(axis, axis, axis, indexing="ij")
     r = np.sqrt(gx * gx + gy * gy + gz * gz)
-    return float(w_poly6(r, h).sum())
+    w = {"poly6": w_poly6, "wendland": w_wendland}[kernel]
+    return float(w(r, h).sum())
 
 
 def lattice_gradient_sum2(spacing: float, h: float) -> float:

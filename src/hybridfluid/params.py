@@ -59,8 +59,13 @@ class ParamSpec:
     derived: str = ""
     log: bool = False  # a slider on a log scale suits ranges over several decades
     solver: str = ""
-    """The solver that reads this parameter ('wcsph', 'pbf'); "" when every solver does.
-    The viewer's panel shows only the parameters of the solver in use."""
+    """The solvers that read this parameter, comma-separated ('wcsph', 'pbf',
+    'wcsph,accurate'); "" when every solver does. The viewer's panel shows only the
+    parameters of the solver in use."""
+
+    def read_by(self, solver: str) -> bool:
+        """Whether ``solver`` reads this parameter."""
+        return not self.solver or solver in self.solver.split(",")
 
     def range_text(self) -> str:
         """The allowed values in words, for error messages and docs."""
@@ -118,14 +123,53 @@ class FluidParams:
     solver: str = _param(
         "wcsph",
         kind="choice",
-        choices=("wcsph", "pbf"),
+        choices=("wcsph", "pbf", "accurate"),
         group="solver",
         live=False,
         help="The solver: 'wcsph', weakly-compressible SPH (Müller et al. 2003 forces, an "
         "equation of state, explicit steps limited by the sound speed: ~1e-4 s at water "
         "stiffness); 'pbf', Position Based Fluids (Macklin & Müller 2013: the density "
         "constraint solved by pbf_iterations Jacobi projections per step, stable at 1/60 to "
-        "1/240 s steps). The built-in live scenes use 'pbf', the deck's scene 'wcsph'.",
+        "1/240 s steps); 'accurate', the WCSPH of the validation cases (Wendland C2 kernel, "
+        "boundary particles of Adami et al. 2012 for walls and obstacles, viscosity_model, "
+        "periodic axes; see docs/validation.md). The built-in live scenes use 'pbf', the "
+        "deck's scene 'wcsph'.",
+    )
+    boundary: str = _param(
+        "particles",
+        kind="choice",
+        choices=("particles", "walls"),
+        group="walls",
+        live=False,
+        solver="accurate",
+        help="How the accurate solver's walls act: 'particles', layers of boundary particles "
+        "beyond the walls and inside obstacles whose pressure is extrapolated from the fluid "
+        "(Adami, Hu & Adams 2012; no-slip); 'walls', the deck's wall force alone (a penalty "
+        "within h/4 of a wall, wall_stiffness and wall_damping; no obstacles).",
+    )
+    viscosity_model: str = _param(
+        "artificial",
+        kind="choice",
+        choices=("artificial", "laminar", "laplacian"),
+        group="fluid",
+        live=True,
+        solver="accurate",
+        help="The accurate solver's viscosity: 'artificial' (Monaghan 1992, strength "
+        "artificial_alpha, acting only between approaching particles: damps noise, keeps "
+        "water's low viscosity in the bulk), 'laminar' (Morris, Fox & Zhu 1997: a physical "
+        "viscosity of mu = viscosity, second-order accurate), 'laplacian' (the deck's "
+        "mu sum_j m_j (v_j - v_i)/rho_j lapW_visc).",
+    )
+    artificial_alpha: float = _param(
+        0.02,
+        low=0.0,
+        high=1.0,
+        group="fluid",
+        live=True,
+        solver="accurate",
+        help="Strength alpha of the artificial viscosity (viscosity_model = 'artificial'): "
+        "Pi_ij = -alpha (h/2) c mu_ij / rho_ij for approaching pairs; an effective kinematic "
+        "viscosity of about alpha (h/2) c / 8 (0.01 to 0.1 is usual for water).",
     )
     eos: str = _param(
         "tait",
@@ -133,7 +177,7 @@ class FluidParams:
         choices=("ideal", "tait"),
         group="fluid",
         live=True,
-        solver="wcsph",
+        solver="wcsph,accurate",
         help="Equation of state: 'ideal' p = k (rho - rho0) (the deck), "
         "'tait' p = B ((rho/rho0)^7 - 1), B = rho0 c0^2 / 7 (Becker & Teschner 2007).",
     )
@@ -155,7 +199,7 @@ class FluidParams:
         group="fluid",
         live=True,
         log=True,
-        solver="wcsph",
+        solver="wcsph,accurate",
         help="Stiffness k of the 'ideal' equation of state; higher resists compression "
         "more (a more rigid fluid) and needs a smaller time step.",
     )
@@ -167,7 +211,7 @@ class FluidParams:
         live=True,
         log=True,
         derived="10 sqrt(2 g H), H the initial height of the fluid's top above the floor",
-        solver="wcsph",
+        solver="wcsph,accurate",
         help="Speed of sound c0 of the 'tait' equation of state; ten times the top flow "
         "speed keeps density errors near 1 %.",
     )
@@ -176,7 +220,7 @@ class FluidParams:
         kind="bool",
         group="fluid",
         live=True,
-        solver="wcsph",
+        solver="wcsph,accurate",
         help="Clamp negative pressure to 0. On (the default), free-surface and wall particles, "
         "which read low density for want of neighbours, are not pulled together (tensile "
         "instability); off, the fluid is cohesive, as in the deck.",
@@ -188,9 +232,10 @@ class FluidParams:
         high=1e4,
         group="fluid",
         live=True,
-        solver="wcsph",
+        solver="wcsph,accurate",
         help="Dynamic viscosity mu of the Laplacian viscosity force "
-        "mu sum_j m_j (v_j - v_i)/rho_j lapW_ij. Higher: a thicker fluid. The default damps "
+        "mu sum_j m_j (v_j - v_i)/rho_j lapW_ij (wcsph; accurate with viscosity_model "
+        "'laplacian' or 'laminar'). Higher: a thicker fluid. The default damps "
         "the acoustic noise of explicit WCSPH at ~1e4-1e5 particles (a resting pool at 0.5 "
         "Pa s grew unstable); finer resolutions need less.",
     )
@@ -200,7 +245,8 @@ class FluidParams:
         high=10.0,
         group="fluid",
         live=True,
-        derived="2 x particle spacing (about 30 neighbours)",
+        derived="2 x particle spacing (about 30 neighbours); 3 x for solver 'accurate' "
+        "(Wendland C2, about 110)",
         help="Kernel support radius h: particles closer than h interact.",
     )
     particle_mass: float = _param(
@@ -210,7 +256,8 @@ class FluidParams:
         group="fluid",
         live=True,
         log=True,
-        derived="rest_density / (kernel sum of an interior lattice particle)",
+        derived="rest_density / (kernel sum of an interior lattice particle: poly6, or "
+        "Wendland C2 for solver 'accurate')",
         help="Mass of each particle. The derived value gives rest density in the "
         "interior of the initial lattice.",
     )
@@ -319,7 +366,7 @@ class FluidParams:
         high=10.0,
         group="walls",
         live=True,
-        solver="wcsph",
+        solver="wcsph,accurate",
         help="Wall penalty stiffness as a multiple of the fluid's own c^2/h^2: a particle "
         "closer than h/4 to a wall is pushed back with wall_stiffness c^2/h^2 (h/4 - d).",
     )
@@ -329,7 +376,7 @@ class FluidParams:
         high=4.0,
         group="walls",
         live=True,
-        solver="wcsph",
+        solver="wcsph,accurate",
         help="Damping of the wall contact as a fraction of critical damping.",
     )
     # --- pointer -------------------------------------------------------------------------
@@ -357,7 +404,7 @@ class FluidParams:
         choices=("cfl", "fixed"),
         group="time",
         live=True,
-        solver="wcsph",
+        solver="wcsph,accurate",
         help="'cfl': the largest stable step each step (at most time_step); "
         "'fixed': always time_step. (PBF always takes time_step, capped by the CFL limit.)",
     )

@@ -74,13 +74,13 @@ def cuda_device_present() -> bool:
     return False
 
 
-def resolve_backend(name: str, *, precision: str | None = None) -> str:
+def resolve_backend(name: str, *, precision: str | None = None, solver: str | None = None) -> str:
     """A backend name from a requested one: ``"auto"`` is ``"warp"`` where Warp is
     installed and a CUDA device is present, else ``"numba"`` (also for ``precision="f64"``,
-    which the warp backend does not run); the others are returned as they are (ValueError
-    for an unknown name)."""
+    which the warp backend does not run, and for ``solver="accurate"``, which runs on numba
+    only); the others are returned as they are (ValueError for an unknown name)."""
     if name == "auto":
-        if precision == "f64":
+        if precision == "f64" or solver == "accurate":
             return "numba"
         return "warp" if warp_installed() and cuda_device_present() else "numba"
     if name not in BACKENDS:

@@ -12,7 +12,8 @@ import numpy as np
 from ..grid import GridSpec, make_grid
 from ..state import ParticleState
 from . import numba_kernels as k
-from . import numba_pbf, numba_walls
+from ..grid import counting_sort
+from . import numba_accurate, numba_pbf, numba_walls
 
 __all__ = ["NumbaBackend"]
 
@@ -58,6 +59,7 @@ class NumbaBackend:
         self.cur: _Buffers | None = None
         self._state: ParticleState | None = None
         self._pbf: _PBFBuffers | None = None  # allocated by the first PBF step
+        self._bnd: _BoundaryParticles | None = None  # set by the accurate solver
 
     def f(self, value: float) -> np.floating:
         """A scalar in the state's float type (keeps float32 loops in float32)."""
@@ -178,6 +180,62 @@ class NumbaBackend:
         vmax2, bad = k.integrate(
             self.cur.pos, self.cur.vel, self.acc, self.f(dt), w, self.f(limit * limit)
         )
+        return float(vmax2), int(bad)
+
+    # --- the accurate solver (see numba_accurate) ---------------------------------------------
+
+    def set_boundary(self, positions: np.ndarray) -> None:
+        """The static boundary particles, (M, 3) m (sorted by cell at the next step)."""
+        self._bnd = _BoundaryParticles(np.asarray(positions, dtype=self.dtype), self.dtype)
+
+    def _boundary(self) -> _BoundaryParticles:
+        """The boundary particles sorted on the current grid (re-sorted when it changed)."""
+        bnd = self._bnd
+        if bnd.grid_key != self._grid_key:
+            bnd.sort(self.grid)
+            bnd.grid_key = self._grid_key
+        return bnd
+
+    def accurate_density(self, h: float, m_w: float, per: np.ndarray, size: np.ndarray) -> None:
+        """Wendland density of the sorted fluid over fluid and boundary neighbours."""
+        bnd = self._boundary()
+        numba_accurate.density(
+            self.cur.pos, self.start, self.cell, bnd.pos, bnd.start, self.grid, per, size,
+            float(h), float(m_w), self.rho, self.inv_rho,
+        )  # fmt: skip
+
+    def accurate_boundary(
+        self, h, grav, eos_tait, rest_density, stiffness, clamp, per, size
+    ) -> None:
+        """The boundary particles' pressure (p/rho^2) and no-slip velocity from the fluid."""
+        bnd = self._boundary()
+        numba_accurate.boundary_state(
+            bnd.pos, bnd.cell, self.cur.pos, self.cur.vel, self.rho, self.p, self.start,
+            self.grid, per, size, float(h), grav, bool(eos_tait), float(rest_density),
+            float(stiffness), bool(clamp), bnd.p, bnd.p_rho2, bnd.vel,
+        )  # fmt: skip
+
+    def accurate_forces(
+        self, h, m_c, model, alpha_c, mu, lap_c, grav, rest_density, per, size
+    ) -> None:
+        """Pressure, viscosity and gravity accelerations into ``acc``."""
+        bnd = self._boundary()
+        numba_accurate.forces(
+            self.cur.pos, self.cur.vel, self.inv_rho, self.p_rho2, self.start, self.cell,
+            bnd.pos, bnd.vel, bnd.p_rho2, float(rest_density), bnd.start, self.grid, per,
+            size, float(h), float(m_c), int(model), float(alpha_c), float(mu), float(lap_c),
+            grav, self.acc,
+        )  # fmt: skip
+
+    def accurate_integrate(
+        self, dt, lo, hi, per, reach, k_wall, damp, boxes, spheres, margin, limit
+    ) -> tuple[float, int]:
+        """Advance by dt (see :func:`numba_accurate.integrate`); returns (largest |v|^2,
+        count of bad particles)."""
+        vmax2, bad = numba_accurate.integrate(
+            self.cur.pos, self.cur.vel, self.acc, float(dt), lo, hi, per, float(reach),
+            float(k_wall), float(damp), boxes, spheres, float(margin), float(limit * limit),
+        )  # fmt: skip
         return float(vmax2), int(bad)
 
     # --- Position Based Fluids (see numba_pbf) ------------------------------------------------
@@ -358,6 +416,34 @@ class NumbaBackend:
                 velocity,
             )
         )
+
+
+class _BoundaryParticles:
+    """Static boundary particles: positions sorted by cell (per grid), their cell starts,
+    and the pressure and velocity the fluid gives them each substep."""
+
+    def __init__(self, positions: np.ndarray, dtype: np.dtype) -> None:
+        self.src = np.ascontiguousarray(positions.T)  # (3, M)
+        m = self.src.shape[1]
+        self.pos = self.src.copy()
+        self.cell = np.zeros(m, dtype=np.int64)
+        self.start = np.zeros(1, dtype=np.uint32)
+        self.p = np.zeros(m, dtype=dtype)
+        self.p_rho2 = np.zeros(m, dtype=dtype)
+        self.vel = np.zeros((3, m), dtype=dtype)
+        self.grid_key: tuple | None = None
+
+    def sort(self, grid: GridSpec) -> None:
+        m = self.src.shape[1]
+        self.start = np.zeros(grid.n_cells + 1, dtype=np.uint32)
+        perm = np.zeros(m, dtype=np.int64)
+        scratch = [np.zeros(m, dtype=np.int64) for _ in range(2)]
+        fill = np.zeros(grid.n_cells, dtype=np.uint32)
+        ids = np.arange(m, dtype=np.int64)
+        counting_sort(
+            self.src, ids, grid, self.start, perm, self.cell, scratch[0], fill, scratch[1]
+        )
+        self.pos = np.ascontiguousarray(self.src[:, perm])
 
 
 class _PBFBuffers:

@@ -1,7 +1,8 @@
 """Scenes: declarative TOML files, and the pure function that turns one into particles.
 
 A scene file has top-level keys (``name``, ``description``, ``particles``, ``seed``), a
-``[domain]`` table (the box), one or more ``[[fluid]]`` regions and a ``[params]`` table of
+``[domain]`` table (the box, and its ``periodic`` axes), one or more ``[[fluid]]`` regions,
+any number of ``[[obstacle]]`` solids (boxes and spheres) and a ``[params]`` table of
 :mod:`hybridfluid.params` values. Unknown keys are errors that name the key. Derived values
 (particle spacing, smoothing length, mass, sound speed, ...) are computed by
 :func:`resolve` and never written back into the scene; a run records them under
@@ -34,6 +35,7 @@ from ..params import (
 __all__ = [
     "SCENE_SPECS",
     "FluidRegion",
+    "Obstacle",
     "Resolved",
     "Scene",
     "SceneError",
@@ -72,8 +74,20 @@ SCENE_SPECS: dict[str, ParamSpec] = {
         help="Seed of the random fill ('random' regions); the same seed gives the same run.",
     ),
 }
-_TOP_KEYS = ("name", "description", "particles", "seed", "domain", "fluid", "params", "derived")
+_TOP_KEYS = (
+    "name",
+    "description",
+    "particles",
+    "seed",
+    "domain",
+    "fluid",
+    "obstacle",
+    "params",
+    "derived",
+)
 _REGION_KEYS = ("shape", "lo", "hi", "center", "radius", "fill", "velocity")
+_OBSTACLE_KEYS = ("shape", "lo", "hi", "center", "radius")
+_AXES = ("x", "y", "z")
 
 
 @dataclass(frozen=True)
@@ -110,6 +124,34 @@ class FluidRegion:
 
 
 @dataclass(frozen=True)
+class Obstacle:
+    """A static solid the fluid flows around: a box (``lo``, ``hi``) or a sphere
+    (``center``, ``radius``). The accurate solver samples it as boundary particles."""
+
+    shape: str
+    lo: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    hi: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    center: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    radius: float = 0.0
+
+    def signed_distance(self, pts: np.ndarray) -> np.ndarray:
+        """Distance of points (N, 3) from the solid's surface: negative inside."""
+        if self.shape == "sphere":
+            return np.linalg.norm(pts - np.array(self.center), axis=1) - self.radius
+        c = 0.5 * (np.array(self.lo) + np.array(self.hi))
+        half = 0.5 * (np.array(self.hi) - np.array(self.lo))
+        q = np.abs(pts - c) - half
+        outside = np.linalg.norm(np.clip(q, 0.0, None), axis=1)
+        return outside + np.minimum(q.max(axis=1), 0.0)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The obstacle as it would be written in a scene file."""
+        if self.shape == "box":
+            return {"shape": "box", "lo": list(self.lo), "hi": list(self.hi)}
+        return {"shape": "sphere", "center": list(self.center), "radius": self.radius}
+
+
+@dataclass(frozen=True)
 class Scene:
     """A scene as given (file plus overrides): nothing derived is stored here."""
 
@@ -122,6 +164,9 @@ class Scene:
     seed: int = 0
     params: dict[str, Any] = field(default_factory=dict)
     """Parameter values the scene sets; the rest take their defaults or derived values."""
+    obstacles: tuple[Obstacle, ...] = ()
+    periodic: tuple[bool, bool, bool] = (False, False, False)
+    """Axes along which the box wraps around (no walls there)."""
     source: str = ""
     """Where the scene came from: 'builtin:NAME' or a file path."""
 
@@ -148,10 +193,17 @@ class Scene:
             "description": self.description,
             "particles": self.particles,
             "seed": self.seed,
-            "domain": {"lo": list(self.domain_lo), "hi": list(self.domain_hi)},
+            "domain": self._domain_dict(),
             "fluid": [r.to_dict() for r in self.regions],
+            **({"obstacle": [o.to_dict() for o in self.obstacles]} if self.obstacles else {}),
             "params": params,
         }
+
+    def _domain_dict(self) -> dict[str, Any]:
+        d: dict[str, Any] = {"lo": list(self.domain_lo), "hi": list(self.domain_hi)}
+        if any(self.periodic):
+            d["periodic"] = [a for a, p in zip(_AXES, self.periodic, strict=True) if p]
+        return d
 
     def to_toml(self, derived: dict[str, Any] | None = None) -> str:
         """The scene as TOML; ``derived`` values go to a ``[derived]`` table, for the record
@@ -239,6 +291,53 @@ def _region(i: int, raw: Any, lo: np.ndarray, hi: np.ndarray) -> FluidRegion:
     )
 
 
+def _obstacle(i: int, raw: Any, lo: np.ndarray, hi: np.ndarray) -> Obstacle:
+    where = f"obstacle[{i}]"
+    if not isinstance(raw, dict):
+        raise SceneError(f"{where}: expected a table with shape = 'box' or 'sphere'")
+    for key in raw:
+        if key not in _OBSTACLE_KEYS:
+            raise SceneError(unknown_key_message(key, _OBSTACLE_KEYS, f"key in {where}:"))
+    shape = raw.get("shape")
+    if shape == "box":
+        for key in ("lo", "hi"):
+            if key not in raw:
+                raise SceneError(f"{where}: a box needs {key} = [x, y, z]")
+        o_lo, o_hi = _vec3(f"{where}.lo", raw["lo"]), _vec3(f"{where}.hi", raw["hi"])
+        if not np.all(np.less(o_lo, o_hi)):
+            raise SceneError(
+                f"{where}: lo {list(o_lo)} must be below hi {list(o_hi)} on every axis"
+            )
+        if np.any(np.less_equal(o_hi, lo)) or np.any(np.greater_equal(o_lo, hi)):
+            raise SceneError(
+                f"{where}: box {list(o_lo)}..{list(o_hi)} lies outside the domain "
+                f"{lo.tolist()}..{hi.tolist()}"
+            )
+        return Obstacle(shape="box", lo=o_lo, hi=o_hi)
+    if shape == "sphere":
+        if "center" not in raw or "radius" not in raw:
+            raise SceneError(f"{where}: a sphere needs center = [x, y, z] and radius")
+        center = _vec3(f"{where}.center", raw["center"])
+        radius = raw["radius"]
+        if isinstance(radius, bool) or not isinstance(radius, int | float) or not radius > 0:
+            raise SceneError(f"{where}.radius = {radius!r}: expected a number > 0 (m)")
+        if np.any(np.less(center, lo)) or np.any(np.greater(center, hi)):
+            raise SceneError(
+                f"{where}: the sphere's centre {list(center)} is outside the domain "
+                f"{lo.tolist()}..{hi.tolist()}"
+            )
+        return Obstacle(shape="sphere", center=center, radius=float(radius))
+    raise SceneError(f"{where}.shape = {shape!r}: expected 'box' or 'sphere'")
+
+
+def _periodic(raw: Any) -> tuple[bool, bool, bool]:
+    if not isinstance(raw, list) or not all(a in _AXES for a in raw) or len(set(raw)) < len(raw):
+        raise SceneError(
+            f"domain.periodic = {raw!r}: expected a list of distinct axes from 'x', 'y', 'z'"
+        )
+    return tuple(a in raw for a in _AXES)
+
+
 def scene_from_dict(data: dict[str, Any], *, source: str = "") -> Scene:
     """Build and validate a :class:`Scene` from a parsed scene file."""
     for key in data:
@@ -254,8 +353,9 @@ def scene_from_dict(data: dict[str, Any], *, source: str = "") -> Scene:
     if not isinstance(dom, dict) or "hi" not in dom:
         raise SceneError("[domain] is missing: give the box as lo = [x, y, z] and hi = [x, y, z]")
     for key in dom:
-        if key not in ("lo", "hi"):
-            raise SceneError(unknown_key_message(key, ("lo", "hi"), "key in [domain]:"))
+        if key not in ("lo", "hi", "periodic"):
+            raise SceneError(unknown_key_message(key, ("lo", "hi", "periodic"), "key in [domain]:"))
+    periodic = _periodic(dom.get("periodic", []))
     lo = np.array(_vec3("domain.lo", dom.get("lo", [0.0, 0.0, 0.0])))
     hi = np.array(_vec3("domain.hi", dom["hi"]))
     if not np.all(lo < hi):
@@ -264,6 +364,10 @@ def scene_from_dict(data: dict[str, Any], *, source: str = "") -> Scene:
     if not isinstance(raw_regions, list) or not raw_regions:
         raise SceneError("no [[fluid]] region: a scene needs at least one")
     regions = tuple(_region(i, r, lo, hi) for i, r in enumerate(raw_regions))
+    raw_obstacles = data.get("obstacle", [])
+    if not isinstance(raw_obstacles, list):
+        raise SceneError("obstacle: expected [[obstacle]] tables")
+    obstacles = tuple(_obstacle(i, o, lo, hi) for i, o in enumerate(raw_obstacles))
     raw_params = data.get("params", {})
     if not isinstance(raw_params, dict):
         raise SceneError("[params] must be a table of parameter = value")
@@ -279,6 +383,8 @@ def scene_from_dict(data: dict[str, Any], *, source: str = "") -> Scene:
         domain_hi=tuple(hi),
         regions=regions,
         params=params,
+        obstacles=obstacles,
+        periodic=periodic,
         source=source,
     )
     return scene.with_overrides(**{k: data[k] for k in ("particles", "seed") if k in data})
@@ -339,6 +445,9 @@ class Resolved:
     params: FluidParams
     derived: dict[str, Any]
     """The values that were derived (not set by the scene), by name."""
+    boundary: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    """(M, 3) float64: the boundary particles of the walls and obstacles (solver
+    'accurate' with boundary 'particles'; empty otherwise), m."""
 
 
 def _lattice_box(lo: np.ndarray, hi: np.ndarray, s: float) -> np.ndarray:
@@ -369,6 +478,88 @@ def _fill_region(r: FluidRegion, s: float, count: int, rng: np.random.Generator)
     return pts[np.linalg.norm(pts - c, axis=1) <= r.radius]
 
 
+def _axis_coords(a: float, b: float, s: float, layers: int) -> np.ndarray:
+    """The lattice coordinates of one axis: the box [a, b] cut into cells of about s (the
+    stretched spacing of :func:`_lattice_box`), ``layers`` more beyond each end."""
+    n = max(1, int(round((b - a) / s)))
+    return a + (np.arange(-layers, n + layers) + 0.5) * (b - a) / n
+
+
+def _fibonacci_sphere(center: np.ndarray, r: float, s: float) -> np.ndarray:
+    """About 4 pi r^2 / s^2 points spread evenly over a sphere (the Fibonacci lattice)."""
+    n = max(1, int(round(4.0 * math.pi * r * r / (s * s))))
+    k = np.arange(n) + 0.5
+    z = 1.0 - 2.0 * k / n
+    phi = math.pi * (3.0 - math.sqrt(5.0)) * k
+    rho = np.sqrt(np.clip(1.0 - z * z, 0.0, None))
+    return center + r * np.stack([rho * np.cos(phi), rho * np.sin(phi), z], axis=1)
+
+
+def boundary_particles(scene: Scene, s: float, h: float) -> np.ndarray:
+    """The boundary particles of a scene's walls and obstacles, (M, 3) m.
+
+    Walls: the box's lattice of spacing ~``s`` continued ceil(h/s) layers beyond each wall
+    that is not periodic (edges and corners filled), so that a fluid particle at a wall
+    finds a full neighbourhood. Obstacles: the solid's outer shell of the same depth,
+    boxes on their own stretched lattice, spheres as concentric Fibonacci shells at
+    depths s/2, 3s/2, ... below the surface (a cubic lattice cut by a sphere is a
+    staircase). Points inside an obstacle but outside the box, or inside another
+    obstacle's shell twice, are kept once.
+    """
+    layers = int(math.ceil(h / s))
+    lo, hi = np.array(scene.domain_lo), np.array(scene.domain_hi)
+    axes = [_axis_coords(lo[a], hi[a], s, 0 if scene.periodic[a] else layers) for a in range(3)]
+    grid = np.meshgrid(*axes, indexing="ij")
+    pts = np.stack([g.ravel() for g in grid], axis=1)
+    outside = np.zeros(len(pts), dtype=bool)
+    for a in range(3):
+        if not scene.periodic[a]:
+            outside |= (pts[:, a] < lo[a]) | (pts[:, a] > hi[a])
+    chunks = [pts[outside]]
+    depth = layers * s
+    for ob in scene.obstacles:
+        if ob.shape == "box":
+            o_lo, o_hi = np.array(ob.lo), np.array(ob.hi)
+            g = np.meshgrid(
+                *[_axis_coords(o_lo[a], o_hi[a], s, 0) for a in range(3)], indexing="ij"
+            )
+            cand = np.stack([c.ravel() for c in g], axis=1)
+            cand = cand[ob.signed_distance(cand) >= -depth]
+        else:
+            c = np.array(ob.center)
+            shells = [
+                _fibonacci_sphere(c, ob.radius - (k + 0.5) * s, s)
+                for k in range(layers)
+                if ob.radius - (k + 0.5) * s > 0.25 * s
+            ]
+            cand = np.concatenate(shells) if shells else c[None, :]
+        inside = np.all((cand >= lo) & (cand <= hi), axis=1)
+        chunks.append(cand[inside])
+    return np.concatenate(chunks)
+
+
+def _check_geometry(scene: Scene, params: dict[str, Any]) -> None:
+    """Obstacles and periodic axes need the accurate solver's boundary particles."""
+    wants = []
+    if scene.obstacles:
+        wants.append("obstacles")
+    if any(scene.periodic):
+        wants.append("periodic axes")
+    if not wants:
+        return
+    what = " and ".join(wants)
+    if params["solver"] != "accurate":
+        raise SceneError(
+            f"scene {scene.name!r} has {what}: they need solver = 'accurate' (boundary "
+            f"particles), not {params['solver']!r}"
+        )
+    if scene.obstacles and params["boundary"] != "particles":
+        raise SceneError(
+            f"scene {scene.name!r} has obstacles: they need boundary = 'particles', not "
+            f"{params['boundary']!r}"
+        )
+
+
 def resolve(scene: Scene) -> Resolved:
     """Particles and concrete parameters of a scene: a pure function of the scene."""
     volume = sum(r.volume for r in scene.regions)
@@ -390,6 +581,13 @@ def resolve(scene: Scene) -> Resolved:
     lo, hi = np.array(scene.domain_lo), np.array(scene.domain_hi)
     # keep lattice points that sit exactly on a wall inside the box
     positions = np.clip(positions, lo + 1e-6 * s, hi - 1e-6 * s)
+    # no fluid inside an obstacle, nor closer than half a spacing to its surface
+    keep = np.ones(len(positions), dtype=bool)
+    for ob in scene.obstacles:
+        keep &= ob.signed_distance(positions) >= 0.5 * s
+    positions, velocities = positions[keep], velocities[keep]
+    if len(positions) == 0:
+        raise SceneError(f"scene {scene.name!r}: the obstacles fill every fluid region")
 
     given = scene.params
     defaults = {name: spec.default for name, spec in PARAM_SPECS.items() if not spec.derived}
@@ -401,11 +599,14 @@ def resolve(scene: Scene) -> Resolved:
             values[name] = value
             derived[name] = value
 
+    _check_geometry(scene, values)
+    accurate = values["solver"] == "accurate"
     g = float(np.linalg.norm(values["gravity"]))
     fluid_top = float(positions[:, 1].max() + 0.5 * s - lo[1])
-    derive("smoothing_length", 2.0 * s)
+    derive("smoothing_length", (3.0 if accurate else 2.0) * s)
     h = values["smoothing_length"]
-    derive("particle_mass", values["rest_density"] / lattice_kernel_sum(s, h))
+    kernel = "wendland" if accurate else "poly6"
+    derive("particle_mass", values["rest_density"] / lattice_kernel_sum(s, h, kernel))
     derive("sound_speed", max(10.0 * math.sqrt(2.0 * g * fluid_top), 1.0))
     derive("pointer_radius", 4.0 * h)
     box_height = float(hi[1] - lo[1])
@@ -413,10 +614,16 @@ def resolve(scene: Scene) -> Resolved:
     clean = {k: _param_value(k, v) for k, v in values.items()}
     derived_clean = {k: clean[k] for k in derived}
     derived_clean["particle_spacing"] = s
+    boundary = (
+        boundary_particles(scene, s, h)
+        if accurate and values["boundary"] == "particles"
+        else np.zeros((0, 3))
+    )
     return Resolved(
         positions=positions,
         velocities=velocities,
         spacing=s,
         params=FluidParams(**clean),
         derived=derived_clean,
+        boundary=boundary,
     )

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+from .accurate import Accurate
 from .pbf import PBF
 from .timestep import PBFLimits, StepLimits, SubstepResult, pbf_step_limits, step_limits
 from .wcsph import WCSPH
 
 __all__ = [
+    "Accurate",
     "PBF",
     "PBFLimits",
     "SOLVERS",
@@ -17,5 +19,5 @@ __all__ = [
     "step_limits",
 ]
 
-SOLVERS = {"wcsph": WCSPH, "pbf": PBF}
+SOLVERS = {"wcsph": WCSPH, "pbf": PBF, "accurate": Accurate}
 """Solver classes by the name the ``solver`` parameter takes."""

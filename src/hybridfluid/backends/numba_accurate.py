@@ -1,0 +1,383 @@
+"""The accurate solver's kernels (Numba, CPU): Wendland C2 density, boundary particles of
+Adami, Hu & Adams 2012, three viscosity models, periodic axes, obstacle guards.
+
+Plain 27-cell loops over the backend's sorted cells (not the sliding windows of
+:mod:`.numba_kernels`, which are built for the deck's 2-spacing support and no wrap-around):
+this solver is for validation runs, where a larger support (3 spacings, ~110 neighbours),
+boundary particles and periodic axes matter more than the last factor of speed.
+
+Periodic axes: the grid's interior cells tile the box exactly (``make_grid``), so the cell
+left of the first interior cell is the last one, seen shifted by -L (and the cell right of
+the last is the first, shifted by +L); an axis needs at least 3 interior cells for the 27
+cells to be distinct (checked by the solver). Boundary particles beyond a wall fall into
+the edge cells (``cell_index`` clamps), where the fluid's 27-cell scans find them.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, prange
+
+from .numba_kernels import FASTMATH
+
+__all__ = [
+    "boundary_state",
+    "density",
+    "forces",
+    "integrate",
+    "VISC_ARTIFICIAL",
+    "VISC_LAMINAR",
+    "VISC_LAPLACIAN",
+]
+
+VISC_ARTIFICIAL = 0
+VISC_LAMINAR = 1
+VISC_LAPLACIAN = 2
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _neighbour_axis(i, d, n, per, length):
+    """The neighbour cell along one axis (``i`` + ``d``, padded numbering) and the shift to
+    add to its particles' coordinate: across a periodic face the far edge's cell, shifted by
+    -+ the box length."""
+    j = i + d
+    if per:
+        if j == 0:
+            return n - 2, -length
+        if j == n - 1:
+            return 1, length
+    return j, 0.0
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _cell_xyz(c, nx, ny):
+    return c % nx, (c // nx) % ny, c // (nx * ny)
+
+
+@njit(cache=True, nogil=True, parallel=True, fastmath=FASTMATH)
+def density(pos, start, cell, bpos, bstart, g, per, size, h, m_w, rho, inv_rho):
+    """rho_i = m sum_j W_wendland(|x_ij|, h) over fluid and boundary neighbours (the own term
+    included; boundary particles have the fluid's mass); also 1/rho_i. ``m_w`` = m x
+    21/(2 pi h^3)."""
+    n = pos.shape[1]
+    nx, ny, nz = g.nx, g.ny, g.nz
+    inv_h = 1.0 / h
+    for i in prange(n):
+        xi, yi, zi = pos[0, i], pos[1, i], pos[2, i]
+        ix, iy, iz = _cell_xyz(cell[i], nx, ny)
+        acc = 0.0
+        for dz in range(-1, 2):
+            jz, sz = _neighbour_axis(iz, dz, nz, per[2], size[2])
+            for dy in range(-1, 2):
+                jy, sy = _neighbour_axis(iy, dy, ny, per[1], size[1])
+                for dx in range(-1, 2):
+                    jx, sx = _neighbour_axis(ix, dx, nx, per[0], size[0])
+                    c = (jz * ny + jy) * nx + jx
+                    for j in range(start[c], start[c + 1]):
+                        rx = xi - pos[0, j] - sx
+                        ry = yi - pos[1, j] - sy
+                        rz = zi - pos[2, j] - sz
+                        q = np.sqrt(rx * rx + ry * ry + rz * rz) * inv_h
+                        if q < 1.0:
+                            t = 1.0 - q
+                            acc += t * t * t * t * (1.0 + 4.0 * q)
+                    for j in range(bstart[c], bstart[c + 1]):
+                        rx = xi - bpos[0, j] - sx
+                        ry = yi - bpos[1, j] - sy
+                        rz = zi - bpos[2, j] - sz
+                        q = np.sqrt(rx * rx + ry * ry + rz * rz) * inv_h
+                        if q < 1.0:
+                            t = 1.0 - q
+                            acc += t * t * t * t * (1.0 + 4.0 * q)
+        r = m_w * acc
+        rho[i] = r
+        inv_rho[i] = 1.0 / r
+
+
+@njit(cache=True, nogil=True, parallel=True, fastmath=FASTMATH)
+def boundary_state(
+    bpos, bcell, pos, vel, rho, p, start, g, per, size, h, grav, eos_tait, rho0, stiffness,
+    clamp, bp, bp_rho2, bvel,
+):  # fmt: skip
+    """Each boundary particle's pressure and velocity from the fluid around it (Adami et al.
+    2012, eq. 27 and 23, static walls):
+
+        p_b = (sum_f p_f W_bf + g . sum_f rho_f (x_b - x_f) W_bf) / sum_f W_bf,
+        v_b = -(sum_f v_f W_bf) / sum_f W_bf      (no slip: the wall's velocity, 0, mirrored)
+
+    and its density by the inverse equation of state, kept as p_b / rho_b^2 for the
+    pressure force. A boundary particle with no fluid near it gets p = 0, v = 0."""
+    n = bpos.shape[1]
+    nx, ny, nz = g.nx, g.ny, g.nz
+    inv_h = 1.0 / h
+    for b in prange(n):
+        xb, yb, zb = bpos[0, b], bpos[1, b], bpos[2, b]
+        ix, iy, iz = _cell_xyz(bcell[b], nx, ny)
+        sw = 0.0
+        spw = 0.0
+        srx = 0.0
+        sry = 0.0
+        srz = 0.0
+        svx = 0.0
+        svy = 0.0
+        svz = 0.0
+        for dz in range(-1, 2):
+            jz, sz = _neighbour_axis(iz, dz, nz, per[2], size[2])
+            for dy in range(-1, 2):
+                jy, sy = _neighbour_axis(iy, dy, ny, per[1], size[1])
+                for dx in range(-1, 2):
+                    jx, sx = _neighbour_axis(ix, dx, nx, per[0], size[0])
+                    c = (jz * ny + jy) * nx + jx
+                    for j in range(start[c], start[c + 1]):
+                        rx = xb - pos[0, j] - sx
+                        ry = yb - pos[1, j] - sy
+                        rz = zb - pos[2, j] - sz
+                        q = np.sqrt(rx * rx + ry * ry + rz * rz) * inv_h
+                        if q < 1.0:
+                            t = 1.0 - q
+                            w = t * t * t * t * (1.0 + 4.0 * q)
+                            sw += w
+                            spw += p[j] * w
+                            rw = rho[j] * w
+                            srx += rw * rx
+                            sry += rw * ry
+                            srz += rw * rz
+                            svx += vel[0, j] * w
+                            svy += vel[1, j] * w
+                            svz += vel[2, j] * w
+        if sw > 0.0:
+            pb = (spw + grav[0] * srx + grav[1] * sry + grav[2] * srz) / sw
+            if clamp:
+                pb = max(pb, 0.0)
+            if eos_tait:
+                ratio = max(1.0 + pb / stiffness, 1e-6)
+                rb = rho0 * ratio ** (1.0 / 7.0)
+            else:
+                rb = max(rho0 + pb / stiffness, 1e-6 * rho0)
+            bp[b] = pb
+            bp_rho2[b] = pb / (rb * rb)
+            bvel[0, b] = -svx / sw
+            bvel[1, b] = -svy / sw
+            bvel[2, b] = -svz / sw
+        else:
+            bp[b] = 0.0
+            bp_rho2[b] = 0.0
+            bvel[0, b] = 0.0
+            bvel[1, b] = 0.0
+            bvel[2, b] = 0.0
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _pair(
+    rx, ry, rz, vx, vy, vz, pri, prj, ir_i, ir_j, inv_h, h_m, model, alpha_c, mu, lap_c
+):  # fmt: skip
+    """The acceleration of particle i by neighbour j over m (pressure + viscosity):
+    r = x_i - x_j, v = v_i - v_j, pri/prj = p/rho^2, ir = 1/rho."""
+    r2 = rx * rx + ry * ry + rz * rz
+    r = np.sqrt(r2)
+    q = r * inv_h
+    if q >= 1.0 or r2 == 0.0:
+        return 0.0, 0.0, 0.0
+    t = 1.0 - q
+    # gradW = dwdr_over_r * r_vec, dW/dr / r = -20 C (1 - q)^3 / h^2 (C left to the caller)
+    f = -20.0 * t * t * t * inv_h * inv_h
+    s = -(pri + prj) * f
+    vr = vx * rx + vy * ry + vz * rz
+    eta2 = 0.01 * h_m * h_m
+    if model == VISC_ARTIFICIAL:
+        if vr < 0.0:
+            mu_ij = h_m * vr / (r2 + eta2)
+            # Pi_ij = -alpha c mu_ij / rho_bar; a_i -= m Pi_ij gradW
+            s += alpha_c * mu_ij * 2.0 / (1.0 / ir_i + 1.0 / ir_j) * f
+        return s * rx, s * ry, s * rz
+    if model == VISC_LAMINAR:
+        # Morris 1997: m (mu_i + mu_j)/(rho_i rho_j) (x_ij . gradW)/(r^2 + eta^2) v_ij
+        k = 2.0 * mu * ir_i * ir_j * (r2 * f) / (r2 + eta2)
+        return s * rx + k * vx, s * ry + k * vy, s * rz + k * vz
+    # the deck's: mu/rho_i m (v_j - v_i)/rho_j lapW_visc (the kernel with its own scale)
+    k = -mu * ir_i * ir_j * lap_c * (1.0 - q)
+    return s * rx + k * vx, s * ry + k * vy, s * rz + k * vz
+
+
+@njit(cache=True, nogil=True, parallel=True, fastmath=FASTMATH)
+def forces(
+    pos, vel, inv_rho, p_rho2, start, cell, bpos, bvel, bp_rho2, rho0, bstart, g, per,
+    size, h, m_c, model, alpha_c, mu, lap_c, grav, acc,
+):  # fmt: skip
+    """a_i = -sum_j m (p_i/rho_i^2 + p_j/rho_j^2) gradW_ij + viscosity + g over fluid and
+    boundary neighbours (a boundary particle: its extrapolated p/rho^2 and mirrored velocity,
+    1/rho0 for its density in the viscous terms). ``m_c`` = m x 21/(2 pi h^3); ``alpha_c``
+    = alpha c0; ``lap_c`` = 45/(pi h^5) / (21/(2 pi h^3)) (the deck's viscosity Laplacian
+    in units of the Wendland coefficient)."""
+    n = pos.shape[1]
+    nx, ny, nz = g.nx, g.ny, g.nz
+    inv_h = 1.0 / h
+    h_m = 0.5 * h
+    ir_b = 1.0 / rho0
+    for i in prange(n):
+        xi, yi, zi = pos[0, i], pos[1, i], pos[2, i]
+        vxi, vyi, vzi = vel[0, i], vel[1, i], vel[2, i]
+        pri = p_rho2[i]
+        iri = inv_rho[i]
+        ix, iy, iz = _cell_xyz(cell[i], nx, ny)
+        ax = 0.0
+        ay = 0.0
+        az = 0.0
+        for dz in range(-1, 2):
+            jz, sz = _neighbour_axis(iz, dz, nz, per[2], size[2])
+            for dy in range(-1, 2):
+                jy, sy = _neighbour_axis(iy, dy, ny, per[1], size[1])
+                for dx in range(-1, 2):
+                    jx, sx = _neighbour_axis(ix, dx, nx, per[0], size[0])
+                    c = (jz * ny + jy) * nx + jx
+                    for j in range(start[c], start[c + 1]):
+                        fx, fy, fz = _pair(
+                            xi - pos[0, j] - sx,
+                            yi - pos[1, j] - sy,
+                            zi - pos[2, j] - sz,
+                            vxi - vel[0, j],
+                            vyi - vel[1, j],
+                            vzi - vel[2, j],
+                            pri,
+                            p_rho2[j],
+                            iri,
+                            inv_rho[j],
+                            inv_h,
+                            h_m,
+                            model,
+                            alpha_c,
+                            mu,
+                            lap_c,
+                        )
+                        ax += fx
+                        ay += fy
+                        az += fz
+                    for j in range(bstart[c], bstart[c + 1]):
+                        fx, fy, fz = _pair(
+                            xi - bpos[0, j] - sx,
+                            yi - bpos[1, j] - sy,
+                            zi - bpos[2, j] - sz,
+                            vxi - bvel[0, j],
+                            vyi - bvel[1, j],
+                            vzi - bvel[2, j],
+                            pri,
+                            bp_rho2[j],
+                            iri,
+                            ir_b,
+                            inv_h,
+                            h_m,
+                            model,
+                            alpha_c,
+                            mu,
+                            lap_c,
+                        )
+                        ax += fx
+                        ay += fy
+                        az += fz
+        acc[0, i] = m_c * ax + grav[0]
+        acc[1, i] = m_c * ay + grav[1]
+        acc[2, i] = m_c * az + grav[2]
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _wall_penalty(xa, va, lo, hi, reach, k, damp):
+    """The deck's wall force along one axis (zero outside contact; k = 0 turns it off)."""
+    a = 0.0
+    if k > 0.0:
+        pen_lo = reach - (xa - lo)
+        if pen_lo > 0.0:
+            a += k * pen_lo - damp * min(va, 0.0)
+        pen_hi = reach - (hi - xa)
+        if pen_hi > 0.0:
+            a += -k * pen_hi - damp * max(va, 0.0)
+    return a
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _guard_obstacles(pos, vel, i, boxes, spheres, margin):
+    """A particle found inside an obstacle is put back on its surface (the nearest face of a
+    box, radially for a sphere) and loses the velocity component into it. The boundary
+    particles' pressure keeps the fluid about half a spacing off the surface; this is the
+    guarantee that nothing ever leaks through, at any speed."""
+    for o in range(boxes.shape[0]):
+        best = np.inf
+        axis = -1
+        side = 0.0
+        for a in range(3):
+            d_lo = pos[a, i] - boxes[o, a]
+            d_hi = boxes[o, 3 + a] - pos[a, i]
+            if d_lo <= 0.0 or d_hi <= 0.0:
+                axis = -2  # outside along this axis: not inside the box
+                break
+            if d_lo < best:
+                best, axis, side = d_lo, a, -1.0
+            if d_hi < best:
+                best, axis, side = d_hi, a, 1.0
+        if axis >= 0:
+            if side < 0.0:
+                pos[axis, i] = boxes[o, axis] - margin
+                vel[axis, i] = min(vel[axis, i], 0.0)
+            else:
+                pos[axis, i] = boxes[o, 3 + axis] + margin
+                vel[axis, i] = max(vel[axis, i], 0.0)
+    for o in range(spheres.shape[0]):
+        dx = pos[0, i] - spheres[o, 0]
+        dy = pos[1, i] - spheres[o, 1]
+        dz = pos[2, i] - spheres[o, 2]
+        d = np.sqrt(dx * dx + dy * dy + dz * dz)
+        rad = spheres[o, 3]
+        if d < rad:
+            if d == 0.0:
+                dx, dy, dz, d = 0.0, 1.0, 0.0, 1.0
+            nxv, nyv, nzv = dx / d, dy / d, dz / d
+            pos[0, i] = spheres[o, 0] + (rad + margin) * nxv
+            pos[1, i] = spheres[o, 1] + (rad + margin) * nyv
+            pos[2, i] = spheres[o, 2] + (rad + margin) * nzv
+            vn = vel[0, i] * nxv + vel[1, i] * nyv + vel[2, i] * nzv
+            if vn < 0.0:
+                vel[0, i] -= vn * nxv
+                vel[1, i] -= vn * nyv
+                vel[2, i] -= vn * nzv
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def integrate(
+    pos, vel, acc, dt, lo, hi, per, reach, k_wall, damp, boxes, spheres, margin, limit2
+):  # fmt: skip
+    """Symplectic Euler (v += dt a, x += dt v) with the deck's wall penalty (k_wall > 0 only
+    for boundary = 'walls'); then periodic axes wrap, the other axes clamp into the box, and
+    obstacles put back what entered them. Returns (largest |v|^2, count of particles
+    non-finite or faster than sqrt(limit2))."""
+    n = pos.shape[1]
+    vmax2 = 0.0
+    bad = 0
+    for i in prange(n):
+        for a in range(3):
+            extra = 0.0
+            if not per[a]:
+                extra = _wall_penalty(pos[a, i], vel[a, i], lo[a], hi[a], reach, k_wall, damp)
+            v = vel[a, i] + dt * (acc[a, i] + extra)
+            vel[a, i] = v
+            x = pos[a, i] + dt * v
+            if per[a]:
+                length = hi[a] - lo[a]
+                if x < lo[a]:
+                    x += length
+                elif x >= hi[a]:
+                    x -= length
+                if not (x >= lo[a] and x < hi[a]):  # moved more than a box length (or NaN)
+                    x = lo[a] + (x - lo[a]) % length
+            else:
+                if x < lo[a] + margin:
+                    x = lo[a] + margin
+                    vel[a, i] = max(vel[a, i], 0.0)
+                elif x > hi[a] - margin:
+                    x = hi[a] - margin
+                    vel[a, i] = min(vel[a, i], 0.0)
+            pos[a, i] = x
+        _guard_obstacles(pos, vel, i, boxes, spheres, margin)
+        v2 = vel[0, i] ** 2 + vel[1, i] ** 2 + vel[2, i] ** 2
+        if not (v2 <= limit2):
+            bad += 1
+        vmax2 = max(vmax2, v2)
+    return vmax2, bad

@@ -1,0 +1,200 @@
+"""The accurate weakly-compressible solver: the WCSPH of the validation cases.
+
+One substep is ``bin -> density -> pressure -> boundary -> forces -> time_step ->
+integrate``:
+
+- **kernel**: Wendland C2 with support radius h = 3 particle spacings (~110 neighbours), for
+  density and pressure gradient alike. Its lattice sums are near their continuum values
+  (first moment of the gradient 1.0006 at 3 spacings; the deck's spiky kernel at 2 spacings:
+  0.956), which a pressure field balancing gravity needs: with the deck's kernels a settled
+  column reads 1.12 rho g H at its floor.
+- **density**: summed (not integrated by the continuity equation) over fluid and boundary
+  particles, so it is a kernel average of the particles' positions at every step: no drift
+  to correct, no density diffusion (delta-SPH) needed for a smooth pressure field (the
+  validation's hydrostatic case reports the pressure noise).
+- **pressure**: the scene's equation of state (Tait by default; ``eos``), clamped at 0 where
+  ``clamp_pressure`` (free-surface particles read low density for want of neighbours).
+- **boundary**: ``boundary = 'particles'``: layers of boundary particles beyond the walls
+  and inside obstacles (Adami, Hu & Adams 2012): each step their pressure is extrapolated
+  from the fluid around them, hydrostatic part included, and their velocity mirrors the
+  fluid's (no slip). Chosen over Akinci et al. 2012 because it gives the wall the fluid's
+  own pressure field (what the hydrostatic and Poiseuille cases check: Akinci's boundary
+  volumes mirror each particle's own pressure and have no no-slip condition) and needs no
+  per-particle volume beyond the lattice's. ``boundary = 'walls'``: the deck's wall force
+  alone (a penalty within h/4 of a wall), for comparison.
+- **viscosity** by ``viscosity_model``: 'artificial' (Monaghan 1992), 'laminar' (Morris,
+  Fox & Zhu 1997), 'laplacian' (the deck's).
+- **time step**: CFL, on h/2 (the usual smoothing length of Wendland kernels):
+  ``cfl (h/2)/(c + |v|max)``, ``0.25 sqrt((h/2)/|a|max)``, ``0.125 (h/2)^2/nu`` for the
+  physical viscosities, capped by ``time_step``.
+- **integrate**: symplectic Euler; periodic axes wrap; other axes clamp into the box; a
+  particle inside an obstacle is put back on its surface (the no-leak guarantee).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..backends import numba_accurate as na
+from ..grid import make_grid
+from ..kernels import viscosity_laplacian_coefficient, wendland_coefficient
+from ..params import FluidParams, ParamError
+from .timestep import StepLimits, SubstepResult, sound_speed, wall_stiffness
+
+__all__ = ["Accurate", "Geometry", "accurate_step_limits"]
+
+_VISC = {
+    "artificial": na.VISC_ARTIFICIAL,
+    "laminar": na.VISC_LAMINAR,
+    "laplacian": na.VISC_LAPLACIAN,
+}
+
+
+class Geometry:
+    """What the accurate solver needs of the scene beyond the parameters: boundary
+    particles (M, 3), obstacles (from the scene) and periodic axes."""
+
+    def __init__(
+        self,
+        boundary: np.ndarray,
+        obstacles=(),
+        periodic=(False, False, False),
+        domain: tuple | None = None,
+    ):
+        self.domain = domain
+        """(lo, hi) of the box, to check the periodic axes' length at the start."""
+        self.boundary = np.asarray(boundary, dtype=np.float64).reshape(-1, 3)
+        boxes = [list(o.lo) + list(o.hi) for o in obstacles if o.shape == "box"]
+        spheres = [list(o.center) + [o.radius] for o in obstacles if o.shape == "sphere"]
+        self.boxes = np.array(boxes, dtype=np.float64).reshape(-1, 6)
+        self.spheres = np.array(spheres, dtype=np.float64).reshape(-1, 4)
+        self.periodic = np.array(periodic, dtype=np.bool_)
+
+
+def accurate_step_limits(params: FluidParams, vmax: float, amax: float) -> StepLimits:
+    """The accurate solver's stability limits (on h/2, see the module docstring)."""
+    hm = 0.5 * params.smoothing_length
+    cfl = params.cfl_number
+    c = sound_speed(params)
+    acoustic = cfl * hm / (c + vmax)
+    force = 0.25 * math.sqrt(hm / amax) if amax > 0 else math.inf
+    nu = params.viscosity / params.rest_density
+    physical = params.viscosity_model in ("laminar", "laplacian")
+    viscous = 0.125 * hm * hm / nu if (physical and nu > 0) else math.inf
+    k_wall = wall_stiffness(params) if params.boundary == "walls" else 0.0
+    wall = cfl / math.sqrt(k_wall) if k_wall > 0 else math.inf
+    if params.time_stepping == "fixed":
+        dt = params.time_step
+    else:
+        dt = min(params.time_step, acoustic, force, viscous, wall)
+    return StepLimits(acoustic, force, viscous, wall, params.time_step, dt)
+
+
+class Accurate:
+    """The accurate WCSPH solver over the numba backend."""
+
+    name = "accurate"
+
+    def __init__(self, backend, params: FluidParams | None = None, geometry=None) -> None:
+        if not hasattr(backend, "accurate_density"):
+            raise ParamError(
+                f"solver 'accurate' runs on the numba backend, not {backend.name!r}: use "
+                f"--backend numba"
+            )
+        self.backend = backend
+        self.geometry = geometry or Geometry(np.zeros((0, 3)))
+        backend.set_boundary(self.geometry.boundary)
+        if params is not None and self.geometry.domain is not None:
+            lo, hi = (np.asarray(v, dtype=np.float64) for v in self.geometry.domain)
+            h = params.smoothing_length
+            _check_periodic(make_grid(lo, hi, h), self.geometry.periodic, hi - lo, h)
+
+    def substep(
+        self,
+        params: FluidParams,
+        lo: np.ndarray,
+        hi: np.ndarray,
+        *,
+        vmax: float,
+        max_dt: float,
+        spacing: float,
+    ) -> SubstepResult:
+        """One substep (``spacing``: the solvers' common signature; unused here)."""
+        b = self.backend
+        geo = self.geometry
+        h = params.smoothing_length
+        m = params.particle_mass
+        rho0 = params.rest_density
+        per = geo.periodic
+        size = np.asarray(hi, dtype=np.float64) - np.asarray(lo, dtype=np.float64)
+        grav = np.array(params.gravity, dtype=np.float64)
+        b.bin(h, lo, hi)
+        _check_periodic(b.grid, per, size, h)
+        c_w = wendland_coefficient(h)
+        b.accurate_density(h, m * c_w, per, size)
+        tait = params.eos == "tait"
+        stiffness = rho0 * params.sound_speed**2 / 7.0 if tait else params.gas_constant
+        b.pressure(params.eos, rho0, stiffness, params.clamp_pressure)
+        b.accurate_boundary(h, grav, tait, rho0, stiffness, params.clamp_pressure, per, size)
+        c0 = sound_speed(params)
+        b.accurate_forces(
+            h,
+            m * c_w,
+            _VISC[params.viscosity_model],
+            params.artificial_alpha * c0,
+            params.viscosity,
+            viscosity_laplacian_coefficient(h) * h / c_w,
+            grav,
+            rho0,
+            per,
+            size,
+        )
+        limits = accurate_step_limits(params, vmax, math.sqrt(b.max_accel2()))
+        dt = min(limits.dt, max_dt)
+        walls = params.boundary == "walls"
+        k_wall = wall_stiffness(params) if walls else 0.0
+        reach = 0.25 * h
+        vmax2, bad = b.accurate_integrate(
+            dt,
+            np.asarray(lo, dtype=np.float64),
+            np.asarray(hi, dtype=np.float64),
+            per,
+            reach,
+            k_wall,
+            2.0 * params.wall_damping * math.sqrt(k_wall),
+            geo.boxes,
+            geo.spheres,
+            1e-4 * reach,
+            params.max_speed,
+        )
+        return SubstepResult(dt=dt, limits=limits, vmax=math.sqrt(vmax2), bad=bad)
+
+    @staticmethod
+    def describe(params: FluidParams) -> str:
+        """One line on the model in use."""
+        visc = params.viscosity_model
+        strength = (
+            f"alpha = {params.artificial_alpha:g}"
+            if visc == "artificial"
+            else f"mu = {params.viscosity:g} Pa s"
+        )
+        return (
+            f"accurate WCSPH, {params.eos} EOS (c = {sound_speed(params):.3g} m/s), Wendland "
+            f"h = {params.smoothing_length:.4g} m, {visc} viscosity ({strength}), boundary "
+            f"{params.boundary}"
+        )
+
+
+def _check_periodic(grid, per: np.ndarray, size: np.ndarray, h: float) -> None:
+    """A periodic axis needs 3 interior cells (edge >= h): else the 27 cells repeat one."""
+    dims = (grid.nx, grid.ny, grid.nz)
+    for a in range(3):
+        if per[a] and dims[a] - 2 < 3:
+            axis = "xyz"[a]
+            raise ParamError(
+                f"the periodic axis {axis} is {size[a]:.4g} m long: it must be at least 3 "
+                f"smoothing lengths ({3 * h:.4g} m); lengthen the domain or lower "
+                f"smoothing_length"
+            )
