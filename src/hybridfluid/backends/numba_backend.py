@@ -9,11 +9,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..grid import GridSpec, make_grid
+from ..grid import GridSpec, counting_sort, make_grid
 from ..state import ParticleState
-from . import numba_kernels as k
-from ..grid import counting_sort
 from . import numba_accurate, numba_pbf, numba_walls
+from . import numba_kernels as k
 
 __all__ = ["NumbaBackend"]
 
