@@ -457,3 +457,98 @@ def test_bad_record_message_is_refused(msg, needle) -> None:
 
 def test_record_is_listed_among_the_known_types() -> None:
     assert "record" in _refused({"type": "recrod"}, "unknown message type")
+
+
+# --- the scene object of welcome / scene ------------------------------------------------------
+
+OBSTACLE_SCENE = """
+name = "obstacles"
+particles = 300
+
+[domain]
+lo = [0.0, 0.0, 0.0]
+hi = [0.23, 0.115, 0.086]
+periodic = ["z"]
+
+[[fluid]]
+shape = "box"
+lo = [0.0, 0.0, 0.0]
+hi = [0.06, 0.08, 0.086]
+
+[[obstacle]]
+shape = "box"
+lo = [0.126, 0.0, 0.026]
+hi = [0.149, 0.034, 0.06]
+
+[[obstacle]]
+shape = "sphere"
+center = [0.09, 0.02, 0.043]
+radius = 0.014
+
+[params]
+solver = "accurate"
+"""
+
+
+def _scene_info(**kw) -> dict:
+    args = dict(
+        name="s", description="d", particles=300, n=288, lo=[0, 0, 0], hi=[1, 1, 1], spacing=0.01
+    )
+    return protocol.scene_info(**{**args, **kw})
+
+
+def test_scene_info_carries_the_obstacles_and_periodic_axes(tmp_path) -> None:
+    from hybridfluid.scenes import load_scene
+
+    path = tmp_path / "obstacles.toml"
+    path.write_text(OBSTACLE_SCENE, encoding="utf-8")
+    scene = load_scene(path)
+    info = _scene_info(
+        name=scene.name,
+        lo=scene.domain_lo,
+        hi=scene.domain_hi,
+        obstacles=scene.obstacles,
+        periodic=scene.periodic,
+    )
+    assert tuple(info) == protocol.SCENE_INFO_KEYS
+    assert info["obstacles"] == [
+        {"shape": "box", "lo": [0.126, 0.0, 0.026], "hi": [0.149, 0.034, 0.06]},
+        {"shape": "sphere", "center": [0.09, 0.02, 0.043], "radius": 0.014},
+    ]
+    assert info["periodic"] == [False, False, True]
+    # what goes on the wire: plain JSON, read back the same
+    sent = json.loads(protocol.event("scene", scene=info, params={}, running=False))
+    assert sent["scene"] == info
+    # the same list from the scene file's tables (hybridfluid render reads scene.toml)
+    assert protocol.obstacle_info([o.to_dict() for o in scene.obstacles]) == info["obstacles"]
+
+
+def test_scene_info_without_obstacles_has_empty_lists() -> None:
+    info = _scene_info(lo=np.zeros(3), hi=np.ones(3, dtype=np.float32))
+    assert info["obstacles"] == [] and info["periodic"] == [False, False, False]
+    assert info["lo"] == [0.0, 0.0, 0.0] and all(type(c) is float for c in info["hi"])
+    json.dumps(info, allow_nan=False)  # numpy types are converted
+
+
+@pytest.mark.parametrize(
+    ("kw", "needle"),
+    [
+        ({"obstacles": [{"shape": "cone", "lo": [0, 0, 0]}]}, "obstacles[0].shape"),
+        ({"obstacles": [{"shape": "box", "lo": [0, 0, 0]}]}, "obstacles[0]: missing hi"),
+        ({"obstacles": [{"shape": "box", "lo": [0, 0], "hi": [1, 1, 1]}]}, "obstacles[0].lo"),
+        ({"obstacles": [{"shape": "box", "lo": [0, 1, 0], "hi": [1, 1, 1]}]}, "below hi"),
+        (
+            {"obstacles": [{"shape": "sphere", "center": [0, 0, float("nan")], "radius": 1}]},
+            "finite",
+        ),
+        ({"obstacles": [{"shape": "sphere", "center": [0, 0, 0], "radius": 0}]}, "radius"),
+        ({"obstacles": [{"shape": "sphere", "center": [0, 0, 0], "radius": True}]}, "radius"),
+        ({"periodic": [True, False]}, "periodic"),
+        ({"periodic": [1, 0, 0]}, "periodic"),
+        ({"lo": [0, 2, 0]}, "below its hi"),
+    ],
+)
+def test_scene_info_refuses_what_cannot_be_drawn(kw, needle) -> None:
+    with pytest.raises(ValueError) as info:
+        _scene_info(**kw)
+    assert needle in str(info.value)

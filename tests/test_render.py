@@ -22,6 +22,7 @@ import signal
 import subprocess
 import sys
 import time
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -214,6 +215,65 @@ def test_a_frame_drawn_alone_equals_the_same_frame_in_a_batch(
     render.render(run_dir, tmp_path, options=options(), frames="6", quiet=True)
     alone = read_png(tmp_path / "frame_000006.png")
     np.testing.assert_array_equal(alone, read_png(stills[0] / "frame_000006.png"))
+
+
+# --- obstacles and periodic axes -------------------------------------------------------------
+
+OBSTACLES = [
+    {"shape": "box", "lo": [0.9, 0.0, 0.1], "hi": [1.2, 0.25, 0.3]},
+    {"shape": "sphere", "center": [0.6, 0.15, 0.2], "radius": 0.1},
+]
+
+
+@pytest.fixture(scope="module")
+def obstacle_run(run_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The dam break's run folder with a box and a sphere obstacle and a periodic z axis
+    written into its scene.toml (what render reads of a scene: the fluid's frames are the
+    plain dam break's, which leave the obstacles' places empty at frame 0)."""
+    import tomli_w
+
+    folder = tmp_path_factory.mktemp("obstacle_run") / "run"
+    shutil.copytree(run_dir, folder)
+    scene = tomllib.loads((folder / "scene.toml").read_text(encoding="utf-8"))
+    scene["obstacle"] = OBSTACLES
+    scene["domain"]["periodic"] = ["z"]
+    (folder / "scene.toml").write_text(tomli_w.dumps(scene), encoding="utf-8")
+    return folder
+
+
+def test_obstacles_are_drawn_where_they_are(obstacle_run: Path, stills, tmp_path: Path) -> None:
+    run = render.load_run(obstacle_run)
+    assert list(run.obstacles) == OBSTACLES and run.periodic == (False, False, True)
+    with render.StillRenderer(width=SIZE[0], height=SIZE[1]) as page:
+        used = page.setup(run, color_by="speed", camera=render.Camera())
+        assert used["obstacles"] == 2
+        drawn = page.page.evaluate("hfStill.sceneObjects()")
+    box, sphere = drawn["obstacles"]
+    assert box["geometry"] == "BoxGeometry" and sphere["geometry"] == "SphereGeometry"
+    np.testing.assert_allclose(box["bounds"]["min"], OBSTACLES[0]["lo"], atol=1e-6)
+    np.testing.assert_allclose(box["bounds"]["max"], OBSTACLES[0]["hi"], atol=1e-6)
+    np.testing.assert_allclose(sphere["position"], OBSTACLES[1]["center"], atol=1e-9)
+    assert sphere["parameters"]["radius"] == pytest.approx(0.1)
+    # the faces across z wrap around: their 8 edges dashed, the 4 along z solid
+    assert {(b["name"], b["dashed"], b["segments"]) for b in drawn["box"]} == {
+        ("walls", False, 4),
+        ("periodic", True, 8),
+    }
+
+    summary = render.render(obstacle_run, tmp_path, options=options(), frames="0", quiet=True)
+    assert summary["camera"] == stills[1]["camera"]  # the same default framing
+    img = read_png(tmp_path / "frame_000000.png")
+    plain = read_png(stills[0] / "frame_000000.png")
+    # the centres of the box's top face (lit from above) and of the sphere
+    centres = np.array([[1.05, 0.25, 0.2], OBSTACLES[1]["center"]])
+    px, _ = project(centres, summary["camera"], SIZE)
+    for (x, y), name in zip(px.round().astype(int), ("box", "sphere"), strict=True):
+        patch = img[y - 2 : y + 3, x - 2 : x + 3].reshape(-1, 3)
+        grey = (patch.max(axis=1) - patch.min(axis=1) < 30) & (patch.mean(axis=1) > 60)
+        assert grey.all(), f"the {name} is not drawn grey at {x, y}: {patch.tolist()}"
+        before = plain[y - 2 : y + 3, x - 2 : x + 3].reshape(-1, 3)
+        assert (before.mean(axis=1) < 50).all(), f"{name}: {before.tolist()} without it"
+    assert np.abs(img - plain).mean() > 0.5  # and the dashed edges differ from the plain box
 
 
 # --- the movie ------------------------------------------------------------------------------------
@@ -416,6 +476,11 @@ def test_bad_run_folders_exit_2(
         (tmp_path, "is not a run folder"),
         (no_frames, "has no frames"),
     ]
+    bad_obstacle = tmp_path / "bad_obstacle"
+    shutil.copytree(run_dir, bad_obstacle)
+    with (bad_obstacle / "scene.toml").open("a", encoding="utf-8") as f:
+        f.write('\n[[obstacle]]\nshape = "sphere"\ncenter = [0.5, 0.5, 0.2]\nradius = -1.0\n')
+    cases.append((bad_obstacle, "obstacles[0].radius"))
     for folder, message in cases:
         code, err = render_cli([str(folder), "--out", out], capsys)
         assert code == 2 and "RUN_DIR" in err and message in err, err

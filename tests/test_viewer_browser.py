@@ -507,6 +507,112 @@ def test_record_button_writes_a_session_and_shows_its_path(
     assert session.complete and session.batches > 0
 
 
+# --- obstacles and periodic axes ----------------------------------------------------------------
+
+OBSTACLE_SCENE = """
+name = "obstacles"
+description = "A column past a box and a sphere, periodic in z"
+particles = 700
+
+[domain]
+lo = [0.0, 0.0, 0.0]
+hi = [0.23, 0.115, 0.086]
+periodic = ["z"]
+
+[[fluid]]
+shape = "box"
+lo = [0.0, 0.0, 0.0]
+hi = [0.06, 0.08, 0.086]
+
+[[obstacle]]
+shape = "box"
+lo = [0.126, 0.0, 0.026]
+hi = [0.149, 0.034, 0.06]
+
+[[obstacle]]
+shape = "sphere"
+center = [0.09, 0.02, 0.043]
+radius = 0.014
+
+[params]
+solver = "accurate"
+"""
+
+
+def test_the_scenes_obstacles_are_drawn_and_rebuilt_with_the_scene(
+    browser: Browser, warm_kernels: None, tmp_path: Path
+) -> None:
+    from hybridfluid import Simulation, load_scene
+
+    path = tmp_path / "obstacles.toml"
+    path.write_text(OBSTACLE_SCENE, encoding="utf-8")
+    # 700 particles: at fewer, 3 smoothing lengths no longer fit the periodic axis
+    Simulation(load_scene(path)).step(2)  # compiles the solver's kernels, without a time limit
+    runner = SimRunner(path, record_dir=tmp_path / "sessions")
+    v = ServerThread(ViewerServer(runner, token=TOKEN)).start()
+    page = None
+    try:
+        runner.pause().result(WAIT_S)  # the fluid still in its corner, off the obstacles
+        page = open_page(browser, url_of(v))
+        wait_page_synced(page, runner)
+        expected = [o.to_dict() for o in runner.sim.scene.obstacles]
+        assert state(page)["scene"]["obstacles"] == expected
+        assert state(page)["scene"]["periodic"] == [False, False, True]
+
+        drawn = page.evaluate("hf.sceneObjects()")
+        box, sphere = drawn["obstacles"]
+        for mesh in (box, sphere):
+            assert mesh["inScene"] and mesh["visible"] and mesh["lit"], mesh
+        assert box["geometry"] == "BoxGeometry" and sphere["geometry"] == "SphereGeometry"
+        np.testing.assert_allclose(box["bounds"]["min"], expected[0]["lo"], atol=1e-6)
+        np.testing.assert_allclose(box["bounds"]["max"], expected[0]["hi"], atol=1e-6)
+        np.testing.assert_allclose(sphere["position"], expected[1]["center"], atol=1e-9)
+        assert sphere["parameters"]["radius"] == pytest.approx(expected[1]["radius"])
+        # z wraps around: the outlines of the two faces across it dashed, the edges along it not
+        assert drawn["periodic"] == [False, False, True]
+        assert {(b["name"], b["dashed"], b["segments"]) for b in drawn["box"]} == {
+            ("walls", False, 4),
+            ("periodic", True, 8),
+        }
+        note = page.locator("#periodic")
+        assert note.is_visible() and note.inner_text() == "periodic in z"
+
+        # on the screen: grey solids where they project (the fluid is left of them)
+        centres = [[0.1375, 0.034, 0.043], expected[1]["center"]]  # the box's top, the sphere
+        points = [screen(page, c) for c in centres]
+        around = [(x + dx, y + dy) for x, y in points for dx in (-2, 0, 2) for dy in (-2, 0, 2)]
+        rgb = pixels(page, page.screenshot(), around).reshape(2, -1, 3)
+        for name, patch in zip(("box", "sphere"), rgb, strict=True):
+            grey = (patch.max(axis=1) - patch.min(axis=1) < 30) & (patch.mean(axis=1) > 50)
+            assert grey.all(), f"the {name} is not drawn grey there: {patch.tolist()}"
+
+        # another scene: its (no) obstacles replace these, its box has walls all round
+        runner.load_scene("dam_break", particles=500).result(WAIT_S)
+        page.wait_for_function("hf.state().scene.name === 'dam_break'", timeout=WAIT_MS)
+        drawn = page.evaluate("hf.sceneObjects()")
+        assert drawn["obstacles"] == [] and drawn["periodic"] == [False, False, False]
+        assert [(b["name"], b["dashed"], b["segments"]) for b in drawn["box"]] == [
+            ("walls", False, 12)
+        ]
+        assert note.is_hidden()
+        # and back, then Reset: the obstacles drawn again, once
+        runner.load_scene(path).result(WAIT_S)
+        page.wait_for_function("hf.state().scene.name === 'obstacles'", timeout=WAIT_MS)
+        runner.pause().result(WAIT_S)
+        button(page, "Reset").click()
+        wait_until(lambda: runner.sim.time == 0.0, "the reset")
+        wait_page_synced(page, runner)
+        drawn = page.evaluate("hf.sceneObjects()")
+        assert [m["geometry"] for m in drawn["obstacles"]] == ["BoxGeometry", "SphereGeometry"]
+        assert note.is_visible()
+        uncaught = [e for e in page.hf_errors if e.startswith("pageerror")]
+        assert not uncaught, uncaught
+    finally:
+        if page is not None:
+            page.context.close()
+        v.stop()
+
+
 # --- 8-10: the server's guards, bad messages, shutdown -----------------------------------------
 
 

@@ -356,6 +356,8 @@ def test_handshake_welcome_and_frames(static_dir: Path) -> None:
             assert scene["particles"] == PARTICLES
             assert scene["lo"] == [0.0, 0.0, 0.0] and scene["hi"] == [1.6, 0.8, 0.4]
             assert scene["spacing"] == pytest.approx(sim.spacing)
+            assert tuple(scene) == protocol.SCENE_INFO_KEYS
+            assert scene["obstacles"] == [] and scene["periodic"] == [False, False, False]
             assert (await next_event(ws, "ack"))["ref"] == "h"
 
             lo, hi = sim.domain

@@ -1,12 +1,13 @@
 """``hybridfluid render``: a run folder's frames as PNG stills or an MP4, with the viewer's look.
 
 There is no second renderer: the frames are drawn by the live viewer's own ``FluidView``
-(``viewer/static/render.js``: the sphere impostors, colour maps, background, tank outline and
-floor) in headless Chromium, driven by Playwright. ``viewer/static/render.html`` and
-``still.js`` are that page without the server; its files are handed to the browser by a
-Playwright route from the static folder (no port is opened). For every frame, Python reads
-the ``.npz``, computes the colour values, hands them to the page (base64 float32), waits for
-the page to draw and composite, and takes a screenshot of the viewport.
+(``viewer/static/render.js``: the sphere impostors, colour maps, background, tank outline
+with its periodic faces dashed, the scene's obstacles, floor) in headless Chromium, driven
+by Playwright. ``viewer/static/render.html`` and ``still.js`` are that page without the
+server; its files are handed to the browser by a Playwright route from the static folder
+(no port is opened). For every frame, Python reads the ``.npz``, computes the colour values,
+hands them to the page (base64 float32), waits for the page to draw and composite, and takes
+a screenshot of the viewport.
 
 Colours: the viewer scales each frame's colour field over its own 1st..99th percentile; a
 movie would flicker with that, so here one range serves every frame, the same percentiles
@@ -51,7 +52,7 @@ from hybridfluid.io.frames import (
     read_frame,
     scene_spacing,
 )
-from hybridfluid.viewer.protocol import colour_scalar
+from hybridfluid.viewer.protocol import colour_scalar, obstacle_info
 
 __all__ = [
     "COLOR_MODES",
@@ -155,6 +156,9 @@ class RunInfo:
         spacing: initial particle spacing, m (the drawn spheres' diameter, as in the viewer).
         fps: the run's frame rate from manifest.json; None when it recorded none.
         identity: what changes when the run is made again (for the options record).
+        obstacles: the scene's ``[[obstacle]]`` solids as the viewer's scene event carries
+            them (:func:`hybridfluid.viewer.protocol.obstacle_info`).
+        periodic: whether the box wraps around along x, y, z (``[domain] periodic``).
     """
 
     run_dir: Path
@@ -164,6 +168,8 @@ class RunInfo:
     spacing: float
     fps: float | None
     identity: dict[str, Any]
+    obstacles: tuple[dict[str, Any], ...] = ()
+    periodic: tuple[bool, bool, bool] = (False, False, False)
 
     @property
     def centre(self) -> np.ndarray:
@@ -198,6 +204,7 @@ def load_run(run_dir: str | os.PathLike[str]) -> RunInfo:
         spacing = scene_spacing(scene, "scene.toml")  # the spheres' size
     except ValueError as exc:
         raise RenderError(f"RUN_DIR {str(folder)!r}: {exc}") from None
+    obstacles, periodic = _solids(scene, folder)
     manifest: dict[str, Any] = {}
     manifest_path = folder / "manifest.json"
     if manifest_path.is_file():
@@ -219,7 +226,25 @@ def load_run(run_dir: str | os.PathLike[str]) -> RunInfo:
         "started_at": manifest.get("started_at"),
         "scene_sha256": hashlib.sha256(scene_text.encode("utf-8")).hexdigest(),
     }
-    return RunInfo(folder, frames, lo, hi, float(spacing), fps, identity)
+    return RunInfo(folder, frames, lo, hi, float(spacing), fps, identity, obstacles, periodic)
+
+
+def _solids(
+    scene: dict[str, Any], folder: Path
+) -> tuple[tuple[dict[str, Any], ...], tuple[bool, bool, bool]]:
+    """A run's scene.toml's obstacles (drawn as the viewer draws them) and periodic axes."""
+    raw = scene.get("obstacle", [])
+    axes = scene["domain"].get("periodic", [])
+    try:
+        if not isinstance(raw, list):
+            raise ValueError("obstacle: expected [[obstacle]] tables")
+        obstacles = tuple(obstacle_info(raw))
+        if not isinstance(axes, list) or not set(axes) <= {"x", "y", "z"}:
+            raise ValueError(f"domain.periodic = {axes!r}: expected axes from 'x', 'y', 'z'")
+    except ValueError as exc:
+        raise RenderError(f"RUN_DIR {str(folder)!r}: scene.toml: {exc}") from None
+    periodic = tuple(a in axes for a in ("x", "y", "z"))
+    return obstacles, periodic  # type: ignore[return-value]
 
 
 def parse_frames(text: str | None, count: int) -> range:
@@ -404,7 +429,8 @@ class StillRenderer:
             raise RuntimeError(f"the render page failed: {'; '.join(self._errors)}")
 
     def setup(self, run: RunInfo, *, color_by: str, camera: Camera) -> dict[str, Any]:
-        """Box, sphere size, colour mode and camera; returns the camera used
+        """Box (its periodic faces dashed), obstacles, sphere size, colour mode and camera;
+        returns the camera used
         ``{eye, target, fov}`` (the viewer's default framing filled in) and the canvas size."""
         used = self.page.evaluate(
             "(a) => hfStill.setup(a)",
@@ -414,6 +440,8 @@ class StillRenderer:
                 "spacing": run.spacing,
                 "colourMode": color_by,
                 "camera": asdict(camera),
+                "obstacles": list(run.obstacles),
+                "periodic": list(run.periodic),
             },
         )
         self._check()

@@ -37,7 +37,11 @@ Server -> client events (:func:`event`):
 
     welcome     {version, scene, params, specs, scenes, running, recording,
                  token_required}
-                scene = {name, description, particles, n, lo, hi, spacing}
+                scene = {name, description, particles, n, lo, hi, spacing, obstacles,
+                         periodic}: built by :func:`scene_info` (the one definition)
+                obstacles = [{shape: "box", lo, hi} | {shape: "sphere", center, radius}]:
+                the scene's static solids (m); periodic = [bool, bool, bool]: the axes
+                x, y, z along which the box wraps around (no walls there)
                 recording = {active, path, lines}: the session file being written, or
                 the last one finished (path null before the first)
     scene       {scene, params, running}        after load_scene / reset, to every client
@@ -81,15 +85,19 @@ __all__ = [
     "CONTROL_ACTIONS",
     "FRAME_HEADER",
     "MAX_MESSAGE_BYTES",
+    "OBSTACLE_SHAPES",
     "PROTOCOL_VERSION",
     "RECORD_ACTIONS",
+    "SCENE_INFO_KEYS",
     "DecodedFrame",
     "ProtocolError",
     "decode_frame",
     "encode_frame",
     "error_event",
     "event",
+    "obstacle_info",
     "parse_client_message",
+    "scene_info",
 ]
 
 PROTOCOL_VERSION = 1
@@ -201,6 +209,111 @@ def decode_frame(data: bytes) -> DecodedFrame:
     x = lo + q.astype(np.float64) / 65535.0 * (hi - lo)
     colour = c_lo + c.astype(np.float64) / 65535.0 * (c_hi - c_lo)
     return DecodedFrame(seq, time, x, colour, COLOUR_MODES[mode], lo, hi, flags)
+
+
+# --- the scene object of the welcome and scene events ---------------------------------------
+
+SCENE_INFO_KEYS = (
+    "name",
+    "description",
+    "particles",
+    "n",
+    "lo",
+    "hi",
+    "spacing",
+    "obstacles",
+    "periodic",
+)
+"""The keys of the ``scene`` object, in order (:func:`scene_info`)."""
+OBSTACLE_SHAPES = {"box": ("lo", "hi"), "sphere": ("center", "radius")}
+"""Each obstacle shape and its fields (besides ``shape``), as the scene files write them."""
+
+
+def _is_number(c: Any) -> bool:
+    return isinstance(c, int | float | np.number) and not isinstance(c, bool | np.bool_)
+
+
+def _info_vec3(where: str, value: Any) -> list[float]:
+    if (
+        isinstance(value, str | bytes)
+        or not hasattr(value, "__len__")
+        or len(value) != 3
+        or not all(_is_number(c) for c in value)
+    ):
+        raise ValueError(f"{where}: expected three numbers [x, y, z], not {value!r}")
+    out = [float(c) for c in value]
+    if not all(math.isfinite(c) for c in out):
+        raise ValueError(f"{where}: every component must be finite, not {out}")
+    return out
+
+
+def obstacle_info(obstacles: Any) -> list[dict[str, Any]]:
+    """The ``obstacles`` list of the ``scene`` object: each one ``{shape: "box", lo, hi}`` or
+    ``{shape: "sphere", center, radius}`` (m), from :class:`~hybridfluid.scenes.Obstacle`
+    objects or from mappings with the same fields (a scene file's ``[[obstacle]]`` tables);
+    raises ValueError naming the obstacle and field that cannot be drawn."""
+    out = []
+    for i, ob in enumerate(obstacles):
+        where = f"obstacles[{i}]"
+
+        def get(key: str, ob: Any = ob, where: str = where) -> Any:
+            value = ob.get(key) if isinstance(ob, dict) else getattr(ob, key, None)
+            if value is None:
+                raise ValueError(f"{where}: missing {key}")
+            return value
+
+        shape = get("shape")
+        if shape == "box":
+            lo, hi = _info_vec3(f"{where}.lo", get("lo")), _info_vec3(f"{where}.hi", get("hi"))
+            if not all(a < b for a, b in zip(lo, hi, strict=True)):
+                raise ValueError(f"{where}: lo {lo} must be below hi {hi} on every axis")
+            out.append({"shape": "box", "lo": lo, "hi": hi})
+        elif shape == "sphere":
+            center = _info_vec3(f"{where}.center", get("center"))
+            radius = get("radius")
+            if not (_is_number(radius) and math.isfinite(radius) and radius > 0):
+                raise ValueError(f"{where}.radius: expected a finite number > 0, not {radius!r}")
+            out.append({"shape": "sphere", "center": center, "radius": float(radius)})
+        else:
+            raise ValueError(
+                f"{where}.shape: expected one of {', '.join(OBSTACLE_SHAPES)}, not {shape!r}"
+            )
+    return out
+
+
+def scene_info(
+    *,
+    name: str,
+    description: str,
+    particles: int,
+    n: int,
+    lo: Any,
+    hi: Any,
+    spacing: float,
+    obstacles: Any = (),
+    periodic: Any = (False, False, False),
+) -> dict[str, Any]:
+    """The ``scene`` object of the ``welcome`` and ``scene`` events (keys
+    :data:`SCENE_INFO_KEYS`), checked: the box ``lo < hi``, the obstacles as
+    :func:`obstacle_info` gives them, ``periodic`` three booleans (x, y, z). ValueError
+    names what is wrong."""
+    box_lo, box_hi = _info_vec3("lo", lo), _info_vec3("hi", hi)
+    if not all(a < b for a, b in zip(box_lo, box_hi, strict=True)):
+        raise ValueError(f"the box's lo {box_lo} must be below its hi {box_hi} on every axis")
+    wrap = list(periodic)
+    if len(wrap) != 3 or not all(isinstance(p, bool | np.bool_) for p in wrap):
+        raise ValueError(f"periodic: expected three booleans (x, y, z), not {periodic!r}")
+    return {
+        "name": str(name),
+        "description": str(description),
+        "particles": int(particles),
+        "n": int(n),
+        "lo": box_lo,
+        "hi": box_hi,
+        "spacing": float(spacing),
+        "obstacles": obstacle_info(obstacles),
+        "periodic": [bool(p) for p in wrap],
+    }
 
 
 # --- events ---------------------------------------------------------------------------------

@@ -78,17 +78,21 @@ def _finite(x: float) -> float | None:
 
 
 def scene_info(sim: Simulation) -> dict[str, Any]:
-    """The ``scene`` object of the ``welcome`` and ``scene`` events."""
+    """The ``scene`` object of the ``welcome`` and ``scene`` events
+    (:func:`protocol.scene_info <hybridfluid.viewer.protocol.scene_info>`)."""
     lo, hi = sim.domain
-    return {
-        "name": sim.scene.name,
-        "description": sim.scene.description,
-        "particles": sim.scene.particles,
-        "n": sim.n,
-        "lo": lo.tolist(),
-        "hi": hi.tolist(),
-        "spacing": sim.spacing,
-    }
+    scene = sim.scene
+    return protocol.scene_info(
+        name=scene.name,
+        description=scene.description,
+        particles=scene.particles,
+        n=sim.n,
+        lo=lo,
+        hi=hi,
+        spacing=sim.spacing,
+        obstacles=scene.obstacles,
+        periodic=scene.periodic,
+    )
 
 
 class SimRunner:

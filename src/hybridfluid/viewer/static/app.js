@@ -156,10 +156,23 @@ function flushFrame() {
 
 // --- events --------------------------------------------------------------------------------
 
+const AXES = ['x', 'y', 'z'];
+
 function applyScene(scene) {
   if (!scene) return;
   state.scene = scene;
-  if (view && scene.lo && scene.hi) view.setBox(scene.lo, scene.hi, scene.spacing);
+  const periodic = Array.isArray(scene.periodic) ? scene.periodic : [false, false, false];
+  if (view && scene.lo && scene.hi) {
+    view.setBox(scene.lo, scene.hi, scene.spacing, periodic);
+    view.setObstacles(scene.obstacles || []);
+  }
+  // the periodic axes, said in the HUD as well as drawn (dashed faces)
+  const axes = AXES.filter((_, k) => periodic[k]);
+  const note = $('periodic');
+  note.hidden = axes.length === 0;
+  note.textContent = `periodic in ${axes.join(', ')}`;
+  note.title = `The box wraps around along ${axes.join(' and ')}: no walls there `
+    + '(its faces across that axis are drawn dashed); what leaves one side comes back in at the other';
 }
 
 function onEvent(msg) {
@@ -374,6 +387,10 @@ window.hf = {
   hitAt(clientX, clientY) {
     const hit = pointer?.hitAt(clientX, clientY).hit;
     return hit ? { x: hit.x, y: hit.y, z: hit.z } : null;
+  },
+  /** What the view draws besides the particles: {obstacles: [mesh...], box, periodic}. */
+  sceneObjects() {
+    return view ? view.describeScene() : null;
   },
   /** World point -> client coordinates {x, y}. */
   toScreen(x, y, z) {

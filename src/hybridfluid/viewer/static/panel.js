@@ -255,7 +255,7 @@ export class Panel {
   }
 
   /**
-   * Show the parameters the solver in use reads (spec.solver '' or equal to `solver`) and
+   * Show the parameters the solver in use reads (spec.solver '' or a list naming `solver`) and
    * hide the others; a group left with nothing to show is hidden whole.
    */
   showSolver(solver) {
@@ -264,7 +264,7 @@ export class Panel {
     for (const spec of this.specs) {
       const ctrls = this.controllers[spec.name];
       if (!ctrls) continue;
-      const on = !spec.solver || !solver || spec.solver === solver;
+      const on = !spec.solver || !solver || spec.solver.split(',').includes(solver);
       for (const c of ctrls) c.show(on);
       shown[spec.group] = (shown[spec.group] ?? false) || on;
     }

@@ -1,5 +1,6 @@
 // The 3D view: every particle in one THREE.Points draw call with a sphere-impostor shader,
-// the box's 12 edges, a floor grid, the pointer marker, and orbit controls.
+// the box's 12 edges (dashed where a periodic axis leaves the box open), the scene's
+// obstacles as lit grey solids, a floor grid, the pointer marker, and orbit controls.
 
 import * as THREE from './vendor/three/three.module.js';
 import { OrbitControls } from './vendor/three/OrbitControls.js';
@@ -51,6 +52,32 @@ function isSoftwareRenderer() {
 }
 
 const LIGHT = new THREE.Vector3(0.45, 0.75, 0.5).normalize(); // view space: upper right, front
+const BOX_COLOUR = 0x9aa7b8;
+const OBSTACLE_COLOUR = 0x8a9099; // a neutral grey
+const OBSTACLE_OPACITY = 0.85;
+
+/**
+ * The box's 12 edges as two lists of segments (flat xyz pairs): an edge is solid where both
+ * faces it joins are walls, dashed where one of them is a periodic (open, wrapping) face.
+ */
+function boxEdges(lo, hi, periodic) {
+  const solid = [];
+  const dashed = [];
+  for (let axis = 0; axis < 3; axis++) {
+    const [i, j] = [(axis + 1) % 3, (axis + 2) % 3]; // the two axes the edge sits at a face of
+    for (const a of [lo[i], hi[i]]) {
+      for (const b of [lo[j], hi[j]]) {
+        const p = [0, 0, 0];
+        const q = [0, 0, 0];
+        p[axis] = lo[axis]; q[axis] = hi[axis];
+        p[i] = q[i] = a;
+        p[j] = q[j] = b;
+        (periodic[i] || periodic[j] ? dashed : solid).push(...p, ...q);
+      }
+    }
+  }
+  return { solid, dashed };
+}
 
 export class FluidView {
   constructor(container) {
@@ -105,6 +132,19 @@ export class FluidView {
     this.ensureCapacity(1024);
 
     this.boxLines = null;
+    this.periodic = [false, false, false];
+    // the obstacles (setObstacles): meshes in one group, lit by a light that moves with the
+    // camera, from the same view-space direction as the particles' shading
+    this.obstacles = new THREE.Group();
+    this.obstacles.name = 'obstacles';
+    this.scene.add(this.obstacles);
+    this.obstacleList = [];
+    this.renderer.localClippingEnabled = true; // obstacles are cut to the box
+    this.scene.add(new THREE.AmbientLight(0xffffff, 0.35));
+    const sun = new THREE.DirectionalLight(0xffffff, 2.6);
+    sun.position.copy(LIGHT);
+    this.camera.add(sun, sun.target); // camera space: the target at the camera's origin
+    this.scene.add(this.camera);
     this.floor = new THREE.Group();
     this.scene.add(this.floor);
     this.marker = this.makeMarker();
@@ -181,22 +221,58 @@ export class FluidView {
 
   // --- the box, floor and camera -----------------------------------------------------------
 
-  /** A scene (welcome.scene / scene event): {lo, hi, spacing}. */
-  setBox(lo, hi, spacing) {
+  /**
+   * A scene (welcome.scene / scene event): the box {lo, hi}, the particle spacing, and the
+   * periodic axes [x, y, z] (booleans: the faces across those axes are drawn dashed).
+   */
+  setBox(lo, hi, spacing, periodic = [false, false, false]) {
     if (spacing > 0) this.spacing = spacing;
     this.updateRadius();
+    this.periodic = [0, 1, 2].map((k) => !!periodic?.[k]);
     const key = JSON.stringify([lo, hi]);
     const size = new THREE.Vector3(hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]);
     const centre = new THREE.Vector3((lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, (lo[2] + hi[2]) / 2);
     if (this.boxLines) {
       this.scene.remove(this.boxLines);
-      this.boxLines.geometry.dispose();
-      this.boxLines.material.dispose();
+      for (const child of this.boxLines.children) {
+        child.geometry.dispose();
+        child.material.dispose();
+      }
     }
-    const edges = new THREE.EdgesGeometry(new THREE.BoxGeometry(size.x, size.y, size.z));
-    this.boxLines = new THREE.LineSegments(edges, new THREE.LineBasicMaterial({ color: 0x9aa7b8 }));
-    this.boxLines.position.copy(centre);
+    this.boxLines = new THREE.Group();
+    this.boxLines.name = 'box';
+    const { solid, dashed } = boxEdges(lo, hi, this.periodic);
+    if (solid.length) {
+      const geometry = new THREE.BufferGeometry();
+      geometry.setAttribute('position', new THREE.Float32BufferAttribute(solid, 3));
+      const lines = new THREE.LineSegments(geometry, new THREE.LineBasicMaterial({ color: BOX_COLOUR }));
+      lines.name = 'walls';
+      this.boxLines.add(lines);
+    }
+    if (dashed.length) {
+      const geometry = new THREE.BufferGeometry();
+      geometry.setAttribute('position', new THREE.Float32BufferAttribute(dashed, 3));
+      const dash = Math.max(size.x, size.y, size.z) / 60;
+      const lines = new THREE.LineSegments(geometry, new THREE.LineDashedMaterial({
+        color: 0x6fb7d6, dashSize: dash, gapSize: 0.8 * dash,
+      }));
+      lines.computeLineDistances();
+      lines.name = 'periodic';
+      this.boxLines.add(lines);
+    }
     this.scene.add(this.boxLines);
+    // the obstacles are cut where they leave the box (they are solid inside it only)
+    this.clipPlanes = [0, 1, 2].flatMap((k) => {
+      const n = [0, 0, 0];
+      n[k] = 1;
+      const m = [0, 0, 0];
+      m[k] = -1;
+      return [
+        new THREE.Plane(new THREE.Vector3(...n), -lo[k]), // keeps x_k >= lo_k
+        new THREE.Plane(new THREE.Vector3(...m), hi[k]), //  keeps x_k <= hi_k
+      ];
+    });
+    for (const mesh of this.obstacles.children) mesh.material.clippingPlanes = this.clipPlanes;
 
     for (const child of this.floor.children) {
       child.geometry?.dispose();
@@ -223,6 +299,74 @@ export class FluidView {
       this.framedBox = key;
     }
     this.dirty = true;
+  }
+
+  /**
+   * The scene's obstacles (welcome.scene.obstacles / scene event): [{shape: 'box', lo, hi} |
+   * {shape: 'sphere', center, radius}], m. Replaces the ones drawn before; each is one lit,
+   * slightly transparent grey mesh (BoxGeometry / SphereGeometry), cut to the box.
+   */
+  setObstacles(obstacles) {
+    for (const mesh of this.obstacles.children) {
+      mesh.geometry.dispose();
+      mesh.material.dispose();
+    }
+    this.obstacles.clear();
+    this.obstacleList = [];
+    for (const ob of obstacles || []) {
+      let geometry;
+      let centre;
+      if (ob.shape === 'box') {
+        geometry = new THREE.BoxGeometry(ob.hi[0] - ob.lo[0], ob.hi[1] - ob.lo[1], ob.hi[2] - ob.lo[2]);
+        centre = [0, 1, 2].map((k) => (ob.lo[k] + ob.hi[k]) / 2);
+      } else if (ob.shape === 'sphere') {
+        geometry = new THREE.SphereGeometry(ob.radius, 48, 32);
+        centre = ob.center;
+      } else {
+        console.warn('hybridfluid: an obstacle of unknown shape is not drawn:', ob.shape);
+        continue;
+      }
+      const material = new THREE.MeshLambertMaterial({
+        color: OBSTACLE_COLOUR,
+        transparent: true,
+        opacity: OBSTACLE_OPACITY,
+        clippingPlanes: this.clipPlanes ?? null,
+      });
+      const mesh = new THREE.Mesh(geometry, material);
+      mesh.position.set(centre[0], centre[1], centre[2]);
+      mesh.name = `obstacle ${this.obstacleList.length} (${ob.shape})`;
+      mesh.userData.obstacle = ob;
+      this.obstacles.add(mesh);
+      this.obstacleList.push(ob);
+    }
+    this.dirty = true;
+  }
+
+  /** What the view draws of the scene besides the particles (for the pages' test hooks). */
+  describeScene() {
+    const meshes = this.obstacles.children.map((mesh) => {
+      const p = mesh.geometry.parameters;
+      const box = new THREE.Box3().setFromObject(mesh);
+      return {
+        name: mesh.name,
+        geometry: mesh.geometry.type,
+        parameters: mesh.geometry.type === 'SphereGeometry'
+          ? { radius: p.radius } : { width: p.width, height: p.height, depth: p.depth },
+        position: mesh.position.toArray(),
+        bounds: { min: box.min.toArray(), max: box.max.toArray() },
+        colour: mesh.material.color.getHex(),
+        opacity: mesh.material.opacity,
+        lit: !!mesh.material.isMeshLambertMaterial,
+        visible: mesh.visible && this.obstacles.visible,
+        inScene: this.scene.getObjectById(mesh.id) === mesh,
+      };
+    });
+    const lines = (this.boxLines?.children ?? []).map((l) => ({
+      name: l.name,
+      dashed: !!l.material.isLineDashedMaterial,
+      segments: l.geometry.getAttribute('position').count / 2,
+    }));
+    return { obstacles: meshes, box: lines, periodic: this.periodic.slice() };
   }
 
   /** Put the camera where the whole box fits the free part of the view, seen from the front. */

@@ -29,14 +29,17 @@ const vec = (v) => new THREE.Vector3(v[0], v[1], v[2]);
 
 window.hfStill = {
   /**
-   * The box, particle spacing, colour mode and camera. `camera` = {eye, target, fov}: any of
+   * The box, particle spacing, colour mode, camera, and the scene's obstacles and periodic
+   * axes (as the viewer's scene event carries them). `camera` = {eye, target, fov}: any of
    * them null keeps the viewer's default framing of the box for it (FluidView.frame, which
    * uses the fov). Returns the camera actually used: {eye, target, fov}, and the renderer.
    */
-  setup({ lo, hi, spacing, colourMode, camera }) {
+  setup({ lo, hi, spacing, colourMode, camera, obstacles = [], periodic = [false, false, false] }) {
     if (camera.fov != null) view.camera.fov = camera.fov;
     view.camera.updateProjectionMatrix();
-    view.setBox(lo, hi, spacing); // frames the camera on the box: the viewer's default view
+    // frames the camera on the box: the viewer's default view
+    view.setBox(lo, hi, spacing, periodic);
+    view.setObstacles(obstacles);
     view.setColourMode(colourMode);
     if (camera.eye != null || camera.target != null) {
       const eye = camera.eye != null ? vec(camera.eye) : view.camera.position.clone();
@@ -62,6 +65,7 @@ window.hfStill = {
       target: [t.x, t.y, t.z],
       fov: view.camera.fov,
       software: view.software,
+      obstacles: view.describeScene().obstacles.length,
       width: view.canvas.width,
       height: view.canvas.height,
     };
@@ -82,5 +86,8 @@ window.hfStill = {
     return n;
   },
 };
+
+/** What the view draws besides the particles (FluidView.describeScene), for the tests. */
+window.hfStill.sceneObjects = () => view.describeScene();
 
 if (view) window.hfStillReady = true;
