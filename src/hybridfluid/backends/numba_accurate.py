@@ -61,7 +61,7 @@ def density(pos, start, cell, bpos, bstart, g, per, size, h, m_w, rho, inv_rho):
     21/(2 pi h^3)."""
     n = pos.shape[1]
     nx, ny, nz = g.nx, g.ny, g.nz
-    inv_h = 1.0 / h
+    inv_h2 = 1.0 / (h * h)
     for i in prange(n):
         xi, yi, zi = pos[0, i], pos[1, i], pos[2, i]
         ix, iy, iz = _cell_xyz(cell[i], nx, ny)
@@ -77,16 +77,18 @@ def density(pos, start, cell, bpos, bstart, g, per, size, h, m_w, rho, inv_rho):
                         rx = xi - pos[0, j] - sx
                         ry = yi - pos[1, j] - sy
                         rz = zi - pos[2, j] - sz
-                        q = np.sqrt(rx * rx + ry * ry + rz * rz) * inv_h
-                        if q < 1.0:
+                        q2 = (rx * rx + ry * ry + rz * rz) * inv_h2
+                        if q2 < 1.0:
+                            q = np.sqrt(q2)
                             t = 1.0 - q
                             acc += t * t * t * t * (1.0 + 4.0 * q)
                     for j in range(bstart[c], bstart[c + 1]):
                         rx = xi - bpos[0, j] - sx
                         ry = yi - bpos[1, j] - sy
                         rz = zi - bpos[2, j] - sz
-                        q = np.sqrt(rx * rx + ry * ry + rz * rz) * inv_h
-                        if q < 1.0:
+                        q2 = (rx * rx + ry * ry + rz * rz) * inv_h2
+                        if q2 < 1.0:
+                            q = np.sqrt(q2)
                             t = 1.0 - q
                             acc += t * t * t * t * (1.0 + 4.0 * q)
         r = m_w * acc
@@ -109,7 +111,7 @@ def boundary_state(
     pressure force. A boundary particle with no fluid near it gets p = 0, v = 0."""
     n = bpos.shape[1]
     nx, ny, nz = g.nx, g.ny, g.nz
-    inv_h = 1.0 / h
+    inv_h2 = 1.0 / (h * h)
     for b in prange(n):
         xb, yb, zb = bpos[0, b], bpos[1, b], bpos[2, b]
         ix, iy, iz = _cell_xyz(bcell[b], nx, ny)
@@ -132,8 +134,9 @@ def boundary_state(
                         rx = xb - pos[0, j] - sx
                         ry = yb - pos[1, j] - sy
                         rz = zb - pos[2, j] - sz
-                        q = np.sqrt(rx * rx + ry * ry + rz * rz) * inv_h
-                        if q < 1.0:
+                        q2 = (rx * rx + ry * ry + rz * rz) * inv_h2
+                        if q2 < 1.0:
+                            q = np.sqrt(q2)
                             t = 1.0 - q
                             w = t * t * t * t * (1.0 + 4.0 * q)
                             sw += w
@@ -174,10 +177,10 @@ def _pair(
     """The acceleration of particle i by neighbour j over m (pressure + viscosity):
     r = x_i - x_j, v = v_i - v_j, pri/prj = p/rho^2, ir = 1/rho."""
     r2 = rx * rx + ry * ry + rz * rz
-    r = np.sqrt(r2)
-    q = r * inv_h
-    if q >= 1.0 or r2 == 0.0:
+    # most candidates of the 27 cells lie outside the support (~85 %): no sqrt for them
+    if r2 * inv_h * inv_h >= 1.0 or r2 == 0.0:
         return 0.0, 0.0, 0.0
+    q = np.sqrt(r2) * inv_h
     t = 1.0 - q
     # gradW = dwdr_over_r * r_vec, dW/dr / r = -20 C (1 - q)^3 / h^2 (C left to the caller)
     f = -20.0 * t * t * t * inv_h * inv_h
