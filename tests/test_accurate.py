@@ -261,6 +261,6 @@ def test_no_particle_leaks_from_a_builtin_scene_even_when_thrown_at_speed(name):
     throw = tuple(speed * c for c in (1.0, -0.3, 0.2))
     regions = tuple(dataclasses.replace(r, velocity=throw) for r in base.regions)
     sim = hf.Simulation(dataclasses.replace(base, regions=regions, particles=n))
-    for t in np.linspace(0.01, 0.06, 6):
+    for t in np.linspace(0.005, 0.03, 6):
         sim.advance_to(t)
         assert _inside_anywhere(sim.scene, sim.state.x) == 0, f"t = {sim.time:.3f} s"

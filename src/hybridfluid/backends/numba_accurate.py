@@ -1,16 +1,17 @@
 """The accurate solver's kernels (Numba, CPU): Wendland C2 density, boundary particles of
 Adami, Hu & Adams 2012, three viscosity models, periodic axes, obstacle guards.
 
-Plain 27-cell loops over the backend's sorted cells (not the sliding windows of
+Plain cell loops over the backend's sorted cells (not the sliding windows of
 :mod:`.numba_kernels`, which are built for the deck's 2-spacing support and no wrap-around):
 this solver is for validation runs, where a larger support (3 spacings, ~110 neighbours),
-boundary particles and periodic axes matter more than the last factor of speed.
+boundary particles and periodic axes matter more than the last factor of speed. The grid's
+cells are h/2 wide (:data:`REACH`) and it reaches h beyond every wall that is not periodic,
+so the boundary particles sit in their own cells.
 
-Periodic axes: the grid's interior cells tile the box exactly (``make_grid``), so the cell
-left of the first interior cell is the last one, seen shifted by -L (and the cell right of
-the last is the first, shifted by +L); an axis needs at least 3 interior cells for the 27
-cells to be distinct (checked by the solver). Boundary particles beyond a wall fall into
-the edge cells (``cell_index`` clamps), where the fluid's 27-cell scans find them.
+Periodic axes: the grid's interior cells tile the box exactly (``make_grid``), so the cells
+left of the first interior cell are the last ones, seen shifted by -L (and those right of
+the last are the first, shifted by +L); an axis needs at least 2 REACH + 1 interior cells
+for the scanned cells to be distinct (checked by the solver).
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ __all__ = [
     "VISC_ARTIFICIAL",
     "VISC_LAMINAR",
     "VISC_LAPLACIAN",
+    "REACH",
 ]
 
 VISC_ARTIFICIAL = 0
@@ -35,18 +37,50 @@ VISC_LAMINAR = 1
 VISC_LAPLACIAN = 2
 
 
+REACH = 2
+"""Cells scanned on each side: the grid's cells are h / REACH wide, so the (2 REACH + 1)^3
+cells around a particle hold its support with fewer candidates than 27 cells of h (the
+scanned volume 15.6 h^3 instead of 27 h^3 for a support of 4.2 h^3)."""
+
+
 @njit(cache=True, nogil=True, inline="always")
 def _neighbour_axis(i, d, n, per, length):
-    """The neighbour cell along one axis (``i`` + ``d``, padded numbering) and the shift to
-    add to its particles' coordinate: across a periodic face the far edge's cell, shifted by
-    -+ the box length."""
+    """The neighbour cell along the y or z axis (``i`` + ``d``, padded numbering of ``n``
+    cells) and the shift to add to its particles' coordinate; -1 past the grid. Across a
+    periodic face: the far edge's cell, shifted by -+ the box length."""
     j = i + d
     if per:
-        if j == 0:
-            return n - 2, -length
-        if j == n - 1:
-            return 1, length
+        if j < 1:
+            return j + n - 2, -length
+        if j > n - 2:
+            return j - n + 2, length
+    elif j < 0 or j > n - 1:
+        return -1, 0.0
     return j, 0.0
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _x_segment(ix, seg, nx, per, length):
+    """Segment ``seg`` (0, 1, 2) of the x-cells ix - REACH .. ix + REACH, as (first, last,
+    shift): cells of a row are consecutive slots, so a segment is one slot range. Without
+    wrap-around there is one segment; a periodic axis adds the wrapped parts (empty segments
+    have last < first)."""
+    a = ix - REACH
+    b = ix + REACH
+    if not per:
+        if seg == 0:
+            return max(a, 0), min(b, nx - 1), 0.0
+        return 1, 0, 0.0
+    n_int = nx - 2
+    if seg == 0:
+        if a < 1:
+            return a + n_int, n_int, -length
+        return 1, 0, 0.0
+    if seg == 1:
+        return max(a, 1), min(b, n_int), 0.0
+    if b > n_int:
+        return 1, b - n_int, length
+    return 1, 0, 0.0
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -66,14 +100,20 @@ def density(pos, start, cell, bpos, bstart, g, per, size, h, m_w, rho, inv_rho):
         xi, yi, zi = pos[0, i], pos[1, i], pos[2, i]
         ix, iy, iz = _cell_xyz(cell[i], nx, ny)
         acc = 0.0
-        for dz in range(-1, 2):
+        for dz in range(-REACH, REACH + 1):
             jz, sz = _neighbour_axis(iz, dz, nz, per[2], size[2])
-            for dy in range(-1, 2):
+            if jz < 0:
+                continue
+            for dy in range(-REACH, REACH + 1):
                 jy, sy = _neighbour_axis(iy, dy, ny, per[1], size[1])
-                for dx in range(-1, 2):
-                    jx, sx = _neighbour_axis(ix, dx, nx, per[0], size[0])
-                    c = (jz * ny + jy) * nx + jx
-                    for j in range(start[c], start[c + 1]):
+                if jy < 0:
+                    continue
+                row = (jz * ny + jy) * nx
+                for seg in range(3):
+                    x0, x1, sx = _x_segment(ix, seg, nx, per[0], size[0])
+                    if x1 < x0:
+                        continue
+                    for j in range(start[row + x0], start[row + x1 + 1]):
                         rx = xi - pos[0, j] - sx
                         ry = yi - pos[1, j] - sy
                         rz = zi - pos[2, j] - sz
@@ -82,7 +122,7 @@ def density(pos, start, cell, bpos, bstart, g, per, size, h, m_w, rho, inv_rho):
                             q = np.sqrt(q2)
                             t = 1.0 - q
                             acc += t * t * t * t * (1.0 + 4.0 * q)
-                    for j in range(bstart[c], bstart[c + 1]):
+                    for j in range(bstart[row + x0], bstart[row + x1 + 1]):
                         rx = xi - bpos[0, j] - sx
                         ry = yi - bpos[1, j] - sy
                         rz = zi - bpos[2, j] - sz
@@ -123,14 +163,20 @@ def boundary_state(
         svx = 0.0
         svy = 0.0
         svz = 0.0
-        for dz in range(-1, 2):
+        for dz in range(-REACH, REACH + 1):
             jz, sz = _neighbour_axis(iz, dz, nz, per[2], size[2])
-            for dy in range(-1, 2):
+            if jz < 0:
+                continue
+            for dy in range(-REACH, REACH + 1):
                 jy, sy = _neighbour_axis(iy, dy, ny, per[1], size[1])
-                for dx in range(-1, 2):
-                    jx, sx = _neighbour_axis(ix, dx, nx, per[0], size[0])
-                    c = (jz * ny + jy) * nx + jx
-                    for j in range(start[c], start[c + 1]):
+                if jy < 0:
+                    continue
+                row = (jz * ny + jy) * nx
+                for seg in range(3):
+                    x0, x1, sx = _x_segment(ix, seg, nx, per[0], size[0])
+                    if x1 < x0:
+                        continue
+                    for j in range(start[row + x0], start[row + x1 + 1]):
                         rx = xb - pos[0, j] - sx
                         ry = yb - pos[1, j] - sy
                         rz = zb - pos[2, j] - sz
@@ -226,14 +272,20 @@ def forces(
         ax = 0.0
         ay = 0.0
         az = 0.0
-        for dz in range(-1, 2):
+        for dz in range(-REACH, REACH + 1):
             jz, sz = _neighbour_axis(iz, dz, nz, per[2], size[2])
-            for dy in range(-1, 2):
+            if jz < 0:
+                continue
+            for dy in range(-REACH, REACH + 1):
                 jy, sy = _neighbour_axis(iy, dy, ny, per[1], size[1])
-                for dx in range(-1, 2):
-                    jx, sx = _neighbour_axis(ix, dx, nx, per[0], size[0])
-                    c = (jz * ny + jy) * nx + jx
-                    for j in range(start[c], start[c + 1]):
+                if jy < 0:
+                    continue
+                row = (jz * ny + jy) * nx
+                for seg in range(3):
+                    x0, x1, sx = _x_segment(ix, seg, nx, per[0], size[0])
+                    if x1 < x0:
+                        continue
+                    for j in range(start[row + x0], start[row + x1 + 1]):
                         fx, fy, fz = _pair(
                             xi - pos[0, j] - sx,
                             yi - pos[1, j] - sy,
@@ -255,7 +307,7 @@ def forces(
                         ax += fx
                         ay += fy
                         az += fz
-                    for j in range(bstart[c], bstart[c + 1]):
+                    for j in range(bstart[row + x0], bstart[row + x1 + 1]):
                         fx, fy, fz = _pair(
                             xi - bpos[0, j] - sx,
                             yi - bpos[1, j] - sy,

@@ -109,7 +109,14 @@ class Accurate:
         if params is not None and self.geometry.domain is not None:
             lo, hi = (np.asarray(v, dtype=np.float64) for v in self.geometry.domain)
             h = params.smoothing_length
-            _check_periodic(make_grid(lo, hi, h), self.geometry.periodic, hi - lo, h)
+            g_lo, g_hi = self._grid_box(lo, hi, h)
+            _check_periodic(make_grid(g_lo, g_hi, h / na.REACH), self.geometry.periodic, hi - lo, h)
+
+    def _grid_box(self, lo: np.ndarray, hi: np.ndarray, h: float):
+        """The box the neighbour grid covers: h beyond each wall that is not periodic, so
+        the boundary particles there lie in their own cells."""
+        pad = h * (~self.geometry.periodic)
+        return np.asarray(lo, dtype=np.float64) - pad, np.asarray(hi, dtype=np.float64) + pad
 
     def substep(
         self,
@@ -130,7 +137,8 @@ class Accurate:
         per = geo.periodic
         size = np.asarray(hi, dtype=np.float64) - np.asarray(lo, dtype=np.float64)
         grav = np.array(params.gravity, dtype=np.float64)
-        b.bin(h, lo, hi)
+        g_lo, g_hi = self._grid_box(lo, hi, h)
+        b.bin(h / na.REACH, g_lo, g_hi)
         _check_periodic(b.grid, per, size, h)
         c_w = wendland_coefficient(h)
         b.accurate_density(h, m * c_w, per, size)
@@ -188,13 +196,16 @@ class Accurate:
 
 
 def _check_periodic(grid, per: np.ndarray, size: np.ndarray, h: float) -> None:
-    """A periodic axis needs 3 interior cells (edge >= h): else the 27 cells repeat one."""
+    """A periodic axis needs 2 REACH + 1 interior cells (of h / REACH): else the scanned
+    cells would repeat one (a particle would meet a neighbour twice)."""
     dims = (grid.nx, grid.ny, grid.nz)
+    cells = 2 * na.REACH + 1
     for a in range(3):
-        if per[a] and dims[a] - 2 < 3:
+        if per[a] and dims[a] - 2 < cells:
             axis = "xyz"[a]
+            least = cells / na.REACH
             raise ParamError(
-                f"the periodic axis {axis} is {size[a]:.4g} m long: it must be at least 3 "
-                f"smoothing lengths ({3 * h:.4g} m); lengthen the domain or lower "
-                f"smoothing_length"
+                f"the periodic axis {axis} is {size[a]:.4g} m long: it must be at least "
+                f"{least:g} smoothing lengths ({least * h:.4g} m); lengthen the domain, or "
+                f"raise the particle count (smoothing_length is 3 x the spacing)"
             )
