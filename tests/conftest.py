@@ -34,12 +34,12 @@ def rng() -> np.random.Generator:
 
 @pytest.fixture(scope="session")
 def warm_kernels() -> None:
-    """Compile (or load from Numba's cache) the kernels of both solvers, a push's too, in
+    """Compile (or load from Numba's cache) the kernels of the solvers, a push's too, in
     this process before a test starts a subprocess or a server: on a cold cache that takes
     minutes on 2 cores (measured: 2m05s for PBF, 1m06s more for WCSPH), longer than the
     tests' waits, which are for the command or the page, not the compiler. A subprocess
     then loads them from the cache."""
-    for solver in ("pbf", "wcsph"):
+    for solver in ("pbf", "wcsph", "accurate"):
         sim = hf.Simulation(hf.load_scene("dam_break", particles=500, solver=solver))
         sim.push([0.15, 0.79, 0.2], [0.0, -1.0, 0.0], [1.0, 0.0, 0.0], 0.05)
         sim.step(2)

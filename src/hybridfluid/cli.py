@@ -1,11 +1,12 @@
 """The ``hybridfluid`` command line: the live viewer, headless runs, exports and renders of
-runs, the scene and parameter references, the engine benchmark.
+runs, the scene and parameter references, the engine benchmark, the validation report.
 
 Every command is a function ``_cmd_NAME(args, argv) -> int`` behind :func:`main`, which
 turns user mistakes into one ``hybridfluid: error: ...`` line and exit code 2. Exit codes:
 
 * 0: done;
-* 1: the run failed writing its output (disk full, folder removed, ...);
+* 1: the run failed writing its output (disk full, folder removed, ...); ``validate``: a
+  checked tolerance failed or a case did not finish;
 * 2: a user mistake (bad command line, unknown scene, bad ``--set``, bad path);
 * 3: the simulation blew up;
 * 130: interrupted with Ctrl-C.
@@ -448,6 +449,55 @@ def build_parser() -> argparse.ArgumentParser:
     )
     view.set_defaults(func=_cmd_view)
 
+    from .validation import CASES, DEFAULT_RESOLUTION  # light: no engine, no matplotlib
+
+    validate = sub.add_parser(
+        "validate",
+        help="run the validation cases and write a report (Markdown, HTML, PNG plots)",
+        description="Run validation cases (the simulator against published data and exact\n"
+        "solutions) and write a report: report.md and report.html (the same content), with\n"
+        "PNG plots of simulation against reference, results.json, and per case the simulated\n"
+        "series as CSV. Each case is a built-in scene (validate_NAME: 'hybridfluid view\n"
+        "validate_hydrostatic' shows it). See docs/validation.md.",
+        epilog="cases:\n"
+        + "".join(f"  {name:<13} {case.list_line()}\n" for name, case in CASES.items())
+        + "\nexit codes:\n  0 every checked tolerance passed, 1 one failed (or a case did "
+        "not finish), 2 usage error, 130 interrupted\n\nexamples:\n"
+        "  hybridfluid validate\n"
+        "  hybridfluid validate hydrostatic poiseuille --resolution 12 --out /tmp/val\n"
+        "  hybridfluid validate --quick --resolution 8   # a smoke test: no tolerance checked\n",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    validate.add_argument(
+        "cases",
+        metavar="CASE",
+        nargs="*",
+        help="cases to run (default all): " + ", ".join(CASES),
+    )
+    validate.add_argument(
+        "--resolution",
+        type=int,
+        default=DEFAULT_RESOLUTION,
+        metavar="R",
+        help=f"particle spacings across each case's characteristic length (default "
+        f"{DEFAULT_RESOLUTION}, where the tolerances are promised; 4 or more)",
+    )
+    validate.add_argument(
+        "--out",
+        default="validation-report",
+        metavar="DIR",
+        help="report folder (default validation-report; created, files there overwritten)",
+    )
+    validate.add_argument("--list", action="store_true", help="list the cases and exit")
+    validate.add_argument(
+        "--quick",
+        action="store_true",
+        help="run each case to 20%% of its duration and check no tolerance (a smoke test; "
+        "the report says so)",
+    )
+    validate.add_argument("--quiet", "-q", action="store_true", help="no progress bars")
+    validate.set_defaults(func=_cmd_validate)
+
     from . import replay  # light: the engine is imported when a replay starts
 
     replay_cmd = sub.add_parser(
@@ -482,8 +532,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _exit_code(exc.code)
     if args.command is None:
         _error(
-            "no command given: choose one of view, run, export, render, replay, scenes, "
-            "params, bench (see hybridfluid --help)"
+            "no command given: choose one of view, run, export, render, replay, validate, "
+            "scenes, params, bench (see hybridfluid --help)"
         )
         return EXIT_USAGE
     try:
@@ -1316,6 +1366,57 @@ def _cmd_bench(args: argparse.Namespace, argv: Sequence[str]) -> int:
     except (SceneError, ParamError) as exc:
         raise UserError(str(exc)) from None
     print(format_table(rows))
+    return EXIT_OK
+
+
+def _cmd_validate(args: argparse.Namespace, argv: Sequence[str]) -> int:
+    """``hybridfluid validate``: run validation cases, write the report; exit 1 if a
+    checked tolerance failed."""
+    from .validation import CASES, check_names, check_resolution, run_validation
+
+    if args.list:
+        width = max(len(name) for name in CASES)
+        print("Validation cases (run them with 'hybridfluid validate [CASE ...]'):")
+        for name, case in CASES.items():
+            print(f"  {name:<{width}}  {case.list_line()}")
+        return EXIT_OK
+    try:
+        names = check_names(args.cases)
+    except ValueError as exc:
+        raise UserError(f"CASE: {exc}") from None
+    try:
+        check_resolution(args.resolution)
+    except ValueError as exc:
+        raise UserError(f"--{exc}") from None
+    out = Path(args.out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UserError(f"--out {str(out)!r}: {exc.strerror or exc}") from None
+    from .validation import ResolutionError
+
+    try:
+        results = run_validation(
+            names,
+            args.resolution,
+            out,
+            progress=not args.quiet,
+            quick=args.quick,
+            on_result=lambda r: print(r.summary_line(), flush=True),
+        )
+    except ResolutionError as exc:
+        raise UserError(f"--resolution: {exc}") from None
+    print(f"report: {out / 'report.md'} (and report.html, results.json)", flush=True)
+    failed = [r for r in results if r.passed is False]
+    if failed:
+        for r in failed:
+            what = r.error or ", ".join(
+                f"{m.name} = {m.value_text()} (tolerance {m.tolerance_text()})"
+                for m in r.checked
+                if m.passed is False
+            )
+            _error(f"validation failed: {r.name}: {what}")
+        return EXIT_FAILED
     return EXIT_OK
 
 
