@@ -247,6 +247,28 @@ def _vec3(where: str, value: Any) -> tuple[float, float, float]:
     return (float(value[0]), float(value[1]), float(value[2]))
 
 
+def _box_corners(where: str, raw: dict) -> tuple[tuple, tuple]:
+    """The ``lo``, ``hi`` of a box table, checked (present, three numbers, lo < hi)."""
+    for key in ("lo", "hi"):
+        if key not in raw:
+            raise SceneError(f"{where}: a box needs {key} = [x, y, z]")
+    b_lo, b_hi = _vec3(f"{where}.lo", raw["lo"]), _vec3(f"{where}.hi", raw["hi"])
+    if not np.all(np.less(b_lo, b_hi)):
+        raise SceneError(f"{where}: lo {list(b_lo)} must be below hi {list(b_hi)} on every axis")
+    return b_lo, b_hi
+
+
+def _sphere_of(where: str, raw: dict) -> tuple[tuple, float]:
+    """The ``center``, ``radius`` of a sphere table, checked."""
+    if "center" not in raw or "radius" not in raw:
+        raise SceneError(f"{where}: a sphere needs center = [x, y, z] and radius")
+    center = _vec3(f"{where}.center", raw["center"])
+    radius = raw["radius"]
+    if isinstance(radius, bool) or not isinstance(radius, int | float) or not radius > 0:
+        raise SceneError(f"{where}.radius = {radius!r}: expected a number > 0 (m)")
+    return center, float(radius)
+
+
 def _region(i: int, raw: Any, lo: np.ndarray, hi: np.ndarray) -> FluidRegion:
     where = f"fluid[{i}]"
     if not isinstance(raw, dict):
@@ -262,33 +284,19 @@ def _region(i: int, raw: Any, lo: np.ndarray, hi: np.ndarray) -> FluidRegion:
         raise SceneError(f"{where}.fill = {fill!r}: expected 'lattice' or 'random'")
     velocity = _vec3(f"{where}.velocity", raw.get("velocity", [0.0, 0.0, 0.0]))
     if shape == "box":
-        for key in ("lo", "hi"):
-            if key not in raw:
-                raise SceneError(f"{where}: a box needs {key} = [x, y, z]")
-        r_lo, r_hi = _vec3(f"{where}.lo", raw["lo"]), _vec3(f"{where}.hi", raw["hi"])
-        if not np.all(np.less(r_lo, r_hi)):
-            raise SceneError(
-                f"{where}: lo {list(r_lo)} must be below hi {list(r_hi)} on every axis"
-            )
+        r_lo, r_hi = _box_corners(where, raw)
         if np.any(np.less(r_lo, lo)) or np.any(np.greater(r_hi, hi)):
             raise SceneError(
                 f"{where}: box {list(r_lo)}..{list(r_hi)} is not inside the domain "
                 f"{lo.tolist()}..{hi.tolist()}"
             )
         return FluidRegion(shape="box", lo=r_lo, hi=r_hi, fill=fill, velocity=velocity)
-    if "center" not in raw or "radius" not in raw:
-        raise SceneError(f"{where}: a sphere needs center = [x, y, z] and radius")
-    center = _vec3(f"{where}.center", raw["center"])
-    radius = raw["radius"]
-    if isinstance(radius, bool) or not isinstance(radius, int | float) or not radius > 0:
-        raise SceneError(f"{where}.radius = {radius!r}: expected a number > 0 (m)")
+    center, radius = _sphere_of(where, raw)
     if np.any(np.subtract(center, radius) < lo) or np.any(np.add(center, radius) > hi):
         raise SceneError(
             f"{where}: the sphere is not inside the domain {lo.tolist()}..{hi.tolist()}"
         )
-    return FluidRegion(
-        shape="sphere", center=center, radius=float(radius), fill=fill, velocity=velocity
-    )
+    return FluidRegion(shape="sphere", center=center, radius=radius, fill=fill, velocity=velocity)
 
 
 def _obstacle(i: int, raw: Any, lo: np.ndarray, hi: np.ndarray) -> Obstacle:
@@ -300,14 +308,7 @@ def _obstacle(i: int, raw: Any, lo: np.ndarray, hi: np.ndarray) -> Obstacle:
             raise SceneError(unknown_key_message(key, _OBSTACLE_KEYS, f"key in {where}:"))
     shape = raw.get("shape")
     if shape == "box":
-        for key in ("lo", "hi"):
-            if key not in raw:
-                raise SceneError(f"{where}: a box needs {key} = [x, y, z]")
-        o_lo, o_hi = _vec3(f"{where}.lo", raw["lo"]), _vec3(f"{where}.hi", raw["hi"])
-        if not np.all(np.less(o_lo, o_hi)):
-            raise SceneError(
-                f"{where}: lo {list(o_lo)} must be below hi {list(o_hi)} on every axis"
-            )
+        o_lo, o_hi = _box_corners(where, raw)
         if np.any(np.less_equal(o_hi, lo)) or np.any(np.greater_equal(o_lo, hi)):
             raise SceneError(
                 f"{where}: box {list(o_lo)}..{list(o_hi)} lies outside the domain "
@@ -315,18 +316,13 @@ def _obstacle(i: int, raw: Any, lo: np.ndarray, hi: np.ndarray) -> Obstacle:
             )
         return Obstacle(shape="box", lo=o_lo, hi=o_hi)
     if shape == "sphere":
-        if "center" not in raw or "radius" not in raw:
-            raise SceneError(f"{where}: a sphere needs center = [x, y, z] and radius")
-        center = _vec3(f"{where}.center", raw["center"])
-        radius = raw["radius"]
-        if isinstance(radius, bool) or not isinstance(radius, int | float) or not radius > 0:
-            raise SceneError(f"{where}.radius = {radius!r}: expected a number > 0 (m)")
+        center, radius = _sphere_of(where, raw)
         if np.any(np.less(center, lo)) or np.any(np.greater(center, hi)):
             raise SceneError(
                 f"{where}: the sphere's centre {list(center)} is outside the domain "
                 f"{lo.tolist()}..{hi.tolist()}"
             )
-        return Obstacle(shape="sphere", center=center, radius=float(radius))
+        return Obstacle(shape="sphere", center=center, radius=radius)
     raise SceneError(f"{where}.shape = {shape!r}: expected 'box' or 'sphere'")
 
 
