@@ -154,6 +154,15 @@ def test_a_periodic_axis_shorter_than_three_supports_is_refused_at_the_start():
         hf.Simulation(scene)
 
 
+def test_a_live_smoothing_length_the_periodic_axes_cannot_hold_is_refused():
+    sim = hf.Simulation(box_scene(2000, hi=(0.07, 0.1, 0.1), periodic=["x"]))
+    h = sim.params.smoothing_length  # 0.021 m: the 0.07 m axis holds 2.5 h
+    with pytest.raises(ParamError, match="periodic axis x is 0.07 m long"):
+        sim.set_params(smoothing_length=0.03)
+    assert sim.params.smoothing_length == h  # nothing changed
+    sim.set_params(smoothing_length=1.1 * h)
+
+
 def test_the_accurate_solver_runs_on_numba_only():
     assert resolve_backend("auto", solver="accurate") == "numba"
     with pytest.raises(ParamError, match="runs on the numba backend"):

@@ -264,6 +264,9 @@ class Simulation:
             vel = self._host_state(writable=False).vel.astype(np.float64)
             vmax = float(np.sqrt((vel * vel).sum(axis=0).max()))
             _check_combination(new, self.spacing, self._box_diagonal, vmax)
+            check = getattr(self._solver, "check_params", None)
+            if check is not None:
+                check(new)
             for name in live:
                 old = getattr(self._params, name)
                 if getattr(new, name) != old:

@@ -106,11 +106,18 @@ class Accurate:
         self.backend = backend
         self.geometry = geometry or Geometry(np.zeros((0, 3)))
         backend.set_boundary(self.geometry.boundary)
-        if params is not None and self.geometry.domain is not None:
-            lo, hi = (np.asarray(v, dtype=np.float64) for v in self.geometry.domain)
-            h = params.smoothing_length
-            g_lo, g_hi = self._grid_box(lo, hi, h)
-            _check_periodic(make_grid(g_lo, g_hi, h / na.REACH), self.geometry.periodic, hi - lo, h)
+        if params is not None:
+            self.check_params(params)
+
+    def check_params(self, params: FluidParams) -> None:
+        """Refuse (ParamError) a smoothing length the periodic axes cannot hold: at the
+        start, and before a live change takes effect."""
+        if self.geometry.domain is None:
+            return
+        lo, hi = (np.asarray(v, dtype=np.float64) for v in self.geometry.domain)
+        h = params.smoothing_length
+        g_lo, g_hi = self._grid_box(lo, hi, h)
+        _check_periodic(make_grid(g_lo, g_hi, h / na.REACH), self.geometry.periodic, hi - lo, h)
 
     def _grid_box(self, lo: np.ndarray, hi: np.ndarray, h: float):
         """The box the neighbour grid covers: h beyond each wall that is not periodic, so
