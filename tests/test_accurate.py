@@ -90,6 +90,27 @@ def test_wall_and_corner_particles_read_rest_density_on_the_initial_lattice():
     assert rho.max() == pytest.approx(1.0, abs=0.01)
 
 
+def test_the_deck_wall_force_leaves_wall_particles_short_of_neighbours():
+    # boundary = "walls" is the deck's wall force alone: the particles next to a wall miss
+    # the neighbours beyond it (what the boundary particles supply, previous test)
+    def floor_layer_density(boundary):
+        sim = hf.Simulation(
+            box_scene(
+                1000,
+                gravity=[0, 0, 0],
+                time_stepping="fixed",
+                time_step=1e-7,
+                boundary=boundary,
+            )
+        )
+        sim.step(1)
+        floor = sim.state.x[:, 1] < sim.spacing
+        return float(sim.state.rho[floor].mean()) / 1000.0
+
+    assert floor_layer_density("particles") == pytest.approx(1.0, abs=0.01)
+    assert floor_layer_density("walls") < 0.9
+
+
 def test_obstacles_carve_the_fluid_and_carry_boundary_shells():
     obstacles = [
         {"shape": "box", "lo": [0.03, 0.0, 0.03], "hi": [0.06, 0.04, 0.06]},
