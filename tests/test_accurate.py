@@ -257,10 +257,11 @@ def test_the_guard_puts_a_fast_particle_back_out_of_an_obstacle():
     vel = np.array([[80.0, 0.0], [0.0, 0.0], [0.0, 80.0]])
     boxes = np.array([[0.45, 0.45, 0.45, 0.55, 0.55, 0.55]])
     spheres = np.array([[0.3, 0.3, 0.32, 0.05]])
-    numba_accurate.integrate(
+    _, bad, guarded = numba_accurate.integrate(
         pos, vel, np.zeros((3, 2)), 1e-3, np.zeros(3), np.ones(3), np.zeros(3, np.bool_),
         0.0, 0.0, 0.0, boxes, spheres, 1e-9, 1e12,
     )  # fmt: skip
+    assert (bad, guarded) == (0, 2)
     assert pos[:, 0] == pytest.approx([0.45, 0.5, 0.5], abs=1e-8)
     assert vel[:, 0].tolist() == [0.0, 0.0, 0.0]
     assert pos[:, 1] == pytest.approx([0.3, 0.3, 0.27], abs=1e-8)

@@ -156,6 +156,14 @@ class Simulation:
         return self._lo.copy(), self._hi.copy()
 
     @property
+    def guarded(self) -> int | None:
+        """Accurate solver: how many times since the reset the wall clamp or an obstacle
+        guard put a particle back, the boundary particles' pressure having let it reach a
+        wall or enter an obstacle (a count of particle-steps; the guarantee behind "no
+        leaks"). None for the other solvers."""
+        return getattr(self._solver, "guarded", None)
+
+    @property
     def derived(self) -> dict[str, Any]:
         """The parameter values derived from the scene (not set by it), and the spacing."""
         return dict(self._resolved.derived)

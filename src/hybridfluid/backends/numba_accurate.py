@@ -353,7 +353,9 @@ def _guard_obstacles(pos, vel, i, boxes, spheres, margin):
     """A particle found inside an obstacle is put back on its surface (the nearest face of a
     box, radially for a sphere) and loses the velocity component into it. The boundary
     particles' pressure keeps the fluid about half a spacing off the surface; this is the
-    guarantee that nothing ever leaks through, at any speed."""
+    guarantee that nothing ever leaks through, at any speed. Returns how many times the
+    particle was put back (0 when it was outside every obstacle)."""
+    moved = 0
     for o in range(boxes.shape[0]):
         best = np.inf
         axis = -1
@@ -369,6 +371,7 @@ def _guard_obstacles(pos, vel, i, boxes, spheres, margin):
             if d_hi < best:
                 best, axis, side = d_hi, a, 1.0
         if axis >= 0:
+            moved += 1
             if side < 0.0:
                 pos[axis, i] = boxes[o, axis] - margin
                 vel[axis, i] = min(vel[axis, i], 0.0)
@@ -382,6 +385,7 @@ def _guard_obstacles(pos, vel, i, boxes, spheres, margin):
         d = np.sqrt(dx * dx + dy * dy + dz * dz)
         rad = spheres[o, 3]
         if d < rad:
+            moved += 1
             if d == 0.0:
                 dx, dy, dz, d = 0.0, 1.0, 0.0, 1.0
             nxv, nyv, nzv = dx / d, dy / d, dz / d
@@ -393,6 +397,7 @@ def _guard_obstacles(pos, vel, i, boxes, spheres, margin):
                 vel[0, i] -= vn * nxv
                 vel[1, i] -= vn * nyv
                 vel[2, i] -= vn * nzv
+    return moved
 
 
 @njit(cache=True, nogil=True, parallel=True)
@@ -402,11 +407,14 @@ def integrate(
     """Symplectic Euler (v += dt a, x += dt v) with the deck's wall penalty (k_wall > 0 only
     for boundary = 'walls'); then periodic axes wrap, the other axes clamp into the box, and
     obstacles put back what entered them. Returns (largest |v|^2, count of particles
-    non-finite or faster than sqrt(limit2))."""
+    non-finite or faster than sqrt(limit2), count of particles the wall clamp or an obstacle
+    guard put back)."""
     n = pos.shape[1]
     vmax2 = 0.0
     bad = 0
+    guarded = 0
     for i in prange(n):
+        put_back = 0
         for a in range(3):
             extra = 0.0
             if not per[a]:
@@ -426,13 +434,17 @@ def integrate(
                 if x < lo[a] + margin:
                     x = lo[a] + margin
                     vel[a, i] = max(vel[a, i], 0.0)
+                    put_back = 1
                 elif x > hi[a] - margin:
                     x = hi[a] - margin
                     vel[a, i] = min(vel[a, i], 0.0)
+                    put_back = 1
             pos[a, i] = x
-        _guard_obstacles(pos, vel, i, boxes, spheres, margin)
+        if _guard_obstacles(pos, vel, i, boxes, spheres, margin) > 0:
+            put_back = 1
+        guarded += put_back
         v2 = vel[0, i] ** 2 + vel[1, i] ** 2 + vel[2, i] ** 2
         if not (v2 <= limit2):
             bad += 1
         vmax2 = max(vmax2, v2)
-    return vmax2, bad
+    return vmax2, bad, guarded

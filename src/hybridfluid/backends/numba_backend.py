@@ -228,14 +228,14 @@ class NumbaBackend:
 
     def accurate_integrate(
         self, dt, lo, hi, per, reach, k_wall, damp, boxes, spheres, margin, limit
-    ) -> tuple[float, int]:
+    ) -> tuple[float, int, int]:
         """Advance by dt (see :func:`numba_accurate.integrate`); returns (largest |v|^2,
-        count of bad particles)."""
-        vmax2, bad = numba_accurate.integrate(
+        count of bad particles, count of particles the clamp or a guard put back)."""
+        vmax2, bad, guarded = numba_accurate.integrate(
             self.cur.pos, self.cur.vel, self.acc, float(dt), lo, hi, per, float(reach),
             float(k_wall), float(damp), boxes, spheres, float(margin), float(limit * limit),
         )  # fmt: skip
-        return float(vmax2), int(bad)
+        return float(vmax2), int(bad), int(guarded)
 
     # --- Position Based Fluids (see numba_pbf) ------------------------------------------------
 

@@ -105,6 +105,9 @@ class Accurate:
             )
         self.backend = backend
         self.geometry = geometry or Geometry(np.zeros((0, 3)))
+        self.guarded = 0
+        """Particle-steps in which the wall clamp or an obstacle guard put a particle back
+        (the boundary particles' pressure did not hold it), since the start."""
         backend.set_boundary(self.geometry.boundary)
         if params is not None:
             self.check_params(params)
@@ -171,7 +174,7 @@ class Accurate:
         walls = params.boundary == "walls"
         k_wall = wall_stiffness(params) if walls else 0.0
         reach = 0.25 * h
-        vmax2, bad = b.accurate_integrate(
+        vmax2, bad, guarded = b.accurate_integrate(
             dt,
             np.asarray(lo, dtype=np.float64),
             np.asarray(hi, dtype=np.float64),
@@ -184,6 +187,7 @@ class Accurate:
             1e-4 * reach,
             params.max_speed,
         )
+        self.guarded += guarded
         return SubstepResult(dt=dt, limits=limits, vmax=math.sqrt(vmax2), bad=bad)
 
     @staticmethod

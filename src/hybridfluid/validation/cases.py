@@ -973,6 +973,16 @@ class ObstacleCase(Case):
                 definition="the smallest signed distance of any fluid particle to an "
                 "obstacle over the run, over the initial spacing",
             ),
+            Metric(
+                name="guard put-backs per particle-step",
+                value=(sim.guarded / max(sim.steps * sim.n, 1))
+                if sim.guarded is not None
+                else None,
+                definition=f"{sim.guarded} times in {sim.steps} steps of {sim.n} particles the "
+                "wall clamp or an obstacle guard put a particle back that the boundary "
+                "particles' pressure had let reach a wall or enter an obstacle "
+                "(Simulation.guarded): the leaks are 0 by the guard, this is how often it acted",
+            ),
         ]
         result.tables["frames"] = {
             "t_s": ts_a,
