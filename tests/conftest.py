@@ -43,3 +43,35 @@ def warm_kernels() -> None:
         sim = hf.Simulation(hf.load_scene("dam_break", particles=500, solver=solver))
         sim.push([0.15, 0.79, 0.2], [0.0, -1.0, 0.0], [1.0, 0.0, 0.0], 0.05)
         sim.step(2)
+
+
+# A scene file with a box and a sphere obstacle, periodic in z, for the accurate solver (the
+# viewer's and the protocol's obstacle tests).
+OBSTACLE_SCENE = """
+name = "obstacles"
+description = "A column past a box and a sphere, periodic in z"
+particles = 700
+
+[domain]
+lo = [0.0, 0.0, 0.0]
+hi = [0.23, 0.115, 0.086]
+periodic = ["z"]
+
+[[fluid]]
+shape = "box"
+lo = [0.0, 0.0, 0.0]
+hi = [0.06, 0.08, 0.086]
+
+[[obstacle]]
+shape = "box"
+lo = [0.126, 0.0, 0.026]
+hi = [0.149, 0.034, 0.06]
+
+[[obstacle]]
+shape = "sphere"
+center = [0.09, 0.02, 0.043]
+radius = 0.014
+
+[params]
+solver = "accurate"
+"""

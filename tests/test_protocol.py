@@ -9,6 +9,7 @@ import json
 import numpy as np
 import pytest
 
+from conftest import OBSTACLE_SCENE
 from hybridfluid.params import PARAM_SPECS
 from hybridfluid.viewer import protocol
 from hybridfluid.viewer.protocol import (
@@ -460,34 +461,6 @@ def test_record_is_listed_among_the_known_types() -> None:
 
 
 # --- the scene object of welcome / scene ------------------------------------------------------
-
-OBSTACLE_SCENE = """
-name = "obstacles"
-particles = 300
-
-[domain]
-lo = [0.0, 0.0, 0.0]
-hi = [0.23, 0.115, 0.086]
-periodic = ["z"]
-
-[[fluid]]
-shape = "box"
-lo = [0.0, 0.0, 0.0]
-hi = [0.06, 0.08, 0.086]
-
-[[obstacle]]
-shape = "box"
-lo = [0.126, 0.0, 0.026]
-hi = [0.149, 0.034, 0.06]
-
-[[obstacle]]
-shape = "sphere"
-center = [0.09, 0.02, 0.043]
-radius = 0.014
-
-[params]
-solver = "accurate"
-"""
 
 
 def _scene_info(**kw) -> dict:

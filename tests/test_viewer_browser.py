@@ -34,6 +34,7 @@ import aiohttp
 import numpy as np
 import pytest
 
+from conftest import OBSTACLE_SCENE
 from hybridfluid.render import CHROMIUM_ARGS as RENDER_CHROMIUM_ARGS
 from hybridfluid.session import read_session
 from hybridfluid.viewer import protocol
@@ -508,35 +509,6 @@ def test_record_button_writes_a_session_and_shows_its_path(
 
 
 # --- obstacles and periodic axes ----------------------------------------------------------------
-
-OBSTACLE_SCENE = """
-name = "obstacles"
-description = "A column past a box and a sphere, periodic in z"
-particles = 700
-
-[domain]
-lo = [0.0, 0.0, 0.0]
-hi = [0.23, 0.115, 0.086]
-periodic = ["z"]
-
-[[fluid]]
-shape = "box"
-lo = [0.0, 0.0, 0.0]
-hi = [0.06, 0.08, 0.086]
-
-[[obstacle]]
-shape = "box"
-lo = [0.126, 0.0, 0.026]
-hi = [0.149, 0.034, 0.06]
-
-[[obstacle]]
-shape = "sphere"
-center = [0.09, 0.02, 0.043]
-radius = 0.014
-
-[params]
-solver = "accurate"
-"""
 
 
 def test_the_scenes_obstacles_are_drawn_and_rebuilt_with_the_scene(
