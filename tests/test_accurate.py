@@ -268,6 +268,26 @@ def test_the_guard_puts_a_fast_particle_back_out_of_an_obstacle():
     assert vel[2, 1] == pytest.approx(0.0, abs=1e-12)
 
 
+def test_the_guard_never_puts_a_particle_out_of_the_domain():
+    # a box standing on the floor and a sphere cut by the floor: a particle just inside
+    # either, near the floor, must leave through a side (for the sphere: along the floor),
+    # not through the floor into the wall
+    pos = np.array([[0.45, 0.305], [0.001, 0.002], [0.5, 0.3]])
+    vel = np.zeros((3, 2))
+    boxes = np.array([[0.4, 0.0, 0.4, 0.6, 0.2, 0.6]])  # on the floor, y 0..0.2
+    spheres = np.array([[0.3, 0.02, 0.3, 0.05]])  # centre 2 cm above the floor
+    _, bad, guarded = numba_accurate.integrate(
+        pos, vel, np.zeros((3, 2)), 1e-6, np.zeros(3), np.ones(3), np.zeros(3, np.bool_),
+        0.0, 0.0, 0.0, boxes, spheres, 1e-9, 1e12,
+    )  # fmt: skip
+    assert (bad, guarded) == (0, 2)
+    assert np.all(pos >= 0.0) and np.all(pos <= 1.0)
+    assert pos[0, 0] == pytest.approx(0.4, abs=1e-8)  # out through the nearest side face
+    assert pos[1, 0] == pytest.approx(0.001)
+    d = np.linalg.norm(pos[:, 1] - spheres[0, :3])
+    assert d >= spheres[0, 3] and pos[1, 1] == pytest.approx(1e-9, abs=1e-12)
+
+
 def _inside_anywhere(scene, x):
     lo, hi = np.array(scene.domain_lo), np.array(scene.domain_hi)
     out = np.any((x < lo) | (x > hi), axis=1)
@@ -276,14 +296,17 @@ def _inside_anywhere(scene, x):
     return int(out.sum())
 
 
-@pytest.mark.parametrize("name", builtin_scene_names())
-def test_no_particle_leaks_from_a_builtin_scene_even_when_thrown_at_speed(name):
-    # every built-in scene, at a coarse resolution, with its fluid thrown along +x and down
-    # (3 m/s, or a tenth of the scene's max_speed where that is lower: the Poiseuille case's
-    # fluid is slow by design): no particle outside the box or inside an obstacle at any
-    # output time
+@pytest.mark.parametrize(
+    ("name", "finer"),
+    [(name, 1) for name in builtin_scene_names()] + [("validate_obstacle", 4)],
+)
+def test_no_particle_leaks_from_a_builtin_scene_even_when_thrown_at_speed(name, finer):
+    # every built-in scene, at a coarse resolution (the obstacle case also at 4x the
+    # particles), with its fluid thrown along +x and down (3 m/s, or a tenth of the scene's
+    # max_speed where that is lower: the Poiseuille case's fluid is slow by design): no
+    # particle outside the box or inside an obstacle at any output time
     base = hf.load_scene(name)
-    n = 800 if base.params.get("solver") == "accurate" else 1500
+    n = finer * (800 if base.params.get("solver") == "accurate" else 1500)
     if any(base.periodic):  # the coarsest resolution a periodic axis allows (3 supports)
         sides = zip(base.domain_lo, base.domain_hi, base.periodic, strict=True)
         shortest = min(b - a for a, b, p in sides if p)

@@ -349,54 +349,93 @@ def _wall_penalty(xa, va, lo, hi, reach, k, damp):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _guard_obstacles(pos, vel, i, boxes, spheres, margin):
-    """A particle found inside an obstacle is put back on its surface (the nearest face of a
-    box, radially for a sphere) and loses the velocity component into it. The boundary
-    particles' pressure keeps the fluid about half a spacing off the surface; this is the
-    guarantee that nothing ever leaks through, at any speed. Returns how many times the
-    particle was put back (0 when it was outside every obstacle)."""
+def _in_box(x, a, lo, hi, per, margin):
+    """Whether coordinate ``x`` of axis ``a`` lies inside the domain (any x on a periodic
+    axis)."""
+    return per[a] or (x >= lo[a] + margin and x <= hi[a] - margin)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _guard_obstacles(pos, vel, i, boxes, spheres, lo, hi, per, margin):
+    """A particle found inside an obstacle is put back on its surface and loses the velocity
+    component into it: through the nearest face of a box that opens into the domain (a box
+    standing on the floor is not left through its bottom), radially out of a sphere (along
+    the wall, if the radial way out leaves the domain). The boundary particles' pressure
+    keeps the fluid about half a spacing off the surface; this is the guarantee that nothing
+    ever leaks through, at any speed. Returns how many times the particle was put back (0
+    when it was outside every obstacle)."""
     moved = 0
     for o in range(boxes.shape[0]):
+        inside = True
+        for a in range(3):
+            if not (pos[a, i] > boxes[o, a] and pos[a, i] < boxes[o, 3 + a]):
+                inside = False
+        if not inside:
+            continue
         best = np.inf
         axis = -1
-        side = 0.0
+        target = 0.0
         for a in range(3):
-            d_lo = pos[a, i] - boxes[o, a]
-            d_hi = boxes[o, 3 + a] - pos[a, i]
-            if d_lo <= 0.0 or d_hi <= 0.0:
-                axis = -2  # outside along this axis: not inside the box
-                break
-            if d_lo < best:
-                best, axis, side = d_lo, a, -1.0
-            if d_hi < best:
-                best, axis, side = d_hi, a, 1.0
+            for side in range(2):
+                face = boxes[o, a] - margin if side == 0 else boxes[o, 3 + a] + margin
+                d = abs(pos[a, i] - face)
+                if d < best and _in_box(face, a, lo, hi, per, margin):
+                    best, axis, target = d, a, face
         if axis >= 0:
             moved += 1
-            if side < 0.0:
-                pos[axis, i] = boxes[o, axis] - margin
+            if target < pos[axis, i]:
                 vel[axis, i] = min(vel[axis, i], 0.0)
             else:
-                pos[axis, i] = boxes[o, 3 + axis] + margin
                 vel[axis, i] = max(vel[axis, i], 0.0)
+            pos[axis, i] = target
     for o in range(spheres.shape[0]):
-        dx = pos[0, i] - spheres[o, 0]
-        dy = pos[1, i] - spheres[o, 1]
-        dz = pos[2, i] - spheres[o, 2]
+        cx, cy, cz, rad = spheres[o, 0], spheres[o, 1], spheres[o, 2], spheres[o, 3]
+        dx = pos[0, i] - cx
+        dy = pos[1, i] - cy
+        dz = pos[2, i] - cz
         d = np.sqrt(dx * dx + dy * dy + dz * dz)
-        rad = spheres[o, 3]
-        if d < rad:
-            moved += 1
-            if d == 0.0:
-                dx, dy, dz, d = 0.0, 1.0, 0.0, 1.0
-            nxv, nyv, nzv = dx / d, dy / d, dz / d
-            pos[0, i] = spheres[o, 0] + (rad + margin) * nxv
-            pos[1, i] = spheres[o, 1] + (rad + margin) * nyv
-            pos[2, i] = spheres[o, 2] + (rad + margin) * nzv
-            vn = vel[0, i] * nxv + vel[1, i] * nyv + vel[2, i] * nzv
-            if vn < 0.0:
-                vel[0, i] -= vn * nxv
-                vel[1, i] -= vn * nyv
-                vel[2, i] -= vn * nzv
+        if d >= rad:
+            continue
+        moved += 1
+        if d == 0.0:
+            dx, dy, dz, d = 0.0, 1.0, 0.0, 1.0
+        nxv, nyv, nzv = dx / d, dy / d, dz / d
+        px = cx + (rad + margin) * nxv
+        py = cy + (rad + margin) * nyv
+        pz = cz + (rad + margin) * nzv
+        # the radial way out leaves the domain (a sphere cut by a wall): keep the particle
+        # on the wall and go out radially within the wall's plane
+        for a in range(3):
+            c = (px, py, pz)[a]
+            if not _in_box(c, a, lo, hi, per, margin):
+                w = lo[a] + margin if c < lo[a] + margin else hi[a] - margin
+                if a == 0:
+                    px, nxv = w, 0.0
+                elif a == 1:
+                    py, nyv = w, 0.0
+                else:
+                    pz, nzv = w, 0.0
+                norm = np.sqrt(nxv * nxv + nyv * nyv + nzv * nzv)
+                if norm == 0.0:  # straight at the wall: any direction in its plane
+                    nxv, nyv, nzv, norm = (1.0, 0.0, 0.0, 1.0) if a != 0 else (0.0, 1.0, 0.0, 1.0)
+                nxv, nyv, nzv = nxv / norm, nyv / norm, nzv / norm
+                off = (w - (cx, cy, cz)[a]) ** 2
+                r_in = np.sqrt(max((rad + margin) ** 2 - off, 0.0))
+                if a != 0:
+                    px = cx + r_in * nxv
+                if a != 1:
+                    py = cy + r_in * nyv
+                if a != 2:
+                    pz = cz + r_in * nzv
+                break
+        pos[0, i] = px
+        pos[1, i] = py
+        pos[2, i] = pz
+        vn = vel[0, i] * nxv + vel[1, i] * nyv + vel[2, i] * nzv
+        if vn < 0.0:
+            vel[0, i] -= vn * nxv
+            vel[1, i] -= vn * nyv
+            vel[2, i] -= vn * nzv
     return moved
 
 
@@ -440,7 +479,7 @@ def integrate(
                     vel[a, i] = min(vel[a, i], 0.0)
                     put_back = 1
             pos[a, i] = x
-        if _guard_obstacles(pos, vel, i, boxes, spheres, margin) > 0:
+        if _guard_obstacles(pos, vel, i, boxes, spheres, lo, hi, per, margin) > 0:
             put_back = 1
         guarded += put_back
         v2 = vel[0, i] ** 2 + vel[1, i] ** 2 + vel[2, i] ** 2
