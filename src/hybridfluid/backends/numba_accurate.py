@@ -88,6 +88,22 @@ def _cell_xyz(c, nx, ny):
     return c % nx, (c // nx) % ny, c // (nx * ny)
 
 
+@njit(cache=True, nogil=True, inline="always", fastmath=FASTMATH)
+def _wendland_sum(acc, pts, j0, j1, x, y, z, sx, sy, sz, inv_h2):
+    """``acc`` plus, over slots [j0, j1) of ``pts`` (seen shifted by (sx, sy, sz)),
+    (1 - q)^4 (1 + 4 q), q = |(x, y, z) - pts_j - s| / h."""
+    for j in range(j0, j1):
+        rx = x - pts[0, j] - sx
+        ry = y - pts[1, j] - sy
+        rz = z - pts[2, j] - sz
+        q2 = (rx * rx + ry * ry + rz * rz) * inv_h2
+        if q2 < 1.0:
+            q = np.sqrt(q2)
+            t = 1.0 - q
+            acc += t * t * t * t * (1.0 + 4.0 * q)
+    return acc
+
+
 @njit(cache=True, nogil=True, parallel=True, fastmath=FASTMATH)
 def density(pos, start, cell, bpos, bstart, g, per, size, h, m_w, rho, inv_rho):
     """rho_i = m sum_j W_wendland(|x_ij|, h) over fluid and boundary neighbours (the own term
@@ -113,24 +129,10 @@ def density(pos, start, cell, bpos, bstart, g, per, size, h, m_w, rho, inv_rho):
                     x0, x1, sx = _x_segment(ix, seg, nx, per[0], size[0])
                     if x1 < x0:
                         continue
-                    for j in range(start[row + x0], start[row + x1 + 1]):
-                        rx = xi - pos[0, j] - sx
-                        ry = yi - pos[1, j] - sy
-                        rz = zi - pos[2, j] - sz
-                        q2 = (rx * rx + ry * ry + rz * rz) * inv_h2
-                        if q2 < 1.0:
-                            q = np.sqrt(q2)
-                            t = 1.0 - q
-                            acc += t * t * t * t * (1.0 + 4.0 * q)
-                    for j in range(bstart[row + x0], bstart[row + x1 + 1]):
-                        rx = xi - bpos[0, j] - sx
-                        ry = yi - bpos[1, j] - sy
-                        rz = zi - bpos[2, j] - sz
-                        q2 = (rx * rx + ry * ry + rz * rz) * inv_h2
-                        if q2 < 1.0:
-                            q = np.sqrt(q2)
-                            t = 1.0 - q
-                            acc += t * t * t * t * (1.0 + 4.0 * q)
+                    j0, j1 = start[row + x0], start[row + x1 + 1]
+                    acc = _wendland_sum(acc, pos, j0, j1, xi, yi, zi, sx, sy, sz, inv_h2)
+                    j0, j1 = bstart[row + x0], bstart[row + x1 + 1]
+                    acc = _wendland_sum(acc, bpos, j0, j1, xi, yi, zi, sx, sy, sz, inv_h2)
         r = m_w * acc
         rho[i] = r
         inv_rho[i] = 1.0 / r
