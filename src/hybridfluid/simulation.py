@@ -16,9 +16,8 @@ import numpy as np
 from .backends import make_backend
 from .kernels import lattice_kernel_sum
 from .params import PARAM_SPECS, FluidParams, ParamError, unknown_key_message
-from .scenes import Scene, load_scene, resolve
-from .solver import SOLVERS, PBFLimits, StepLimits, pbf_step_limits
-from .solver.accurate import Accurate, Geometry
+from .scenes import Scene, density_kernel, load_scene, resolve
+from .solver import SOLVERS, Geometry, PBFLimits, StepLimits, pbf_step_limits
 from .solver.timestep import sound_speed
 from .state import ParticleState
 
@@ -192,16 +191,10 @@ class Simulation:
             self._backend = make_backend(self.backend_name, self._state.n, dtype)
             if getattr(self._backend, "resident", False):  # its host mirror (pinned on CUDA)
                 self._state = self._backend.adopt_state(self._state)
-            if self._params.solver == "accurate":
-                geometry = Geometry(
-                    r.boundary,
-                    self.scene.obstacles,
-                    self.scene.periodic,
-                    domain=(self._lo, self._hi),
-                )
-                self._solver = Accurate(self._backend, self._params, geometry)
-            else:
-                self._solver = SOLVERS[self._params.solver](self._backend, self._params)
+            geometry = Geometry(
+                r.boundary, self.scene.obstacles, self.scene.periodic, domain=(self._lo, self._hi)
+            )
+            self._solver = SOLVERS[self._params.solver](self._backend, self._params, geometry)
             self._time = 0.0
             self._steps = 0
             self._limits: StepLimits | PBFLimits | None = None
@@ -453,7 +446,7 @@ def _check_combination(
             f"spacing {spacing:.4g} m; it must be {lo:g} to {hi:g} x the spacing "
             f"({lo * spacing:.4g} to {hi * spacing:.4g} m)"
         )
-    kernel = "wendland" if params.solver == "accurate" else "poly6"
+    kernel = density_kernel(params.solver)
     fit = params.particle_mass * lattice_kernel_sum(spacing, h, kernel)  # the lattice's density
     packed = fit / params.rest_density
     lo, hi = LATTICE_DENSITY_RATIO

@@ -40,6 +40,7 @@ __all__ = [
     "Scene",
     "SceneError",
     "builtin_scene_names",
+    "density_kernel",
     "load_scene",
     "resolve",
 ]
@@ -446,12 +447,19 @@ class Resolved:
     'accurate' with boundary 'particles'; empty otherwise), m."""
 
 
-def _lattice_box(lo: np.ndarray, hi: np.ndarray, s: float) -> np.ndarray:
-    # the spacing along each axis is stretched (by at most half a spacing over the box) so
-    # that the lattice fills the box exactly: a box flush with a wall then starts and ends
-    # half a spacing from it, instead of crowding the last layer against the wall
-    counts = [max(1, int(round((b - a) / s))) for a, b in zip(lo, hi, strict=True)]
-    axes = [a + (np.arange(c) + 0.5) * (b - a) / c for a, b, c in zip(lo, hi, counts, strict=True)]
+def _axis_coords(a: float, b: float, s: float, layers: int = 0) -> np.ndarray:
+    """The lattice coordinates of one axis: [a, b] cut into cells of about s, ``layers``
+    more beyond each end. The spacing is stretched (by at most half a spacing over the box)
+    so that the lattice fills [a, b] exactly: a box flush with a wall then starts and ends
+    half a spacing from it, instead of crowding the last layer against the wall."""
+    n = max(1, int(round((b - a) / s)))
+    return a + (np.arange(-layers, n + layers) + 0.5) * (b - a) / n
+
+
+def _lattice_box(lo, hi, s: float, layers=(0, 0, 0)) -> np.ndarray:
+    """(N, 3) points of the box's stretched lattice (:func:`_axis_coords`), continued
+    ``layers[a]`` layers beyond both ends of axis a."""
+    axes = [_axis_coords(lo[a], hi[a], s, layers[a]) for a in range(3)]
     grid = np.meshgrid(*axes, indexing="ij")
     return np.stack([g.ravel() for g in grid], axis=1)
 
@@ -472,13 +480,6 @@ def _fill_region(r: FluidRegion, s: float, count: int, rng: np.random.Generator)
     # an odd count per axis puts a lattice point on the centre, spacing exactly s
     pts = _lattice_box(c - (n + 0.5) * s, c + (n + 0.5) * s, s)
     return pts[np.linalg.norm(pts - c, axis=1) <= r.radius]
-
-
-def _axis_coords(a: float, b: float, s: float, layers: int) -> np.ndarray:
-    """The lattice coordinates of one axis: the box [a, b] cut into cells of about s (the
-    stretched spacing of :func:`_lattice_box`), ``layers`` more beyond each end."""
-    n = max(1, int(round((b - a) / s)))
-    return a + (np.arange(-layers, n + layers) + 0.5) * (b - a) / n
 
 
 def _fibonacci_sphere(center: np.ndarray, r: float, s: float) -> np.ndarray:
@@ -504,9 +505,7 @@ def boundary_particles(scene: Scene, s: float, h: float) -> np.ndarray:
     """
     layers = int(math.ceil(h / s))
     lo, hi = np.array(scene.domain_lo), np.array(scene.domain_hi)
-    axes = [_axis_coords(lo[a], hi[a], s, 0 if scene.periodic[a] else layers) for a in range(3)]
-    grid = np.meshgrid(*axes, indexing="ij")
-    pts = np.stack([g.ravel() for g in grid], axis=1)
+    pts = _lattice_box(lo, hi, s, [0 if p else layers for p in scene.periodic])
     outside = np.zeros(len(pts), dtype=bool)
     for a in range(3):
         if not scene.periodic[a]:
@@ -515,11 +514,7 @@ def boundary_particles(scene: Scene, s: float, h: float) -> np.ndarray:
     depth = layers * s
     for ob in scene.obstacles:
         if ob.shape == "box":
-            o_lo, o_hi = np.array(ob.lo), np.array(ob.hi)
-            g = np.meshgrid(
-                *[_axis_coords(o_lo[a], o_hi[a], s, 0) for a in range(3)], indexing="ij"
-            )
-            cand = np.stack([c.ravel() for c in g], axis=1)
+            cand = _lattice_box(ob.lo, ob.hi, s)
             cand = cand[ob.signed_distance(cand) >= -depth]
         else:
             c = np.array(ob.center)
@@ -554,6 +549,12 @@ def _check_geometry(scene: Scene, params: dict[str, Any]) -> None:
             f"scene {scene.name!r} has obstacles: they need boundary = 'particles', not "
             f"{params['boundary']!r}"
         )
+
+
+def density_kernel(solver: str) -> str:
+    """The kernel a solver sums density with, as :func:`~hybridfluid.kernels.lattice_kernel_sum`
+    names it: 'wendland' for the accurate solver, 'poly6' (the deck's) for the others."""
+    return "wendland" if solver == "accurate" else "poly6"
 
 
 def resolve(scene: Scene) -> Resolved:
@@ -601,7 +602,7 @@ def resolve(scene: Scene) -> Resolved:
     fluid_top = float(positions[:, 1].max() + 0.5 * s - lo[1])
     derive("smoothing_length", (3.0 if accurate else 2.0) * s)
     h = values["smoothing_length"]
-    kernel = "wendland" if accurate else "poly6"
+    kernel = density_kernel(values["solver"])
     derive("particle_mass", values["rest_density"] / lattice_kernel_sum(s, h, kernel))
     derive("sound_speed", max(10.0 * math.sqrt(2.0 * g * fluid_top), 1.0))
     derive("pointer_radius", 4.0 * h)

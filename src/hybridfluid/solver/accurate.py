@@ -41,7 +41,7 @@ from ..backends import numba_accurate as na
 from ..grid import make_grid
 from ..kernels import viscosity_laplacian_coefficient, wendland_coefficient
 from ..params import FluidParams, ParamError
-from .timestep import StepLimits, SubstepResult, sound_speed, wall_stiffness
+from .timestep import StepLimits, SubstepResult, limits_from, sound_speed, wall_stiffness
 
 __all__ = ["Accurate", "Geometry", "accurate_step_limits"]
 
@@ -53,8 +53,9 @@ _VISC = {
 
 
 class Geometry:
-    """What the accurate solver needs of the scene beyond the parameters: boundary
-    particles (M, 3), obstacles (from the scene) and periodic axes."""
+    """What a solver may need of the scene beyond the parameters (the accurate solver reads
+    it; the others have only the box's walls): boundary particles (M, 3), obstacles (from
+    the scene) and periodic axes."""
 
     def __init__(
         self,
@@ -85,11 +86,7 @@ def accurate_step_limits(params: FluidParams, vmax: float, amax: float) -> StepL
     viscous = 0.125 * hm * hm / nu if (physical and nu > 0) else math.inf
     k_wall = wall_stiffness(params) if params.boundary == "walls" else 0.0
     wall = cfl / math.sqrt(k_wall) if k_wall > 0 else math.inf
-    if params.time_stepping == "fixed":
-        dt = params.time_step
-    else:
-        dt = min(params.time_step, acoustic, force, viscous, wall)
-    return StepLimits(acoustic, force, viscous, wall, params.time_step, dt)
+    return limits_from(params, acoustic, force, viscous, wall)
 
 
 class Accurate:

@@ -44,7 +44,9 @@ class PBF:
 
     name = "pbf"
 
-    def __init__(self, backend, params: FluidParams) -> None:
+    def __init__(self, backend, params: FluidParams, geometry=None) -> None:
+        # geometry: the solvers' common signature; PBF's walls are the box's (scenes with
+        # obstacles or periodic axes are refused before it)
         self.backend = backend
         self.reference_dt = params.time_step
         """The time step the relaxation is a compliance of (the scene's time_step): a

@@ -14,6 +14,7 @@ __all__ = [
     "StepLimits",
     "SubstepResult",
     "landing_step",
+    "limits_from",
     "pbf_step_limits",
     "sound_speed",
     "step_limits",
@@ -72,6 +73,14 @@ def step_limits(params: FluidParams, vmax: float, amax: float) -> StepLimits:
     viscous = cfl * h * h / (15.0 * nu) if nu > 0 else math.inf
     k_wall = wall_stiffness(params)
     wall = cfl / math.sqrt(k_wall) if k_wall > 0 else math.inf
+    return limits_from(params, acoustic, force, viscous, wall)
+
+
+def limits_from(
+    params: FluidParams, acoustic: float, force: float, viscous: float, wall: float
+) -> StepLimits:
+    """The step of a WCSPH-type solver from its limits: time_step when ``time_stepping``
+    is 'fixed', else the smallest limit, capped by time_step."""
     if params.time_stepping == "fixed":
         dt = params.time_step
     else:

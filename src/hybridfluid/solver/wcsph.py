@@ -21,8 +21,10 @@ class WCSPH:
 
     name = "wcsph"
 
-    def __init__(self, backend, params: FluidParams | None = None) -> None:
-        self.backend = backend  # (params: the solvers' common signature; WCSPH needs none)
+    def __init__(self, backend, params: FluidParams | None = None, geometry=None) -> None:
+        # params, geometry: the solvers' common signature; WCSPH needs neither (its walls
+        # are the box's; scenes with obstacles or periodic axes are refused before it)
+        self.backend = backend
         self._consts_key: tuple | None = None
         self._consts: tuple | None = None
 
