@@ -1428,6 +1428,9 @@ def _cmd_view(args: argparse.Namespace, argv: Sequence[str]) -> int:
     # Imported here: aiohttp loads only when the viewer runs.
     from .viewer import server
 
+    # the first scene's solver picks the backend with "auto" (accurate: numba only); a bad
+    # scene is refused here as the server would refuse it
+    solver = load_scene(args.scene, **overrides).params.get("solver")
     try:
         server.serve(
             args.scene,
@@ -1436,7 +1439,9 @@ def _cmd_view(args: argparse.Namespace, argv: Sequence[str]) -> int:
             open_browser=not args.no_browser,
             overrides=overrides,
             record_dir=args.record_dir,
-            backend=resolve_backend(args.backend, precision=overrides.get("precision")),
+            backend=resolve_backend(
+                args.backend, precision=overrides.get("precision"), solver=solver
+            ),
         )
     except server.ViewerError as exc:  # no free port, an address it cannot bind, ...
         raise UserError(str(exc)) from None
