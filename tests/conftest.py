@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -75,3 +77,22 @@ radius = 0.014
 [params]
 solver = "accurate"
 """
+
+
+STATIC_SECRET = "TOP SECRET: outside the static folder"
+"""What the viewer's static folder fixture keeps beside the folder (and hidden in it): no
+request may ever read it."""
+
+
+@pytest.fixture
+def static_dir(tmp_path: Path) -> Path:
+    """A static folder for a viewer's server with a page, a script and a vendored file; a
+    secret file beside it and a hidden one in it (STATIC_SECRET)."""
+    static = tmp_path / "static"
+    (static / "vendor").mkdir(parents=True)
+    (static / "index.html").write_text("<!doctype html><title>hf test page</title>")
+    (static / "app.js").write_text("export const answer = 42;\n")
+    (static / "vendor" / "three.module.js").write_text("export const three = 1;\n")
+    (static / ".hidden").write_text(STATIC_SECRET)
+    (tmp_path / "secret.txt").write_text(STATIC_SECRET)
+    return static

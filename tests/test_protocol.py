@@ -350,10 +350,42 @@ def test_wrong_types_are_refused(msg, needle) -> None:
         ('{"type": "set_params", "params": {"viscosity": 1e400}}', "out of range"),
         ('{"type": "set_params", "params": {"viscosity": NaN}}', "out of range"),
         ('{"type": "set_params", "params": {"gravity": [0, 1e400, 0]}}', "out of range"),
+        # integers beyond the largest float (~1.8e308): an OverflowError once (issue 12)
+        ('{"type": "ping", "t": 1' + "0" * 400 + "}", "finite number"),
+        ('{"type": "ping", "t": -1' + "0" * 400 + "}", "finite number"),
+        ('{"type": "set_params", "params": {"viscosity": 1' + "0" * 400 + "}}", "out of range"),
+        ('{"type": "set_params", "params": {"substeps": 1' + "0" * 400 + "}}", "out of range"),
+        (
+            '{"type": "set_params", "params": {"gravity": [0, -1' + "0" * 400 + ", 0]}}",
+            "out of range",
+        ),
+        (
+            '{"type": "push", "origin": [1' + "0" * 400 + ', 0, 0], "direction": [0, 0, 1], '
+            '"velocity": [0, 0, 0]}',
+            "origin: every component must be finite",
+        ),
+        (
+            '{"type": "push", "origin": [0, 0, 0], "direction": [0, 0, 1], '
+            '"velocity": [0, -1' + "0" * 400 + ", 0]}",
+            "velocity: every component must be finite",
+        ),
     ],
 )
 def test_non_finite_and_huge_numbers_are_refused(text, needle) -> None:
-    _refused(text, needle)
+    message = _refused(text, needle)
+    assert len(message) < 200, message  # a 400-digit number is not echoed whole
+
+
+@pytest.mark.parametrize(("name", "live_top"), [("substeps", 16), ("pbf_iterations", 10)])
+def test_live_changes_are_held_to_the_live_range(name, live_top) -> None:
+    spec = PARAM_SPECS[name]
+    assert spec.live_high == live_top < spec.high  # a scene file may go further
+    _parse({"type": "set_params", "params": {name: live_top}})
+    _refused(
+        {"type": "set_params", "params": {name: live_top + 1}},
+        f"in [1, {live_top}]",
+        f"scene file takes up to {spec.high:g}",
+    )
 
 
 def test_zero_direction_is_refused() -> None:

@@ -136,9 +136,11 @@ def test_session_file_holds_the_scene_and_every_change_stamped(live) -> None:
         "pause",
     ]
     assert kinds[-1] == "record" and session.complete
-    # every batch's size is the substeps in force; a push is stamped where it took effect
+    # every batch's size is the substeps in force, or fewer where a command (the
+    # set_params, the pause) or the wall-time budget ended it early; a push is stamped
+    # where it took effect
     sizes = {r.fields["n"] for r in after if r.kind == "batch"}
-    assert sizes == {4, 3, 5}
+    assert {4, 3, 5} <= sizes <= {1, 2, 3, 4, 5}
     push = next(r for r in after if r.kind == "push")
     assert push.fields["radius"] > 0 and push.fields["depth"] is None
     assert push.fields["velocity"] == [2.0, 0.0, 1.0]  # x pointer_strength 1

@@ -28,13 +28,14 @@ import numpy as np
 import pytest
 import yarl
 
+from conftest import STATIC_SECRET as SECRET
 from hybridfluid.cli import main
 from hybridfluid.params import PARAM_SPECS
 from hybridfluid.viewer import protocol
+from hybridfluid.viewer import runner as runner_module
 from hybridfluid.viewer import server as server_module
 from hybridfluid.viewer.runner import SimRunner
 from hybridfluid.viewer.server import (
-    COOKIE_NAME,
     ServerThread,
     ViewerError,
     ViewerServer,
@@ -45,7 +46,6 @@ from hybridfluid.viewer.server import (
 pytestmark = pytest.mark.usefixtures("warm_kernels")
 
 TOKEN = "test-token-0123456789"
-SECRET = "TOP SECRET: outside the static folder"
 PARTICLES = 1500
 TIMEOUT = 30.0  # per wait for one message; generous for a loaded machine
 
@@ -59,19 +59,6 @@ class Viewer(ServerThread):
     @property
     def origin(self) -> str:
         return self.base
-
-
-@pytest.fixture
-def static_dir(tmp_path: Path) -> Path:
-    """A static folder with a page, a script and a vendored file; a secret file beside it."""
-    static = tmp_path / "static"
-    (static / "vendor").mkdir(parents=True)
-    (static / "index.html").write_text("<!doctype html><title>hf test page</title>")
-    (static / "app.js").write_text("export const answer = 42;\n")
-    (static / "vendor" / "three.module.js").write_text("export const three = 1;\n")
-    (static / ".hidden").write_text(SECRET)
-    (tmp_path / "secret.txt").write_text(SECRET)
-    return static
 
 
 @contextlib.contextmanager
@@ -194,7 +181,9 @@ def test_page_without_token_is_forbidden(static_dir: Path) -> None:
                     assert "hf test page" not in await r.text()
             async with s.get(v.base + "/?token=wrong") as r:
                 assert r.status == 403
-            async with s.get(v.base + "/", cookies={COOKIE_NAME: "wrong"}) as r:
+            async with s.get(
+                v.base + "/", cookies={server_module.cookie_name(v.port): "wrong"}
+            ) as r:
                 assert r.status == 403
 
     with viewer(static_dir) as v:
@@ -208,7 +197,7 @@ def test_token_sets_cookie_and_redirects(static_dir: Path) -> None:
                 assert r.status in (302, 303)
                 assert r.headers["Location"] == "/"
                 cookie = r.headers["Set-Cookie"]
-                assert f"{COOKIE_NAME}={TOKEN}" in cookie
+                assert f"{server_module.cookie_name(v.port)}={TOKEN}" in cookie
                 for attribute in ("HttpOnly", "SameSite=Strict", "Path=/"):
                     assert attribute.lower() in cookie.lower(), cookie
             # the cookie alone now opens the page and the files
@@ -518,8 +507,11 @@ def test_pause_step_reset(static_dir: Path) -> None:
         run(scenario(v))
 
 
-def test_status_tells_how_long_a_batch_in_progress_has_run(static_dir: Path) -> None:
-    # (the page explains a long first batch: the kernels compiling on a first run)
+def test_status_tells_how_long_a_batch_in_progress_has_run(static_dir: Path, monkeypatch) -> None:
+    # (the page explains a long first batch: the kernels compiling on a first run); a
+    # batch ends after BATCH_BUDGET_S of wall time: lifted here so that one runs for long
+    monkeypatch.setattr(runner_module, "BATCH_BUDGET_S", 60.0)
+
     async def scenario(v: Viewer) -> None:
         async with session() as s:
             ws = await connect(s, v)
@@ -860,8 +852,10 @@ def test_view_passes_its_options_to_serve(monkeypatch) -> None:
 
 
 def test_view_process_serves_opens_the_browser_and_stops_on_ctrl_c(tmp_path: Path) -> None:
-    """The real command: prints the URL with its token, hands it to the browser ($BROWSER
-    here, a shell that writes it down), serves it, and exits 0 on Ctrl-C, port freed."""
+    """The real command: prints the URL with its token, opens the browser ($BROWSER here, a
+    shell that writes its argument down) on a 0600 file that redirects to the URL, never on
+    the URL itself (a command line is readable by every local user in /proc/PID/cmdline),
+    serves it, and exits 0 on Ctrl-C, port freed and the file gone."""
     opened = tmp_path / "opened.txt"
     env = {**os.environ, "BROWSER": f"/bin/sh -c 'echo \"$0\" > {opened}' %s"}
     env.pop("DISPLAY", None)
@@ -901,11 +895,19 @@ def test_view_process_serves_opens_the_browser_and_stops_on_ctrl_c(tmp_path: Pat
         # the shell's redirect creates the file before echo fills it: wait for the content
         while time.monotonic() < deadline and not (opened.exists() and opened.read_text().strip()):
             time.sleep(0.05)
-        assert opened.read_text().strip() == url
+        argument = opened.read_text().strip()
+        token = parsed.query["token"]
+        assert token not in argument  # the browser's command line holds no token
+        page = Path(yarl.URL(argument).path)
+        assert argument.startswith("file://") and page.is_file(), argument
+        assert page.stat().st_mode & 0o777 == 0o600  # only this user may read it
+        assert page.parent.stat().st_mode & 0o777 == 0o700
+        assert f"url={url}" in page.read_text() and f'"{url}"' in page.read_text()
         proc.send_signal(signal.SIGINT)
         out, err = proc.communicate(timeout=60)
         assert proc.returncode == 0, err
         assert "Traceback" not in err
+        assert not page.exists() and not page.parent.exists()  # removed on the way out
         with socket.socket() as probe:  # the port is free again
             probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
             probe.bind(("127.0.0.1", parsed.port))

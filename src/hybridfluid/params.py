@@ -62,19 +62,30 @@ class ParamSpec:
     """The solvers that read this parameter, comma-separated ('wcsph', 'pbf',
     'wcsph,accurate'); "" when every solver does. The viewer's panel shows only the
     parameters of the solver in use."""
+    live_high: float | None = None
+    """The top of the live range, where it is below ``high``: what the viewer's panel and
+    its ``set_params`` message accept (``validate_value(..., live=True)``). The costly end
+    of the range (1000 substeps a frame, 50 PBF iterations) belongs in a scene file, not on
+    a slider that a live loop must serve at frame rate."""
 
     def read_by(self, solver: str) -> bool:
         """Whether ``solver`` reads this parameter."""
         return not self.solver or solver in self.solver.split(",")
 
-    def range_text(self) -> str:
-        """The allowed values in words, for error messages and docs."""
+    def top(self, *, live: bool = False) -> float | None:
+        """The upper bound: ``live_high`` for a live change where one is declared."""
+        return self.live_high if live and self.live_high is not None else self.high
+
+    def range_text(self, *, live: bool = False) -> str:
+        """The allowed values in words, for error messages and docs (``live``: the live
+        range, :attr:`live_high`)."""
         if self.kind == "choice":
             return "one of " + ", ".join(repr(c) for c in self.choices)
         if self.kind == "bool":
             return "true or false"
         lo = "-inf" if self.low is None else f"{self.low:g}"
-        hi = "inf" if self.high is None else f"{self.high:g}"
+        high = self.top(live=live)
+        hi = "inf" if high is None else f"{high:g}"
         each = "each component " if self.kind == "vec3" else ""
         return f"{each}in [{lo}, {hi}]"
 
@@ -93,6 +104,7 @@ def _param(
     derived: str = "",
     log: bool = False,
     solver: str = "",
+    live_high: float | None = None,
 ) -> Any:
     spec = dict(
         kind=kind,
@@ -107,6 +119,7 @@ def _param(
         derived=derived,
         log=log,
         solver=solver,
+        live_high=live_high,
     )
     if derived:
         # No default: a derived value is always computed from the scene and passed in.
@@ -277,13 +290,15 @@ class FluidParams:
         kind="int",
         low=1,
         high=50,
+        live_high=10,
         group="pbf",
         live=True,
         solver="pbf",
         help="Jacobi projections of the density constraint per step. More: a stiffer, less "
         "compressible fluid (the density error falls), at the cost of two neighbour passes "
         "each. Measured in the settled 20k dam break at 1/240 s steps: 1.1 % mean "
-        "compression with 2, 0.9 % with 3 (relaxation 1); 1 is too soft (2.9 %).",
+        "compression with 2, 0.9 % with 3 (relaxation 1); 1 is too soft (2.9 %). Live (the "
+        "viewer's panel) up to 10; a scene file may ask for up to 50.",
     )
     pbf_relaxation: float = _param(
         0.5,
@@ -435,10 +450,13 @@ class FluidParams:
         kind="int",
         low=1,
         high=1000,
+        live_high=16,
         group="time",
         live=True,
         help="Simulation steps per displayed frame in the viewer (the built-in PBF scenes: "
-        "4 steps of 1/240 s, 1/60 s of simulated time per frame).",
+        "4 steps of 1/240 s, 1/60 s of simulated time per frame). A batch that runs longer "
+        "than 50 ms of wall time ends early and shows its frame. Live (the viewer's panel) "
+        "up to 16; a scene file may ask for up to 1000.",
     )
     max_speed: float = _param(
         unit="m/s",
@@ -490,47 +508,68 @@ def _spec(name: str) -> ParamSpec:
         raise ParamError(unknown_key_message(name, list(PARAM_SPECS), "parameter")) from None
 
 
-def _number(spec: ParamSpec, value: Any, shown: Any) -> float:
+def _show(value: Any) -> str:
+    """``repr(value)``, cut short: an error message never echoes a 4,000-digit number."""
+    text = repr(value)
+    return text if len(text) <= 60 else f"{text[:40]}... ({len(text)} characters)"
+
+
+def _number(spec: ParamSpec, value: Any, shown: Any, *, live: bool = False) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ParamError(
-            f"{spec.name} = {shown!r}: expected a number ({spec.unit or 'no unit'}), "
-            f"{spec.range_text()}"
+            f"{spec.name} = {_show(shown)}: expected a number ({spec.unit or 'no unit'}), "
+            f"{spec.range_text(live=live)}"
         )
-    x = float(value)
+    try:
+        x = float(value)
+    except OverflowError:  # a JSON or TOML integer beyond the largest float (~1.8e308)
+        x = math.inf
+    high = spec.top(live=live)
     if (
         not math.isfinite(x)
         or (spec.low is not None and x < spec.low)
-        or (spec.high is not None and x > spec.high)
+        or (high is not None and x > high)
     ):
         unit = f" {spec.unit}" if spec.unit else ""
-        raise ParamError(f"{spec.name} = {shown!r} is out of range: {spec.range_text()}{unit}")
+        more = (
+            f" live (the scene file takes up to {spec.high:g})"
+            if live and spec.live_high is not None
+            else ""
+        )
+        raise ParamError(
+            f"{spec.name} = {_show(shown)} is out of range: "
+            f"{spec.range_text(live=live)}{unit}{more}"
+        )
     return x
 
 
-def validate_value(name: str, value: Any) -> Any:
+def validate_value(name: str, value: Any, *, live: bool = False) -> Any:
     """The value, checked and coerced to the parameter's kind; raises :class:`ParamError`
-    naming the key, the value and the allowed range."""
+    naming the key, the value and the allowed range. ``live``: a change from the viewer's
+    panel, held to the live range (:attr:`ParamSpec.live_high`)."""
     spec = _spec(name)
     if spec.kind == "float":
-        return _number(spec, value, value)
+        return _number(spec, value, value, live=live)
     if spec.kind == "int":
         if isinstance(value, float) and value.is_integer():
             value = int(value)
         if isinstance(value, bool) or not isinstance(value, int):
-            raise ParamError(f"{name} = {value!r}: expected a whole number, {spec.range_text()}")
-        return int(_number(spec, value, value))
+            raise ParamError(
+                f"{name} = {_show(value)}: expected a whole number, {spec.range_text(live=live)}"
+            )
+        return int(_number(spec, value, value, live=live))
     if spec.kind == "bool":
         if not isinstance(value, bool):
-            raise ParamError(f"{name} = {value!r}: expected true or false")
+            raise ParamError(f"{name} = {_show(value)}: expected true or false")
         return value
     if spec.kind == "choice":
         if value not in spec.choices:
-            raise ParamError(f"{name} = {value!r}: expected {spec.range_text()}")
+            raise ParamError(f"{name} = {_show(value)}: expected {spec.range_text()}")
         return value
     if spec.kind == "vec3":
         if not isinstance(value, (list, tuple)) or len(value) != 3:
-            raise ParamError(f"{name} = {value!r}: expected three numbers [x, y, z]")
-        return tuple(_number(spec, c, value) for c in value)
+            raise ParamError(f"{name} = {_show(value)}: expected three numbers [x, y, z]")
+        return tuple(_number(spec, c, value, live=live) for c in value)
     raise AssertionError(f"unhandled parameter kind {spec.kind!r}")  # a declaration bug
 
 
@@ -586,6 +625,10 @@ def default_text(spec: ParamSpec) -> str:
     return f"{spec.default:g}"
 
 
+def _live_text(spec: ParamSpec) -> str:
+    return "" if spec.live_high is None else f" (live: up to {spec.live_high:g})"
+
+
 def markdown_table() -> str:
     """The parameter reference as a Markdown table (docs/parameters.md is made from it)."""
     rows = [
@@ -595,6 +638,7 @@ def markdown_table() -> str:
     for s in PARAM_SPECS.values():
         rows.append(
             f"| `{s.name}` | {s.group} | {s.solver or 'all'} | {s.unit or '-'} | "
-            f"{default_text(s)} | {s.range_text()} | {'yes' if s.live else 'no'} | {s.help} |"
+            f"{default_text(s)} | {s.range_text()}{_live_text(s)} | "
+            f"{'yes' if s.live else 'no'} | {s.help} |"
         )
     return "\n".join(rows) + "\n"

@@ -319,10 +319,16 @@ class Simulation:
         radius = self._params.pointer_radius if radius is None else float(radius)
         return self._backend.pointer_hit(self._state, origin, direction, radius)
 
-    def step(self, n: int = 1) -> None:
-        """Advance ``n`` substeps. Raises :class:`BlowUpError` (state left at the last good
-        step before this call) if the simulation becomes unstable."""
-        self._advance(n_steps=int(n), until=math.inf)
+    def step(self, n: int = 1, *, stop: Callable[[], bool] | None = None) -> int:
+        """Advance ``n`` substeps; returns how many were taken. Raises :class:`BlowUpError`
+        (state left at the last good step before this call) if the simulation becomes
+        unstable.
+
+        ``stop()``, when given, is asked after each substep and ends the call early when it
+        says True (the viewer's runner ends a batch so when a command arrives or its time
+        budget is spent). A call cut short after ``k`` substeps is, bit for bit, ``step(k)``:
+        ``replay`` repeats it as that."""
+        return self._advance(n_steps=int(n), until=math.inf, stop=stop)
 
     def run(self, seconds: float, *, on_step: Callable[[Simulation], None] | None = None) -> None:
         """Advance by ``seconds`` of simulated time, landing on it exactly (the last substep
@@ -337,7 +343,9 @@ class Simulation:
         """Advance until simulated time ``t`` (or ``max_steps`` substeps)."""
         self._advance(n_steps=max_steps, until=float(t))
 
-    def _advance(self, *, n_steps: int, until: float) -> None:
+    def _advance(
+        self, *, n_steps: int, until: float, stop: Callable[[], bool] | None = None
+    ) -> int:
         with self._lock:
             params = self._params
             lo, hi = self._lo, self._hi
@@ -371,9 +379,12 @@ class Simulation:
                     # kept current at every substep, so that an interruption (Ctrl-C)
                     # leaves time and step count matching the state written back below
                     self._time, self._steps = time, start_steps + done
+                    if stop is not None and stop():
+                        break
             finally:
                 b.finish()
                 self.wall_seconds += _time.perf_counter() - t0
+            return done
 
     def _apply_pushes(self) -> None:
         for push in self._pushes:

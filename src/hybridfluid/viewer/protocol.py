@@ -63,7 +63,7 @@ Server -> client events (:func:`event`):
     ack         {ref}                           reply to an accepted message that has an id
     pong        {t}
 
-HTTP: ``GET /?token=T`` sets the ``hf_token`` cookie and redirects to ``/``; every other
+HTTP: ``GET /?token=T`` sets the ``hf_token_PORT`` cookie and redirects to ``/``; every other
 request (the page, ``/static/...``, the ``/ws`` WebSocket) needs that cookie or ``?token=T``,
 and the WebSocket's Origin must be the page's own.
 """
@@ -329,15 +329,22 @@ def error_event(message: str, ref: Any = None) -> str:
     return event("error", message=message, ref=ref)
 
 
+def _as_float(value: Any) -> float | None:
+    """A JSON number as a float (an integer beyond the largest float, ~1.8e308, is inf);
+    None for anything else (booleans included)."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        return None
+    try:
+        return float(value)
+    except OverflowError:
+        return math.inf if value > 0 else -math.inf
+
+
 def _vec3(msg: dict, key: str, *, nonzero: bool = False, limit: float = 1e6) -> list[float]:
     value = msg.get(key)
-    if (
-        not isinstance(value, list)
-        or len(value) != 3
-        or not all(isinstance(c, int | float) and not isinstance(c, bool) for c in value)
-    ):
+    out = [_as_float(c) for c in value] if isinstance(value, list) else []
+    if len(out) != 3 or any(c is None for c in out):
         raise ProtocolError(f"{key}: expected three numbers [x, y, z]")
-    out = [float(c) for c in value]
     if not all(math.isfinite(c) and abs(c) <= limit for c in out):
         raise ProtocolError(f"{key}: every component must be finite and within +-{limit:g}")
     if nonzero and not any(out):
@@ -390,7 +397,7 @@ def parse_client_message(text: str | bytes, *, scene_names: list[str]) -> dict[s
             if not spec.live:
                 raise ProtocolError(f"set_params: {name} cannot change live (it needs a reset)")
             try:
-                clean[name] = validate_value(name, value)
+                clean[name] = validate_value(name, value, live=True)
             except ParamError as exc:
                 raise ProtocolError(f"set_params: {exc}") from None
         out["params"] = clean
@@ -434,10 +441,10 @@ def parse_client_message(text: str | bytes, *, scene_names: list[str]) -> dict[s
         out["action"] = action
     elif kind == "ping":
         _only(msg, ("t",))
-        t = msg.get("t")
-        if isinstance(t, bool) or not isinstance(t, int | float) or not math.isfinite(t):
+        t = _as_float(msg.get("t"))
+        if t is None or not math.isfinite(t):
             raise ProtocolError("ping: t must be a finite number")
-        out["t"] = t
+        out["t"] = msg["t"]
     else:
         known = "hello, set_params, control, push, load_scene, view, record, ping"
         raise ProtocolError(f"unknown message type {kind!r}: expected one of {known}")

@@ -1,21 +1,35 @@
 """`SimRunner`: one :class:`~hybridfluid.Simulation` stepped in its own thread, at its own
 pace, publishing latest-wins frames for the viewer's server.
 
-The simulation never waits for clients. Its thread loops::
+The simulation never waits for clients, and a client never waits for a long batch. Its
+thread loops::
 
     apply the queued commands (set_params, push, reset, load_scene, ...)   <- the application point
-    if running: sim.step(params.substeps), then publish a frame            <- one batch
-    else:       sleep on a condition variable until a command arrives (no busy wait)
+    if running (or a Step is under way): one batch of up to params.substeps
+        substeps, then publish a frame                                      <- one batch
+    else: sleep on a condition variable until a command arrives (no busy wait)
+
+**A batch ends early** (``Simulation.step(n, stop=...)``), after the substep in progress,
+when a command other than a push arrives, or when it has run for :data:`BATCH_BUDGET_S` of
+wall time: so a command is applied within one substep of its arrival, and frames keep coming
+at least every budget whatever ``substeps`` and ``pbf_iterations`` are (a scene file may ask
+for 1000 substeps a frame; the panel offers fewer, :attr:`ParamSpec.live_high`). Pushes do
+not end a batch (a hovering mouse sends 60 a second): they wait for the batch's end, at most
+the budget, and are **coalesced**: a push still queued is replaced by a newer one (only the
+latest matters; its Future resolves with the newer one's result). A Step is
+``params.substeps`` substeps in batches of the same kind; a start, pause, reset, scene load
+or another Step in the meantime ends it.
 
 **The application point.** Commands take effect only there (:meth:`SimRunner._apply_commands`),
 between two batches, on the state the last batch left: the simulation's step count and time
 at that moment are where the command took effect (a push acts at the start of the next
 batch, :meth:`Simulation.push`). Every command that changes the simulation, and every batch
-(its substep count, the step and time it ended on, a digest of the state), is logged with
+(the substeps it took, the step and time it ended on, a digest of the state), is logged with
 that stamp by a :class:`~hybridfluid.session.SessionRecorder`: kept in a temporary history
 since the last reset or scene load, and written to a session file while recording
 (:meth:`SimRunner.start_recording`). ``hybridfluid replay`` calls the Simulation API in the
-same sequence, so that it reproduces the live run bit for bit.
+same sequence (a batch cut short after k substeps is ``step(k)``), so that it reproduces the
+live run bit for bit.
 
 Publishing encodes the state once per colour mode that some client uses (always at least
 :data:`DEFAULT_COLOUR_MODE`, so that a client gets a frame the moment it connects) with
@@ -37,6 +51,7 @@ from __future__ import annotations
 
 import collections
 import concurrent.futures
+import functools
 import logging
 import math
 import threading
@@ -66,6 +81,15 @@ working directory when recording starts)."""
 
 STATS_WINDOW_S = 1.0
 """The rates (steps/s, frames/s, real-time factor) are measured over this much wall time."""
+
+BATCH_BUDGET_S = 0.05
+"""The wall time a batch of substeps may run before it ends early (after the substep in
+progress) and publishes its frame: frames at 20 a second or more whatever the settings, and
+no command waits for more than one substep. The built-in live scenes' batch (4 PBF substeps
+at ~20k particles, ~30-40 ms on 2 cores) fits in it, so they still show ``substeps`` steps
+a frame."""
+
+_Entry = tuple[Callable[[], Any], concurrent.futures.Future]
 
 
 class RunnerStoppedError(RuntimeError):
@@ -134,10 +158,15 @@ class SimRunner:
         while running, only the simulation thread should touch its state arrays."""
 
         self._cond = threading.Condition()
-        self._commands: collections.deque[tuple[Callable[[], Any], concurrent.futures.Future]]
-        self._commands = collections.deque()
+        self._commands: collections.deque[_Entry] = collections.deque()
+        # the push in _commands, if any, and the Futures its result goes to (coalesced)
+        self._queued_push: tuple[_Entry, list[concurrent.futures.Future]] | None = None
+        self._interrupt = False  # a command other than a push is queued: end the batch
         self._running = False
         self._stopping = False
+        # a Step under way: substeps still to take, and the Future that step_once returned
+        self._step_left = 0
+        self._step_done: concurrent.futures.Future | None = None
         self._thread: threading.Thread | None = None
 
         # published frames: colour mode -> (seq, bytes); guarded by _frames_lock
@@ -237,8 +266,22 @@ class SimRunner:
         return self._submit(self._do_pause)
 
     def step_once(self) -> concurrent.futures.Future:
-        """Pause (if running) and advance one frame's worth (``substeps``), then publish."""
-        return self._submit(self._do_step_once)
+        """Pause (if running) and advance one frame's worth (``substeps``), in batches that
+        publish their frames. Resolves to True once every substep is taken, False when a
+        blow-up, a start, pause, reset, scene load or another Step ended it first."""
+        done: concurrent.futures.Future = concurrent.futures.Future()
+        done.set_running_or_notify_cancel()
+
+        def begin() -> None:
+            self._do_step_once(done)
+
+        def refused(fut: concurrent.futures.Future) -> None:
+            exc = fut.exception()
+            if exc is not None and not done.done():
+                done.set_exception(exc)
+
+        self._submit(begin).add_done_callback(refused)
+        return done
 
     def reset(self) -> concurrent.futures.Future:
         """Back to the scene's initial state and parameters (the command line's ``--set``
@@ -255,7 +298,9 @@ class SimRunner:
         """Pointer forcing along a ray: at the next step the particles within
         ``pointer_radius`` of the ray (near where it meets the fluid) get ``velocity``
         x ``pointer_strength``. Resolves to whether the ray meets the fluid."""
-        return self._submit(lambda: self._do_push(origin, direction, velocity))
+        return self._submit(
+            lambda: self._do_push(origin, direction, velocity), interrupts=False, coalesce=True
+        )
 
     def load_scene(
         self, name: str | Path, *, particles: int | None = None
@@ -290,6 +335,13 @@ class SimRunner:
             "path": None if path is None else str(path),
             "lines": rec.lines,
         }
+
+    @property
+    def info(self) -> dict[str, Any]:
+        """``{"scene": scene_info, "params": {...}}`` as of the last command: one object
+        until a change replaces it with another (read it, never modify it; the server keys
+        its cached ``welcome`` on its identity)."""
+        return self._info
 
     def describe(self) -> dict[str, Any]:
         """``{"scene": scene_info, "params": {...}, "running": bool}`` as of the last
@@ -342,13 +394,32 @@ class SimRunner:
 
     # --- the simulation thread ---------------------------------------------------------------
 
-    def _submit(self, fn: Callable[[], Any]) -> concurrent.futures.Future:
+    def _submit(
+        self, fn: Callable[[], Any], *, interrupts: bool = True, coalesce: bool = False
+    ) -> concurrent.futures.Future:
+        """Queue a command for the simulation thread. ``interrupts``: end the batch in
+        progress after its current substep. ``coalesce`` (pushes): replace the push still
+        queued, if any; its Future then resolves as the new one's does."""
         fut: concurrent.futures.Future = concurrent.futures.Future()
         with self._cond:
             if self._stopping:
                 fut.set_exception(RunnerStoppedError("the simulation runner has stopped"))
                 return fut
-            self._commands.append((fn, fut))
+            entry = (fn, fut)
+            if coalesce:
+                # the queue holds one push, run under a Future of its own whose outcome goes
+                # to every caller's; a newer push takes the older one's callers over
+                waiters = [fut]
+                if self._queued_push is not None:
+                    older, older_waiters = self._queued_push
+                    self._commands.remove(older)
+                    waiters = older_waiters + waiters
+                entry = (fn, concurrent.futures.Future())
+                entry[1].add_done_callback(functools.partial(_resolve_all, waiters))
+                self._queued_push = (entry, waiters)
+            self._commands.append(entry)
+            if interrupts:
+                self._interrupt = True
             self._cond.notify_all()
             if self._thread is None:
                 self._thread = threading.Thread(
@@ -362,28 +433,49 @@ class SimRunner:
             self._publish()
             while True:
                 with self._cond:
-                    while not (self._stopping or self._commands or self._running):
+                    while not (
+                        self._stopping or self._commands or self._running or self._step_left
+                    ):
                         self._cond.wait()
                     if self._stopping:
                         break
                     commands = list(self._commands)
                     self._commands.clear()
+                    self._queued_push = None
+                    self._interrupt = False
                 self._apply_commands(commands)
                 if self._running:
                     self._advance(self.sim.params.substeps)
+                elif self._step_left:
+                    taken, ok = self._advance(self._step_left)
+                    self._step_left = self._step_left - taken if ok else 0
+                    if not self._step_left:
+                        self._end_step(ok)
         finally:
             with self._cond:
                 self._stopping = True
                 left = list(self._commands)
                 self._commands.clear()
+                self._queued_push = None
             self._recorder.close(self.sim)  # a recording in progress ends with its stop line
+            stopped = RunnerStoppedError("the simulation runner has stopped")
             for _, fut in left:
                 if fut.set_running_or_notify_cancel():
-                    fut.set_exception(RunnerStoppedError("the simulation runner has stopped"))
+                    fut.set_exception(stopped)
+            step = self._step_done
+            self._step_left, self._step_done = 0, None
+            if step is not None and not step.done():
+                step.set_exception(stopped)
 
-    def _apply_commands(
-        self, commands: list[tuple[Callable[[], Any], concurrent.futures.Future]]
-    ) -> None:
+    def _end_step(self, completed: bool) -> None:
+        """The Step under way is over (all its substeps taken, or ended by another
+        command or a blow-up): resolve its Future."""
+        step = self._step_done
+        self._step_left, self._step_done = 0, None
+        if step is not None and not step.done():
+            step.set_result(completed)
+
+    def _apply_commands(self, commands: list[_Entry]) -> None:
         """The application point: run the queued commands, in order, between two batches.
         Nothing steps meanwhile, so each one takes effect at ``sim.steps`` / ``sim.time`` as
         they are now, the stamp it is logged with (see the module docstring)."""
@@ -425,32 +517,41 @@ class SimRunner:
         else:
             fut.set_result(result)
 
-    def _advance(self, substeps: int) -> bool:
-        """Step and publish; on a blow-up pause and emit the event. Returns success."""
+    def _advance(self, substeps: int) -> tuple[int, bool]:
+        """One batch of at most ``substeps`` substeps, ended early after the substep in
+        progress when a command (not a push) is queued or :data:`BATCH_BUDGET_S` is spent;
+        then publish. On a blow-up pause and emit the event. Returns (substeps taken,
+        success)."""
         sim = self.sim
         t0 = sim.time
         stamp = (sim.steps, sim.time)
-        self._batch_started = _time.perf_counter()
+        started = self._batch_started = _time.perf_counter()
+        deadline = started + BATCH_BUDGET_S
+
+        def stop() -> bool:
+            return self._interrupt or self._stopping or _time.perf_counter() >= deadline
+
         try:
-            sim.step(substeps)
+            taken = sim.step(substeps, stop=stop)
         except BlowUpError as exc:
-            # the state stays at the batch's start (Simulation drops the call's work)
+            # the state stays at the batch's start (Simulation drops the call's work); the
+            # replay's step(substeps) blows up at the same substep
             self._log_batch(stamp, substeps, "blew_up")
             self._blow_up(str(exc), cause=exc.cause, step=exc.step, time=exc.time)
-            return False
+            return 0, False
         except Exception as exc:  # a bug in the engine: pause rather than spin on it
             log.exception("simulation step failed")
             self._log_batch(stamp, substeps, "failed")
             self._running = False
             self._emit(protocol.error_event(f"internal error while stepping: {exc!r}"))
-            return False
+            return 0, False
         finally:
             self._batch_started = None
-        self._log_batch(stamp, substeps, "ok")
+        self._log_batch(stamp, taken, "ok")
         with self._stats_lock:
-            self._total_steps += substeps
+            self._total_steps += taken
             self._total_sim_seconds += sim.time - t0
-        return self._publish()
+        return taken, self._publish()
 
     def _log_batch(self, stamp: tuple[int, float], substeps: int, outcome: str) -> None:
         sim = self.sim
@@ -538,19 +639,23 @@ class SimRunner:
     # --- the commands' bodies (simulation thread) ---------------------------------------
 
     def _do_play(self) -> None:
+        self._end_step(False)
         self._running = True
         self._log("control", action="start")
 
     def _do_pause(self) -> None:
+        self._end_step(False)
         self._running = False
         self._log("control", action="pause")
 
-    def _do_step_once(self) -> bool:
+    def _do_step_once(self, done: concurrent.futures.Future) -> None:
+        self._end_step(False)
         self._running = False
         self._log("control", action="step")
-        return self._advance(self.sim.params.substeps)
+        self._step_left, self._step_done = self.sim.params.substeps, done
 
     def _do_reset(self) -> None:
+        self._end_step(False)
         stamp = (self.sim.steps, self.sim.time)
         self.sim.reset()
         self._log("reset", stamp=stamp)
@@ -590,6 +695,7 @@ class SimRunner:
         if particles is not None:
             overrides["particles"] = particles
         scene = load_scene(name, **overrides)
+        self._end_step(False)
         stamp = (self.sim.steps, self.sim.time)
         self.sim = Simulation(scene, backend=self._backend)
         self._log("scene", stamp=stamp, **scene_fields(self.sim))
@@ -643,3 +749,18 @@ class SimRunner:
         except RuntimeError:  # the loop is closed: nobody is listening any more
             return False
         return True
+
+
+def _resolve_all(
+    waiters: list[concurrent.futures.Future], source: concurrent.futures.Future
+) -> None:
+    """Resolve each of ``waiters`` as ``source`` was resolved (coalesced pushes)."""
+    exc = None if source.cancelled() else source.exception()
+    for fut in waiters:
+        if source.cancelled():
+            fut.cancel()
+        elif fut.set_running_or_notify_cancel():
+            if exc is not None:
+                fut.set_exception(exc)
+            else:
+                fut.set_result(source.result())

@@ -5,9 +5,13 @@ Security, as Jupyter does it (the server steers a process on the user's machine,
 page the user visits must not be able to reach it):
 
 * a random token per start (:func:`secrets.token_urlsafe`); ``GET /?token=T`` sets the
-  ``hf_token`` cookie (HttpOnly, SameSite=Strict, Path=/) and redirects to ``/``; every
-  request without the right cookie or ``?token=`` gets 403 (compared with
+  ``hf_token_PORT`` cookie (HttpOnly, SameSite=Strict, Path=/; named after the port, so that
+  two viewers on one host do not log each other out) and redirects to ``/``; every request
+  without the right cookie or ``?token=`` gets 403 (compared with
   :func:`hmac.compare_digest`, in constant time);
+* the browser is opened on a redirect file (mode 0600, in a private temporary folder), not
+  on the URL: a command line is readable by every local user (``/proc/PID/cmdline``), a
+  0600 file only by its owner (as Jupyter does);
 * the WebSocket ``/ws`` is refused unless its ``Origin`` is the page's own
   (``http://<Host header>``): a foreign page cannot open it even with the cookie;
 * bound to loopback, the ``Host`` header must name the bound host, ``localhost``,
@@ -15,9 +19,17 @@ page the user visits must not be able to reach it):
 * files are served only from the static folder: a path with ``..``, ``.`` or empty
   segments, a backslash or a NUL is refused before the file system is asked.
 
-Per WebSocket client: a receive loop (each text message goes through
-:func:`~hybridfluid.viewer.protocol.parse_client_message`; a refused one gets an ``error``
-event and the loop carries on) and one sender task, the only writer of that socket: it sends
+HTTP connections that have not sent a whole request within :data:`HTTP_IDLE_TIMEOUT_S` are
+closed, and a malformed request is logged as one line (no traceback).
+
+Per WebSocket client: a receive loop that never waits for the simulation (each text message
+goes through :func:`~hybridfluid.viewer.protocol.parse_client_message`; a refused one gets an
+``error`` event and the loop carries on; a command is queued on the runner, and its ``ack``
+or ``error`` is sent when the runner has applied it, so the loop goes on reading, and
+aiohttp's heartbeat is answered, whatever the simulation does; it yields to the event loop
+after every message; messages beyond :data:`RATE_PER_S` a second, after a burst of
+:data:`RATE_BURST`, get an ``error`` and are dropped) and one sender task, the only writer of
+that socket: it sends
 the client's queued events in order, then the newest frame of its colour mode, skipping any
 it missed (latest-wins), at most ``max_fps`` frames a second. The socket's unsent-data low
 mark is set (``TCP_NOTSENT_LOWAT``) so that frames wait in the runner, where newer ones
@@ -33,20 +45,25 @@ import contextlib
 import errno
 import functools
 import hmac
+import html
 import ipaddress
 import json
 import logging
+import os
 import secrets
 import signal
 import socket
 import sys
+import tempfile
 import threading
+import time
 import webbrowser
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 from aiohttp import WSMsgType, web
+from aiohttp.http_exceptions import HttpProcessingError
 
 from ..params import ParamError, spec_dicts
 from ..scenes import SceneError, builtin_scene_names
@@ -68,6 +85,7 @@ log = logging.getLogger(__name__)
 STATIC_DIR = Path(__file__).parent / "static"
 """The page's files: index.html, app.js, vendor/ (served under /static/, index.html at /)."""
 COOKIE_NAME = "hf_token"
+"""The login cookie's name before the port: ``hf_token_8765`` (:func:`cookie_name`)."""
 DEFAULT_PORT = 8765
 PORT_TRIES = 21
 """Ports tried from the one asked for: P, P+1, ..., P+20."""
@@ -77,6 +95,10 @@ MAX_FPS = 60.0
 """The most frames a second sent to one client: a display shows no more."""
 MAX_PENDING_EVENTS = 1000
 """A client with this many events unsent (it stopped reading) is disconnected."""
+READ_PAUSE_EVENTS = 200
+"""A client with this many replies unsent is not read from until its sender has sent half of
+them: one that sends faster than it reads is slowed down (TCP's own back-pressure), not
+dropped, and its replies never pile up to MAX_PENDING_EVENTS."""
 WS_MAX_MSG_SIZE = 4 * protocol.MAX_MESSAGE_BYTES
 """WebSocket messages above this are cut off by aiohttp (close code 1009); those between
 MAX_MESSAGE_BYTES and this get an error event from parse_client_message."""
@@ -85,6 +107,14 @@ NOTSENT_LOWAT = 16 * 1024
 LOOPBACK_NAMES = ("localhost", "127.0.0.1", "::1")
 CLOSE_TIMEOUT_S = 2.0
 """How long a WebSocket's closing handshake may take before the connection is cut."""
+RATE_PER_S = 200.0
+"""Messages a second one client may send, on average (the page sends ~60 pushes a second
+while the mouse hovers, and a slider ~60 changes a second while dragged)."""
+RATE_BURST = 400
+"""Messages one client may send at once, above the rate, before it gets errors."""
+HTTP_IDLE_TIMEOUT_S = 15.0
+"""A connection that has not sent a whole HTTP request for this long is closed (aiohttp's
+keep-alive timeout, which also runs from the connection's start; the default is an hour)."""
 STOP_TIMEOUT_S = 5.0
 """How long shutdown waits for the simulation thread's current batch (a first step that
 compiles the kernels can take longer; the thread is a daemon and does not hold the exit)."""
@@ -135,6 +165,49 @@ def _host_name(host_header: str) -> str | None:
     return name.lower()
 
 
+def cookie_name(port: int | None) -> str:
+    """The login cookie of the viewer on ``port``: one per port, so that two viewers on one
+    host (cookies are per host, not per port) keep their own."""
+    return f"{COOKIE_NAME}_{port}"
+
+
+class _TokenBucket:
+    """A rate limit: ``rate`` events a second on average, ``burst`` at once."""
+
+    def __init__(self, rate: float, burst: int) -> None:
+        self.rate, self.burst = rate, float(burst)
+        self.tokens = float(burst)
+        self.at = time.monotonic()
+
+    def take(self) -> bool:
+        now = time.monotonic()
+        self.tokens = min(self.burst, self.tokens + (now - self.at) * self.rate)
+        self.at = now
+        if self.tokens < 1.0:
+            return False
+        self.tokens -= 1.0
+        return True
+
+
+class _OneLineHttpErrors(logging.Filter):
+    """aiohttp logs a malformed HTTP request with its traceback; make it one line."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        exc = record.exc_info[1] if record.exc_info else None
+        if isinstance(exc, HttpProcessingError):
+            what = " ".join(str(exc.message).split())  # aiohttp's message has line breaks
+            record.msg = f"viewer: malformed HTTP request ({record.getMessage()}): {what}"
+            record.args = None
+            record.exc_info = record.exc_text = None
+            if record.levelno > logging.WARNING:  # the client's fault, not the server's
+                record.levelno, record.levelname = logging.WARNING, "WARNING"
+        return True
+
+
+_http_log = logging.getLogger(__name__ + ".http")
+_http_log.addFilter(_OneLineHttpErrors())
+
+
 def _forbidden(why: str) -> web.Response:
     return web.Response(
         status=403,
@@ -153,9 +226,12 @@ class _Client:
         self.mode = DEFAULT_COLOUR_MODE
         self.events: collections.deque[str] = collections.deque()
         self.wake = asyncio.Event()
+        self.room = asyncio.Event()  # set while its events are few enough to read on
+        self.room.set()
         self.welcomed = False
         self.last_sent: tuple[str, int] | None = None
         self.sender: asyncio.Task | None = None
+        self.bucket = _TokenBucket(RATE_PER_S, RATE_BURST)
 
     def send_event(self, text: str) -> None:
         """Queue an event for the sender task (never blocks)."""
@@ -165,7 +241,14 @@ class _Client:
                 self.sender.cancel()
             return
         self.events.append(text)
+        if len(self.events) >= READ_PAUSE_EVENTS:
+            self.room.clear()
         self.wake.set()
+
+    def sent_one(self) -> None:
+        """The sender took an event off the queue: reading may go on below half the mark."""
+        if len(self.events) <= READ_PAUSE_EVENTS // 2:
+            self.room.set()
 
     async def close(self, *, code: int, message: bytes) -> None:
         """Close the socket; a client that does not answer the closing handshake within
@@ -209,6 +292,8 @@ class ViewerServer:
         self._status_task: asyncio.Task | None = None
         self._sockets: set[_Client] = set()
         """Every open WebSocket, welcomed or not (closed on shutdown)."""
+        self._welcome_cache: tuple[tuple[Any, ...], str] | None = None
+        self._specs = spec_dicts()
         self.app = self._make_app()
 
     # --- URLs -------------------------------------------------------------------------------
@@ -227,6 +312,11 @@ class ViewerServer:
     def url(self) -> str:
         """The URL to open: the page, with the token."""
         return f"{self.origin}/?token={self.token}"
+
+    @property
+    def cookie_name(self) -> str:
+        """The login cookie of this viewer (:func:`cookie_name` of its port)."""
+        return cookie_name(self.port)
 
     # --- app ----------------------------------------------------------------------------
 
@@ -260,11 +350,11 @@ class ViewerServer:
             if request.path == "/":
                 response = web.Response(status=303, headers={"Location": "/"})
                 response.set_cookie(
-                    COOKIE_NAME, self.token, httponly=True, samesite="Strict", path="/"
+                    self.cookie_name, self.token, httponly=True, samesite="Strict", path="/"
                 )
                 return response
             return await handler(request)
-        if not _same(request.cookies.get(COOKIE_NAME), self.token):
+        if not _same(request.cookies.get(self.cookie_name), self.token):
             return _forbidden("no valid token")
         return await handler(request)
 
@@ -351,95 +441,139 @@ class ViewerServer:
                 data = msg.data
             else:  # ERROR (e.g. a message over max_msg_size): aiohttp closes the socket
                 break
-            try:
-                request = protocol.parse_client_message(data, scene_names=self._scene_names)
-            except protocol.ProtocolError as exc:
-                client.send_event(protocol.error_event(str(exc), _ref_of(data)))
-                continue
-            ref = request["id"]
-            if not client.welcomed and request["type"] != "hello":
-                client.send_event(
-                    protocol.error_event(
-                        f"the first message must be hello {{version: "
-                        f"{protocol.PROTOCOL_VERSION}}}, not {request['type']}",
-                        ref,
-                    )
+            self._on_message(client, data)
+            # a burst of queued messages would otherwise be read without a pause, and the
+            # sender (pongs, acks, frames) and the other clients would wait for its end
+            await asyncio.sleep(0)
+            if not client.room.is_set():
+                await client.room.wait()  # its replies first: it reads slower than it sends
+
+    def _on_message(self, client: _Client, data: str | bytes) -> None:
+        """One client message: refused with an error event, answered at once, or queued on
+        the runner with its reply sent when the runner has applied it. Never waits."""
+        if not client.bucket.take():
+            client.send_event(
+                protocol.error_event(
+                    f"too many messages: at most {RATE_PER_S:g} a second (bursts of "
+                    f"{RATE_BURST}); this one was dropped",
+                    _ref_of(data),
                 )
-                continue
-            try:
-                await self._handle(client, request)
-            except (ParamError, SceneError, ValueError, RunnerStoppedError) as exc:
-                client.send_event(protocol.error_event(str(exc), ref))
-                continue
-            except Exception as exc:  # a bug: say so, keep serving
-                log.exception("viewer: handling %s failed", request["type"])
-                client.send_event(protocol.error_event(f"internal error: {exc!r}", ref))
-                continue
+            )
+            return
+        try:
+            request = protocol.parse_client_message(data, scene_names=self._scene_names)
+        except protocol.ProtocolError as exc:
+            client.send_event(protocol.error_event(str(exc), _ref_of(data)))
+            return
+        ref = request["id"]
+        if not client.welcomed and request["type"] != "hello":
+            client.send_event(
+                protocol.error_event(
+                    f"the first message must be hello {{version: "
+                    f"{protocol.PROTOCOL_VERSION}}}, not {request['type']}",
+                    ref,
+                )
+            )
+            return
+        try:
+            pending = self._handle(client, request)
+        except Exception as exc:  # noqa: BLE001 - every failure becomes the client's error reply
+            self._reply(client, request["type"], ref, exc)
+            return
+        if pending is None:
+            self._reply(client, request["type"], ref, None)
+        else:
+            done = asyncio.wrap_future(pending)
+            done.add_done_callback(
+                functools.partial(self._reply_when_done, client, request["type"], ref)
+            )
+
+    def _reply_when_done(self, client: _Client, kind: str, ref: Any, done: asyncio.Future) -> None:
+        if not done.cancelled():
+            self._reply(client, kind, ref, done.exception())
+
+    @staticmethod
+    def _reply(client: _Client, kind: str, ref: Any, exc: BaseException | None) -> None:
+        """``ack`` (messages with an id) or the ``error`` that says why it failed."""
+        if exc is None:
             if ref is not None:
                 client.send_event(protocol.event("ack", ref=ref))
+        elif isinstance(exc, ParamError | SceneError | ValueError | RunnerStoppedError):
+            client.send_event(protocol.error_event(str(exc), ref))
+        else:  # a bug: say so, keep serving
+            log.error("viewer: handling %s failed", kind, exc_info=exc)
+            client.send_event(protocol.error_event(f"internal error: {exc!r}", ref))
 
-    async def _handle(self, client: _Client, request: dict[str, Any]) -> None:
+    def _welcome(self) -> str:
+        """The ``welcome`` event, built once per state of what it says (scene, parameters,
+        running, recording): a ``hello`` costs a lookup, not 14 kB of JSON."""
+        runner = self.runner
+        info = runner.info
+        recording = runner.recording_info()
+        key = (info, runner.running, *recording.values())
+        cached = self._welcome_cache
+        if cached is not None and cached[0][0] is info and cached[0][1:] == key[1:]:
+            return cached[1]
+        text = protocol.event(
+            "welcome",
+            version=protocol.PROTOCOL_VERSION,
+            scene=info["scene"],
+            params=info["params"],
+            specs=self._specs,
+            scenes=self._scene_names,
+            running=runner.running,
+            recording=recording,
+            token_required=True,
+        )
+        self._welcome_cache = (key, text)
+        return text
+
+    def _handle(self, client: _Client, request: dict[str, Any]) -> concurrent.futures.Future | None:
+        """Carry out one valid message; returns the runner's Future for a command (the reply
+        waits for it), None when it is done (raises what the reply should say)."""
         kind = request["type"]
         runner = self.runner
         if kind == "hello":
-            info = runner.describe()
-            client.send_event(
-                protocol.event(
-                    "welcome",
-                    version=protocol.PROTOCOL_VERSION,
-                    scene=info["scene"],
-                    params=info["params"],
-                    specs=spec_dicts(),
-                    scenes=self._scene_names,
-                    running=info["running"],
-                    recording=runner.recording_info(),
-                    token_required=True,
-                )
-            )
+            client.send_event(self._welcome())
             if not client.welcomed:
                 client.welcomed = True
                 self.clients.add(client)
                 self._update_modes()
                 client.wake.set()
-        elif kind == "set_params":
-            await asyncio.wrap_future(runner.set_params(**request["params"]))
-        elif kind == "control":
-            action = request["action"]
+            return None
+        if kind == "set_params":
+            return runner.set_params(**request["params"])
+        if kind == "control":
             command = {
                 "start": runner.start,
                 "pause": runner.pause,
                 "step": runner.step_once,
                 "reset": runner.reset,
-            }[action]
-            await asyncio.wrap_future(command())
-        elif kind == "push":
-            future = runner.push(
+            }[request["action"]]
+            return command()
+        if kind == "push":
+            # pushes are coalesced by the runner: one still queued is replaced by this one
+            return runner.push(
                 origin=request["origin"],
                 direction=request["direction"],
                 velocity=request["velocity"],
             )
-            # A hovering mouse sends ~60 pushes a second; awaiting each (it resolves between
-            # simulation batches) queued the client's later messages behind them (a ping
-            # took 640 ms while hovering). Only a push that asks for an ack is awaited.
-            if request["id"] is not None:
-                await asyncio.wrap_future(future)
-        elif kind == "load_scene":
-            await asyncio.wrap_future(
-                runner.load_scene(request["scene"], particles=request["particles"])
-            )
-        elif kind == "record":
+        if kind == "load_scene":
+            return runner.load_scene(request["scene"], particles=request["particles"])
+        if kind == "record":
             # the runner emits the recording event (with the file's path) to every client
-            command = (
-                runner.start_recording if request["action"] == "start" else runner.stop_recording
-            )
-            await asyncio.wrap_future(command())
-        elif kind == "view":
+            action = request["action"]
+            return runner.start_recording() if action == "start" else runner.stop_recording()
+        if kind == "view":
             client.mode = request["colour_by"]
             client.last_sent = None
             self._update_modes()
             client.wake.set()
-        elif kind == "ping":
+            return None
+        if kind == "ping":
             client.send_event(protocol.event("pong", t=request["t"]))
+            return None
+        raise AssertionError(f"unhandled message type {kind!r}")  # parse_client_message's list
 
     def _update_modes(self) -> None:
         self.runner.set_colour_modes({c.mode for c in self.clients})
@@ -456,7 +590,9 @@ class ViewerServer:
                 await client.wake.wait()
                 client.wake.clear()
                 while client.events:
-                    await ws.send_str(client.events.popleft())
+                    text = client.events.popleft()
+                    client.sent_one()
+                    await ws.send_str(text)
                 if not client.welcomed:
                     continue
                 latest = self.runner.latest(client.mode)
@@ -474,6 +610,7 @@ class ViewerServer:
         except (ConnectionError, RuntimeError) as exc:
             log.debug("client %s gone: %r", client.peer, exc)
         finally:
+            client.room.set()  # a receive loop waiting for room goes on, and sees the close
             if not ws.closed:
                 # the sender stopped (gone, or too far behind): end the receive loop too
                 await client.close(code=1008, message=b"client too far behind")
@@ -529,7 +666,12 @@ class ViewerServer:
         any free port), and start the runner. Returns the port. Raises
         :class:`ViewerError` (the runner is stopped then)."""
         app_runner = web.AppRunner(
-            self.app, handle_signals=False, access_log=None, shutdown_timeout=5.0
+            self.app,
+            handle_signals=False,
+            access_log=None,
+            shutdown_timeout=5.0,
+            keepalive_timeout=HTTP_IDLE_TIMEOUT_S,
+            logger=_http_log,
         )
         await app_runner.setup()
         candidates = [0] if port == 0 else list(range(port, min(port + max(tries, 1), 65536)))
@@ -634,6 +776,27 @@ def serve(
     asyncio.run(_serve(server, port=port, open_browser=open_browser, say=say))
 
 
+def write_open_file(url: str) -> Path:
+    """A page that sends the browser to ``url`` (which holds the token), in a new private
+    folder (mode 0700) as a file of mode 0600: only this user can read it. ``serve`` opens
+    the browser on it and deletes it when the viewer stops."""
+    folder = Path(tempfile.mkdtemp(prefix="hybridfluid-view-"))
+    path = folder / "open.html"
+    href = html.escape(url, quote=True)
+    script_url = json.dumps(url).replace("<", "\\u003c")  # no '</script>' inside the script
+    page = (
+        "<!doctype html>\n<meta charset='utf-8'>\n"
+        f"<meta http-equiv='refresh' content='0;url={href}'>\n"
+        "<title>Hybrid Fluid</title>\n"
+        f"<p>Opening <a href='{href}'>the Hybrid Fluid viewer</a>...</p>\n"
+        f"<script>window.location.replace({script_url});</script>\n"
+    )
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    with os.fdopen(fd, "w", encoding="utf-8") as f:
+        f.write(page)
+    return path
+
+
 def warn(line: str) -> None:
     """A warning or status line on stderr (stdout has the URL)."""
     print(line, file=sys.stderr, flush=True)
@@ -645,6 +808,7 @@ async def _serve(
     loop = asyncio.get_running_loop()
     stop = asyncio.Event()
     installed: list[int] = []
+    opener: Path | None = None
 
     def on_signal(signum: int) -> None:
         # first Ctrl-C: shut down cleanly; a second one gets Python's default (interrupt)
@@ -675,11 +839,18 @@ async def _serve(
         say(f"  open {server.url}")
         say("  Ctrl-C to stop")
         if open_browser:
-            # in a daemon thread: a console browser (no display) would block the loop, and
-            # an executor's thread would hold up the exit until it returns
-            threading.Thread(target=webbrowser.open, args=(server.url,), daemon=True).start()
+            # the browser gets a 0600 file that redirects to the URL, never the token in its
+            # command line (readable by every local user in /proc/PID/cmdline); in a daemon
+            # thread: a console browser (no display) would block the loop, and an
+            # executor's thread would hold up the exit until it returns
+            opener = write_open_file(server.url)
+            threading.Thread(target=webbrowser.open, args=(opener.as_uri(),), daemon=True).start()
         await stop.wait()
     finally:
+        if opener is not None:
+            with contextlib.suppress(OSError):
+                opener.unlink()
+                opener.parent.rmdir()
         for sig in installed:
             with contextlib.suppress(Exception):
                 loop.remove_signal_handler(sig)

@@ -22,10 +22,16 @@ function label(spec, text = spec.name.replace(/_/g, ' ')) {
   return spec.unit ? `${text} (${spec.unit.replaceAll('^2', '²').replaceAll('^3', '³')})` : text;
 }
 
+// The top of a slider: the live range (live_high, where the spec declares one) is what the
+// server's set_params accepts; a scene file may go up to `high`.
+function top(spec) {
+  return spec.live_high ?? spec.high;
+}
+
 function tooltip(spec) {
   const range = spec.kind === 'choice' ? `one of ${spec.choices.join(', ')}`
     : spec.kind === 'bool' ? 'on or off'
-      : `${spec.kind === 'vec3' ? 'each component ' : ''}in [${spec.low ?? '-inf'}, ${spec.high ?? 'inf'}]${spec.unit ? ' ' + spec.unit : ''}${spec.log ? ', log scale' : ''}`;
+      : `${spec.kind === 'vec3' ? 'each component ' : ''}in [${spec.low ?? '-inf'}, ${top(spec) ?? 'inf'}]${spec.unit ? ' ' + spec.unit : ''}${spec.log ? ', log scale' : ''}`;
   return `${spec.name}: ${spec.help}\n(${range})`;
 }
 
@@ -298,12 +304,12 @@ export class Panel {
     };
     if (spec.kind === 'float') {
       const c = addNumberRow(folder, label(spec), {
-        low: spec.low, high: spec.high, log: spec.log,
+        low: spec.low, high: top(spec), log: spec.log,
         get: () => this.values[name], set: (v) => { this.values[name] = v; },
       });
       ctrls.push(c.onChange(changed).onFinishChange(finished));
     } else if (spec.kind === 'int') {
-      const c = folder.add(this.values, name, spec.low ?? undefined, spec.high ?? undefined, 1)
+      const c = folder.add(this.values, name, spec.low ?? undefined, top(spec) ?? undefined, 1)
         .name(label(spec));
       ctrls.push(c.onChange(changed).onFinishChange(finished));
     } else if (spec.kind === 'bool') {
@@ -315,7 +321,7 @@ export class Panel {
       sub.domElement.title = tooltip(spec);
       ['x', 'y', 'z'].forEach((axis, i) => {
         const c = addNumberRow(sub, axis, {
-          low: spec.low, high: spec.high, log: spec.log,
+          low: spec.low, high: top(spec), log: spec.log,
           get: () => this.values[name][i],
           set: (v) => { this.values[name] = this.values[name].map((old, k) => (k === i ? v : old)); },
         });
