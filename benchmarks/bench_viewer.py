@@ -1,7 +1,14 @@
 """Viewer benchmark: the real server streaming a running simulation to one WebSocket client.
 
 Usage: ``python benchmarks/bench_viewer.py [--sizes 20000,50000] [--seconds 5]
-[--trials 7] [--scene dam_break] [--set key=value ...] [--browser]``. Prints one table row per size.
+[--trials 7] [--scene dam_break] [--set key=value ...] [--browser] [--budgets 0.05,inf]``.
+Prints one table row per size (and per batch budget).
+
+``--budgets`` runs each size once per wall-time budget of a batch
+(:data:`~hybridfluid.viewer.runner.BATCH_BUDGET_S`, 0.05 s by default; ``inf``: a batch
+always runs its ``substeps``, as before the budget existed), interleaved in one run, so that
+what the budget costs (more, shorter batches: a frame encoded per batch) is a ratio measured
+on one machine state.
 
 For each size, a :class:`~hybridfluid.viewer.runner.SimRunner` of the scene (its own particle
 count replaced by the size) is served by the real :class:`~hybridfluid.viewer.server.
@@ -67,6 +74,7 @@ from hybridfluid.bench import parse_sizes
 from hybridfluid.cli import parse_overrides
 from hybridfluid.render import CHROMIUM_ARGS as RENDER_CHROMIUM_ARGS
 from hybridfluid.viewer import protocol
+from hybridfluid.viewer import runner as runner_module
 from hybridfluid.viewer.runner import SimRunner
 from hybridfluid.viewer.server import ServerThread, ViewerServer
 
@@ -99,6 +107,8 @@ class Row:
     misses: int = 0
     page_frames_per_s: float | None = None
     draws_per_s: float | None = None
+    budget: float = math.nan
+    """The batch's wall-time budget the row ran under, s."""
 
 
 # --- the server in a thread ------------------------------------------------------------------
@@ -274,6 +284,7 @@ def format_table(rows: list[Row]) -> str:
     """The rows as a plain text table."""
     head = [
         "particles",
+        "budget s",
         "substeps",
         "sim steps/s",
         "RTF",
@@ -296,6 +307,7 @@ def format_table(rows: list[Row]) -> str:
             latency += f" ({r.misses} not seen)"
         cells = [
             f"{r.particles}",
+            f"{r.budget:g}",
             f"{r.substeps}",
             f"{r.steps_per_s:.0f}",
             f"{r.rtf:.3f}",
@@ -325,6 +337,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scene", default="dam_break")
     ap.add_argument("--browser", action="store_true", help="also open the page in Chromium")
     ap.add_argument(
+        "--budgets",
+        type=lambda text: [float(b) for b in text.split(",")],
+        default=None,
+        help="wall-time budgets of a batch to compare, s (e.g. 0.05,inf); default: the runner's",
+    )
+    ap.add_argument(
         "--set",
         action="append",
         default=[],
@@ -340,16 +358,25 @@ def main(argv: list[str] | None = None) -> int:
     warm.push([0.1, 5.0, 0.1], [0.0, -1.0, 0.0], [1.0, 0.0, 0.0])
     warm.step(2)
     rows = []
+    budgets = args.budgets or [runner_module.BATCH_BUDGET_S]
     for size in args.sizes:
-        log(f"{size} particles: streaming for {args.seconds:g} s, {args.trials} push trials")
-        row, server = asyncio.run(measure(size, args.scene, args.seconds, args.trials, overrides))
-        try:
-            if args.browser:
-                log("  the page in Chromium...")
-                page_figures(server, args.seconds, row)
-        finally:
-            server.stop()
-        rows.append(row)
+        for budget in budgets:
+            runner_module.BATCH_BUDGET_S = budget
+            log(
+                f"{size} particles, batch budget {budget:g} s: streaming for {args.seconds:g} s, "
+                f"{args.trials} push trials"
+            )
+            row, server = asyncio.run(
+                measure(size, args.scene, args.seconds, args.trials, overrides)
+            )
+            row.budget = budget
+            try:
+                if args.browser:
+                    log("  the page in Chromium...")
+                    page_figures(server, args.seconds, row)
+            finally:
+                server.stop()
+            rows.append(row)
     print(format_table(rows))
     print(
         f"(RTF 1 = real time; scene {args.scene}"

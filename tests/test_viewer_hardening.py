@@ -116,8 +116,9 @@ def test_frames_keep_coming_whatever_substeps_is(tmp_path: Path) -> None:
         seq0 = runner.latest()[0]
         time.sleep(2.0)
         frames = runner.latest()[0] - seq0
+        assert frames >= 3, frames  # before: none, a frame per 1000 substeps (40 s and more)
         one = substep_seconds(runner)
-        # a frame at least every BATCH_BUDGET_S plus a substep (before: one per 1000 substeps)
+        # a frame at least every BATCH_BUDGET_S plus a substep
         expected = 2.0 / (runner_module.BATCH_BUDGET_S + one)
         assert frames >= 0.5 * expected, (frames, expected, one)
         assert runner.sim.steps < 1000  # no batch ran to its 1000 substeps
@@ -232,9 +233,9 @@ def test_a_flood_of_commands_during_a_long_batch_is_answered_at_once(static_dir:
         run(scenario(v))
 
 
-@pytest.mark.parametrize("kind", ["ping", "hello"])
+@pytest.mark.parametrize(("kind", "count"), [("ping", 2000), ("hello", 2000)])
 def test_a_burst_of_cheap_messages_does_not_drop_a_client_that_reads(
-    static_dir: Path, kind: str
+    static_dir: Path, kind: str, count: int
 ) -> None:
     fields = {"ping": {"t": 1.0}, "hello": {"version": protocol.PROTOCOL_VERSION}}[kind]
     answer = {"ping": "pong", "hello": "welcome"}[kind]
@@ -246,7 +247,7 @@ def test_a_burst_of_cheap_messages_does_not_drop_a_client_that_reads(
 
             async def read_all() -> tuple[int, int]:
                 answers = errors = 0
-                while answers + errors < 2000:
+                while answers + errors < count:
                     msg = await receive(ws)
                     if msg.type != aiohttp.WSMsgType.TEXT:
                         continue
@@ -259,15 +260,18 @@ def test_a_burst_of_cheap_messages_does_not_drop_a_client_that_reads(
                 return answers, errors
 
             reader = asyncio.create_task(read_all())  # a client that reads everything
-            for _ in range(2000):
+            # the server's loop busy for a moment (a GC pause, a slow callback) while the
+            # burst arrives: it then finds the whole burst waiting, and reads it in 64 kB chunks
+            v.loop.call_soon_threadsafe(time.sleep, 0.5)
+            for _ in range(count):
                 await send(ws, kind, **fields)
             answers, errors = await reader
-            # before: the receive loop read all 2,000 without yielding, the replies passed
-            # MAX_PENDING_EVENTS and the client was dropped (1008); hellos took ~7 ms each
-            assert answers >= server_module.RATE_BURST and errors > 0, (answers, errors)
-            assert time.perf_counter() - started < 30
+            # before: the receive loop read a chunk's messages without yielding, the replies
+            # passed MAX_PENDING_EVENTS and the client was dropped (1008); a hello took ~7 ms
             assert not ws.closed
-            await asyncio.sleep(2000 / server_module.RATE_PER_S)  # the bucket refills
+            assert time.perf_counter() - started < 30
+            assert answers >= server_module.RATE_BURST and errors > 0, (answers, errors)
+            await asyncio.sleep(count / server_module.RATE_PER_S)  # the bucket refills
             assert (await reply(ws, "view", "v", colour_by="density"))["type"] == "ack"
             await next_frame(ws)
             await ws.close()
