@@ -7,13 +7,30 @@ any number of ``[[obstacle]]`` solids (boxes and spheres) and a ``[params]`` tab
 (particle spacing, smoothing length, mass, sound speed, ...) are computed by
 :func:`resolve` and never written back into the scene; a run records them under
 ``[derived]``, which the loader accepts and ignores.
+
+A scene name without a path separator and without the ``.toml`` suffix is always a built-in
+scene (a file or folder of that name in the working directory does not shadow it: a
+:class:`SceneNameWarning` says it exists); anything else is a file path.
+
+Limits that keep a bad scene from exhausting memory or overflowing before it is checked:
+coordinates within +-:data:`MAX_COORDINATE` m, lengths of at least :data:`MIN_LENGTH` m,
+region speeds up to :data:`MAX_REGION_SPEED` m/s, ``smoothing_length`` within
+:data:`H_OVER_SPACING` of the particle spacing (checked before the lattice sums), scene
+files up to :data:`MAX_SCENE_FILE_BYTES`; and :func:`resolve` estimates the memory a scene
+needs (:func:`estimate_memory`: fluid and boundary particles, grid cells) and refuses one
+above :func:`memory_limit` (half the physical memory; the environment variable
+``HYBRIDFLUID_MAX_MEMORY_GB`` sets another limit) before it allocates anything.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+import os
+import re
+import stat
 import tomllib
+import warnings
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -22,6 +39,7 @@ from typing import Any
 import numpy as np
 import tomli_w
 
+from ..grid import make_grid
 from ..kernels import lattice_kernel_sum
 from ..params import (
     PARAM_SPECS,
@@ -33,21 +51,64 @@ from ..params import (
 )
 
 __all__ = [
+    "H_OVER_SPACING",
+    "MAX_COORDINATE",
+    "MAX_REGION_SPEED",
+    "MEMORY_LIMIT_VARIABLE",
+    "MIN_LENGTH",
     "SCENE_SPECS",
     "FluidRegion",
+    "MemoryEstimate",
     "Obstacle",
     "Resolved",
     "Scene",
     "SceneError",
+    "SceneNameWarning",
     "builtin_scene_names",
     "density_kernel",
+    "estimate_memory",
     "load_scene",
+    "memory_limit",
     "resolve",
 ]
 
 
 class SceneError(ValueError):
     """A scene file or override that cannot be accepted; the message names the key."""
+
+
+class SceneNameWarning(UserWarning):
+    """A built-in scene was asked for by a name that is also a file or folder in the working
+    directory: the built-in scene is loaded (``./NAME`` names the file)."""
+
+
+MAX_COORDINATE = 1e6
+"""m: the largest coordinate of a box, region or obstacle (a scene of 50 million particles
+at the largest smoothing length spans a few kilometres; sizes past this overflow products)."""
+MIN_LENGTH = 1e-6
+"""m: the smallest box side or radius (a thousandth of the smallest spacing the smoothing
+length's range allows; below it volumes underflow)."""
+MAX_REGION_SPEED = 5e5
+"""m/s: the fastest a fluid region may start, half the highest ``max_speed``."""
+MAX_SCENE_FILE_BYTES = 10 * 2**20
+"""A scene file is a few kilobytes of TOML; a larger one is not read into memory."""
+H_OVER_SPACING = (1.2, 5.0)
+"""The smoothing lengths that work, in particle spacings (the same range as
+``hybridfluid.simulation.H_OVER_SPACING``, which refuses a live change; a test keeps them
+equal). Checked before the lattice sums, whose lattice grows as (h / spacing)^3."""
+MEMORY_LIMIT_VARIABLE = "HYBRIDFLUID_MAX_MEMORY_GB"
+"""The environment variable that sets the memory limit of a scene, GiB."""
+MEMORY_FRACTION = 0.5
+"""The default memory limit: this fraction of the machine's physical memory (the rest for
+the system, the browser of the viewer, the frames being written)."""
+DEFAULT_MEMORY_LIMIT_GB = 8.0
+"""The limit where the physical memory cannot be read (no os.sysconf)."""
+# Bytes a particle or a grid cell takes once a simulation runs (measured, with margin: 250
+# to 460 B per fluid particle for the numba backend in f32 and f64, PBF's extra buffers
+# included; boundary particles keep position, velocity, pressure, cell and sort scratch).
+FLUID_PARTICLE_BYTES = 512
+BOUNDARY_PARTICLE_BYTES = 256
+CELL_BYTES = 16
 
 
 # Scene-level keys, declared like the parameters so that the CLI and the docs table know them.
@@ -216,17 +277,23 @@ class Scene:
         return head + tomli_w.dumps(d)
 
 
+def _show(value: Any) -> str:
+    """``repr(value)``, cut short: a message never echoes a 400-digit number."""
+    text = repr(value)
+    return text if len(text) <= 60 else f"{text[:40]}... ({len(text)} characters)"
+
+
 def _scene_value(key: str, value: Any) -> Any:
     spec = SCENE_SPECS[key]
     if isinstance(value, str):
-        try:
-            value = int(value)
-        except ValueError:
-            raise SceneError(f"{key} = {value!r}: expected a whole number") from None
+        raise SceneError(
+            f"{key} = {_show(value)}: expected a whole number, not a string (write "
+            f"{key} = {value.strip() or 'N'} without quotes), {spec.range_text()}"
+        )
     if isinstance(value, bool) or not isinstance(value, int):
-        raise SceneError(f"{key} = {value!r}: expected a whole number, {spec.range_text()}")
+        raise SceneError(f"{key} = {_show(value)}: expected a whole number, {spec.range_text()}")
     if not (spec.low <= value <= spec.high):
-        raise SceneError(f"{key} = {value!r} is out of range: {spec.range_text()}")
+        raise SceneError(f"{key} = {_show(value)} is out of range: {spec.range_text()}")
     return value
 
 
@@ -237,15 +304,56 @@ def _param_value(key: str, value: Any) -> Any:
         raise SceneError(str(exc)) from None
 
 
-def _vec3(where: str, value: Any) -> tuple[float, float, float]:
+def _vec3(
+    where: str, value: Any, *, limit: float = MAX_COORDINATE, unit: str = "m"
+) -> tuple[float, float, float]:
+    """Three finite numbers, each within +-``limit``."""
     if (
         not isinstance(value, list | tuple)
         or len(value) != 3
         or not all(isinstance(c, int | float) and not isinstance(c, bool) for c in value)
-        or not all(math.isfinite(c) for c in value)
     ):
-        raise SceneError(f"{where} = {value!r}: expected three numbers [x, y, z] in metres")
-    return (float(value[0]), float(value[1]), float(value[2]))
+        raise SceneError(f"{where} = {_show(value)}: expected three numbers [x, y, z] ({unit})")
+    try:
+        xyz = tuple(float(c) for c in value)
+    except OverflowError:  # a TOML integer beyond the largest float
+        xyz = (math.inf,)
+    if not all(math.isfinite(c) and abs(c) <= limit for c in xyz):
+        raise SceneError(
+            f"{where} = {_show(value)} is out of range: each number from {-limit:g} to "
+            f"{limit:g} {unit}"
+        )
+    return xyz
+
+
+def _length(where: str, value: Any) -> float:
+    """A length from MIN_LENGTH to MAX_COORDINATE, m."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise SceneError(
+            f"{where} = {_show(value)}: expected a length from {MIN_LENGTH:g} to "
+            f"{MAX_COORDINATE:g} m"
+        )
+    try:
+        x = float(value)
+    except OverflowError:
+        x = math.inf
+    if not (MIN_LENGTH <= x <= MAX_COORDINATE):
+        raise SceneError(
+            f"{where} = {_show(value)}: expected a length from {MIN_LENGTH:g} to "
+            f"{MAX_COORDINATE:g} m"
+        )
+    return x
+
+
+def _check_sides(where: str, lo: Any, hi: Any) -> None:
+    """lo below hi by at least MIN_LENGTH on every axis."""
+    for a, axis in enumerate(_AXES):
+        if not hi[a] - lo[a] >= MIN_LENGTH:
+            side = hi[a] - lo[a]
+            raise SceneError(
+                f"{where}: lo {list(lo)} .. hi {list(hi)} is {side:.3g} m along {axis}: lo "
+                f"must be below hi by at least {MIN_LENGTH:g} m on every axis"
+            )
 
 
 def _box_corners(where: str, raw: dict) -> tuple[tuple, tuple]:
@@ -254,8 +362,7 @@ def _box_corners(where: str, raw: dict) -> tuple[tuple, tuple]:
         if key not in raw:
             raise SceneError(f"{where}: a box needs {key} = [x, y, z]")
     b_lo, b_hi = _vec3(f"{where}.lo", raw["lo"]), _vec3(f"{where}.hi", raw["hi"])
-    if not np.all(np.less(b_lo, b_hi)):
-        raise SceneError(f"{where}: lo {list(b_lo)} must be below hi {list(b_hi)} on every axis")
+    _check_sides(where, b_lo, b_hi)
     return b_lo, b_hi
 
 
@@ -264,10 +371,7 @@ def _sphere_of(where: str, raw: dict) -> tuple[tuple, float]:
     if "center" not in raw or "radius" not in raw:
         raise SceneError(f"{where}: a sphere needs center = [x, y, z] and radius")
     center = _vec3(f"{where}.center", raw["center"])
-    radius = raw["radius"]
-    if isinstance(radius, bool) or not isinstance(radius, int | float) or not radius > 0:
-        raise SceneError(f"{where}.radius = {radius!r}: expected a number > 0 (m)")
-    return center, float(radius)
+    return center, _length(f"{where}.radius", raw["radius"])
 
 
 def _region(i: int, raw: Any, lo: np.ndarray, hi: np.ndarray) -> FluidRegion:
@@ -283,7 +387,18 @@ def _region(i: int, raw: Any, lo: np.ndarray, hi: np.ndarray) -> FluidRegion:
     fill = raw.get("fill", "lattice")
     if fill not in ("lattice", "random"):
         raise SceneError(f"{where}.fill = {fill!r}: expected 'lattice' or 'random'")
-    velocity = _vec3(f"{where}.velocity", raw.get("velocity", [0.0, 0.0, 0.0]))
+    velocity = _vec3(
+        f"{where}.velocity",
+        raw.get("velocity", [0.0, 0.0, 0.0]),
+        limit=MAX_REGION_SPEED,
+        unit="m/s",
+    )
+    speed = math.sqrt(sum(c * c for c in velocity))
+    if speed > MAX_REGION_SPEED:
+        raise SceneError(
+            f"{where}.velocity = {_show(raw['velocity'])} ({speed:.3g} m/s) is out of range: "
+            f"at most {MAX_REGION_SPEED:g} m/s (half the highest max_speed)"
+        )
     if shape == "box":
         r_lo, r_hi = _box_corners(where, raw)
         if np.any(np.less(r_lo, lo)) or np.any(np.greater(r_hi, hi)):
@@ -355,8 +470,7 @@ def scene_from_dict(data: dict[str, Any], *, source: str = "") -> Scene:
     periodic = _periodic(dom.get("periodic", []))
     lo = np.array(_vec3("domain.lo", dom.get("lo", [0.0, 0.0, 0.0])))
     hi = np.array(_vec3("domain.hi", dom["hi"]))
-    if not np.all(lo < hi):
-        raise SceneError(f"domain: lo {lo.tolist()} must be below hi {hi.tolist()} on every axis")
+    _check_sides("domain", lo.tolist(), hi.tolist())
     raw_regions = data.get("fluid")
     if not isinstance(raw_regions, list) or not raw_regions:
         raise SceneError("no [[fluid]] region: a scene needs at least one")
@@ -397,33 +511,142 @@ def load_scene(name_or_path: str | Path, **overrides: Any) -> Scene:
     """A built-in scene by name (see :func:`builtin_scene_names`) or a scene file by path,
     with ``overrides`` (``particles=N``, ``seed=S`` or any parameter) applied.
 
+    A string without a path separator and without the ``.toml`` suffix is a built-in name,
+    always: a file or folder of that name in the working directory does not replace the
+    built-in scene (a :class:`SceneNameWarning` says it is there; ``./NAME`` loads the
+    file). Anything else, and any :class:`~pathlib.Path`, is a scene file.
+
     Raises :class:`SceneError` for an unknown scene, a bad file or a bad override; the
-    message names the key and the allowed values.
+    message names the file, the key and the allowed values.
     """
-    text_name = str(name_or_path)
-    path = Path(text_name)
-    if path.suffix == ".toml" or path.exists():
-        if not path.is_file():
-            raise SceneError(f"scene file {text_name!r} not found")
-        text, source = path.read_text(encoding="utf-8"), str(path)
-    elif text_name in builtin_scene_names():
-        text = resources.files(__package__).joinpath(f"{text_name}.toml").read_text("utf-8")
-        source = f"builtin:{text_name}"
+    if isinstance(name_or_path, str) and _is_builtin_name(name_or_path):
+        text, source = _builtin_text(name_or_path)
     else:
-        names = builtin_scene_names()
-        raise SceneError(
-            unknown_key_message(text_name, names, "scene")
-            + " A scene file is given by its path (ending .toml)."
-        )
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise SceneError(f"{source}: not valid TOML: {exc}") from None
+        text, source = _read_scene_file(Path(name_or_path))
+    data = _parse_toml(text, source)
     try:
         scene = scene_from_dict(data, source=source)
         return scene.with_overrides(**overrides)
     except SceneError as exc:
         raise SceneError(f"{source}: {exc}") from None
+
+
+def _is_builtin_name(text: str) -> bool:
+    """No path separator and no ``.toml`` suffix: the name of a built-in scene."""
+    separators = {"/", os.sep, os.altsep} - {None}
+    return not any(sep in text for sep in separators) and not text.lower().endswith(".toml")
+
+
+def _exists_here(name: str) -> str | None:
+    """'file' or 'folder' where ``./name`` exists, else None."""
+    try:
+        path = Path(name)
+        return "folder" if path.is_dir() else "file" if path.exists() else None
+    except (OSError, ValueError):  # a name the file system cannot hold
+        return None
+
+
+def _builtin_text(name: str) -> tuple[str, str]:
+    """The TOML text and source of the built-in scene ``name``; SceneError listing the
+    built-in names for another name."""
+    names = builtin_scene_names()
+    here = _exists_here(name)
+    if name not in names:
+        how = (
+            f" ./{name} is a {here} here: write ./{name} for a scene file."
+            if here == "file"
+            else " A scene file is given by its path (ending .toml, or with a folder: ./NAME)."
+        )
+        raise SceneError(unknown_key_message(name, names, "scene") + how)
+    if here == "file":
+        warnings.warn(
+            f"./{name} exists; {name!r} is the built-in scene; write ./{name} to use the file",
+            SceneNameWarning,
+            stacklevel=3,
+        )
+    elif here == "folder":
+        warnings.warn(
+            f"./{name} (a folder) exists; {name!r} is the built-in scene",
+            SceneNameWarning,
+            stacklevel=3,
+        )
+    text = resources.files(__package__).joinpath(f"{name}.toml").read_text("utf-8")
+    return text, f"builtin:{name}"
+
+
+def _read_scene_file(path: Path) -> tuple[str, str]:
+    """The text and source of a scene file, read as UTF-8; SceneError naming the file."""
+    shown = str(path)
+    try:
+        info = path.stat()
+    except FileNotFoundError:
+        raise SceneError(f"scene file {shown!r} not found") from None
+    except (OSError, ValueError) as exc:
+        raise SceneError(f"scene file {shown!r}: {getattr(exc, 'strerror', None) or exc}") from None
+    if stat.S_ISDIR(info.st_mode):
+        raise SceneError(f"scene file {shown!r} is a folder, not a file")
+    if not stat.S_ISREG(info.st_mode):
+        raise SceneError(f"scene file {shown!r} is not a regular file")
+    if info.st_size > MAX_SCENE_FILE_BYTES:
+        raise SceneError(
+            f"scene file {shown!r} is {info.st_size:,} bytes; a scene file is at most "
+            f"{MAX_SCENE_FILE_BYTES // 2**20} MiB of TOML"
+        )
+    try:
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise SceneError(f"scene file {shown!r} cannot be read: {exc.strerror or exc}") from None
+    try:
+        return raw.decode("utf-8"), shown
+    except UnicodeDecodeError as exc:
+        line = raw.count(b"\n", 0, exc.start) + 1
+        raise SceneError(
+            f"{shown}: not a UTF-8 text file (byte 0x{raw[exc.start]:02x} on line {line}); "
+            f"save the scene as UTF-8"
+        ) from None
+
+
+_AT_LINE = re.compile(r"\s*\(at line (\d+), column \d+\)$")
+_AT_END = re.compile(r"\s*\(at end of document\)$")
+_TWICE = re.compile(r"^Cannot declare \((.*)\) twice$")
+
+
+def _parse_toml(text: str, source: str) -> dict[str, Any]:
+    """The parsed scene; SceneError naming the file, the line and, where a key or table is
+    given twice, its name."""
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise SceneError(f"{source}: not valid TOML: {_toml_problem(str(exc), text)}") from None
+    except RecursionError:  # tomllib parses nested arrays and tables recursively
+        raise SceneError(
+            f"{source}: not valid as a scene: arrays or tables nested too deeply (a scene "
+            f"nests a few levels)"
+        ) from None
+
+
+def _toml_problem(message: str, text: str) -> str:
+    """tomllib's message, with the key or table it is about and the line's text: its
+    'Cannot overwrite a value (at line 15, column 16)' names neither."""
+    lines = text.splitlines()
+    at = _AT_LINE.search(message)
+    if at:
+        n = int(at.group(1))
+    elif _AT_END.search(message):
+        n = max((i + 1 for i, line in enumerate(lines) if line.strip()), default=1)
+    else:
+        return message
+    what = (_AT_LINE.sub("", message) if at else _AT_END.sub("", message)).strip()
+    line = lines[n - 1].strip() if 0 < n <= len(lines) else ""
+    shown = line if len(line) <= 60 else line[:57] + "..."
+    twice = _TWICE.match(what)
+    if twice:
+        table = ".".join(part.strip().strip("'\"") for part in twice.group(1).split(",") if part)
+        return f"the table [{table}] is declared twice (line {n}: {shown!r})"
+    if what == "Cannot overwrite a value" and "=" in line:
+        key = line.split("=", 1)[0].strip()
+        return f"the key {key!r} is given twice (line {n}: {shown!r})"
+    return f"{what} (line {n}: {shown!r})" if at else f"{what} (at the end of the file)"
 
 
 # --- resolution: the pure function from a scene to particles and concrete parameters ----
@@ -456,12 +679,32 @@ def _axis_coords(a: float, b: float, s: float, layers: int = 0) -> np.ndarray:
     return a + (np.arange(-layers, n + layers) + 0.5) * (b - a) / n
 
 
-def _lattice_box(lo, hi, s: float, layers=(0, 0, 0)) -> np.ndarray:
+def _axis_count(a: float, b: float, s: float) -> int:
+    """The number of lattice points :func:`_axis_coords` puts in [a, b]."""
+    return max(1, int(round((b - a) / s)))
+
+
+_SLAB_POINTS = 1 << 18
+"""Points per slab of :func:`_lattice_box` with ``keep`` (about 20 MB of scratch at a time)."""
+
+
+def _lattice_box(lo, hi, s: float, layers=(0, 0, 0), keep=None) -> np.ndarray:
     """(N, 3) points of the box's stretched lattice (:func:`_axis_coords`), continued
-    ``layers[a]`` layers beyond both ends of axis a."""
+    ``layers[a]`` layers beyond both ends of axis a; with ``keep`` (points (M, 3) -> bool
+    (M,)), only the points it keeps, built a slab of the first axis at a time: the same
+    points in the same order, without the whole lattice in memory (the walls' layers of a
+    large box are a thin shell of its lattice)."""
     axes = [_axis_coords(lo[a], hi[a], s, layers[a]) for a in range(3)]
-    grid = np.meshgrid(*axes, indexing="ij")
-    return np.stack([g.ravel() for g in grid], axis=1)
+    if keep is None:
+        grid = np.meshgrid(*axes, indexing="ij")
+        return np.stack([g.ravel() for g in grid], axis=1)
+    per_slab = max(1, _SLAB_POINTS // (len(axes[1]) * len(axes[2])))
+    chunks = [np.zeros((0, 3))]
+    for first in range(0, len(axes[0]), per_slab):
+        grid = np.meshgrid(axes[0][first : first + per_slab], axes[1], axes[2], indexing="ij")
+        pts = np.stack([g.ravel() for g in grid], axis=1)
+        chunks.append(pts[keep(pts)])
+    return np.concatenate(chunks)
 
 
 def _fill_region(r: FluidRegion, s: float, count: int, rng: np.random.Generator) -> np.ndarray:
@@ -492,6 +735,27 @@ def _fibonacci_sphere(center: np.ndarray, r: float, s: float) -> np.ndarray:
     return center + r * np.stack([rho * np.cos(phi), rho * np.sin(phi), z], axis=1)
 
 
+def _wall_layers(lo, hi, s: float, layers: int, periodic) -> np.ndarray:
+    """The points of the box's lattice continued ``layers`` layers beyond each wall that is
+    not periodic, less the box's own: the same points in the same order as the full
+    lattice less its interior, built a slab of x at a time (a slab inside the box holds
+    only the ring of the (y, z) plane beyond the walls), so that a large box's walls do not
+    need its whole lattice in memory."""
+    axes = [_axis_coords(lo[a], hi[a], s, 0 if periodic[a] else layers) for a in range(3)]
+    gy, gz = np.meshgrid(axes[1], axes[2], indexing="ij")
+    yz = np.stack([gy.ravel(), gz.ravel()], axis=1)
+    ring = np.zeros(len(yz), dtype=bool)
+    for a in (1, 2):
+        if not periodic[a]:
+            ring |= (yz[:, a - 1] < lo[a]) | (yz[:, a - 1] > hi[a])
+    ring_yz = yz[ring]
+    chunks = [np.zeros((0, 3))]
+    for x in axes[0]:
+        plane = yz if not periodic[0] and (x < lo[0] or x > hi[0]) else ring_yz
+        chunks.append(np.column_stack([np.full(len(plane), x), plane]))
+    return np.concatenate(chunks)
+
+
 def boundary_particles(scene: Scene, s: float, h: float) -> np.ndarray:
     """The boundary particles of a scene's walls and obstacles, (M, 3) m.
 
@@ -505,17 +769,13 @@ def boundary_particles(scene: Scene, s: float, h: float) -> np.ndarray:
     """
     layers = int(math.ceil(h / s))
     lo, hi = np.array(scene.domain_lo), np.array(scene.domain_hi)
-    pts = _lattice_box(lo, hi, s, [0 if p else layers for p in scene.periodic])
-    outside = np.zeros(len(pts), dtype=bool)
-    for a in range(3):
-        if not scene.periodic[a]:
-            outside |= (pts[:, a] < lo[a]) | (pts[:, a] > hi[a])
-    chunks = [pts[outside]]
+    chunks = [_wall_layers(lo, hi, s, layers, scene.periodic)]
     depth = layers * s
     for ob in scene.obstacles:
         if ob.shape == "box":
-            cand = _lattice_box(ob.lo, ob.hi, s)
-            cand = cand[ob.signed_distance(cand) >= -depth]
+            cand = _lattice_box(
+                ob.lo, ob.hi, s, keep=lambda p, ob=ob: ob.signed_distance(p) >= -depth
+            )
         else:
             c = np.array(ob.center)
             shells = [
@@ -527,6 +787,143 @@ def boundary_particles(scene: Scene, s: float, h: float) -> np.ndarray:
         inside = np.all((cand >= lo) & (cand <= hi), axis=1)
         chunks.append(cand[inside])
     return np.concatenate(chunks)
+
+
+@dataclass(frozen=True)
+class MemoryEstimate:
+    """The memory a scene needs once it runs, by part (counts, and bytes in all)."""
+
+    fluid: int
+    """Fluid particles placed."""
+    boundary: int
+    """Boundary particles (solver 'accurate' with boundary 'particles'; else 0)."""
+    cells: int
+    """Cells of the neighbour grids."""
+
+    @property
+    def bytes(self) -> int:
+        """The estimate, bytes."""
+        return (
+            self.fluid * FLUID_PARTICLE_BYTES
+            + self.boundary * BOUNDARY_PARTICLE_BYTES
+            + self.cells * CELL_BYTES
+        )
+
+    def parts_text(self) -> str:
+        """'2,000 fluid particles, 28.5 million boundary particles, 67.1 million grid cells'."""
+        parts = [f"{_count_text(self.fluid)} fluid particles"]
+        if self.boundary:
+            parts.append(f"{_count_text(self.boundary)} boundary particles")
+        parts.append(f"{_count_text(self.cells)} grid cells")
+        return ", ".join(parts)
+
+
+def _count_text(n: int) -> str:
+    if n < 10**6:
+        return f"{n:,}"
+    if n < 10**12:
+        return f"{n / 1e6:.3g} million" if n < 10**9 else f"{n / 1e9:.3g} billion"
+    return f"{float(n):.3g}"
+
+
+def _fluid_count(r: FluidRegion, s: float, count: int) -> int:
+    """How many particles :func:`_fill_region` places in a region (for a lattice sphere,
+    about: its volume in lattice cells)."""
+    if r.fill == "random":
+        return count
+    if r.shape == "box":
+        return math.prod(_axis_count(r.lo[a], r.hi[a], s) for a in range(3))
+    return max(1, round(4.0 / 3.0 * math.pi * (r.radius / s) ** 3))
+
+
+def _boundary_count(scene: Scene, s: float, h: float) -> int:
+    """About how many particles :func:`boundary_particles` gives (the walls' exactly)."""
+    layers = int(math.ceil(h / s))
+    n = [_axis_count(scene.domain_lo[a], scene.domain_hi[a], s) for a in range(3)]
+    walls = math.prod(
+        n[a] + (0 if scene.periodic[a] else 2 * layers) for a in range(3)
+    ) - math.prod(n)
+    count = walls
+    for ob in scene.obstacles:
+        if ob.shape == "box":
+            m = [_axis_count(ob.lo[a], ob.hi[a], s) for a in range(3)]
+            count += math.prod(m) - math.prod(max(0, k - 2 * layers) for k in m)
+        else:
+            radii = [ob.radius - (k + 0.5) * s for k in range(layers)]
+            shells = [max(1, round(4.0 * math.pi * r * r / (s * s))) for r in radii if r > 0.25 * s]
+            count += sum(shells) or 1
+    return count
+
+
+def estimate_memory(scene: Scene, spacing: float, h: float, fluid: int) -> MemoryEstimate:
+    """The memory ``scene`` needs at particle spacing ``spacing`` and smoothing length
+    ``h`` with ``fluid`` particles placed: its particles and the cells of its neighbour
+    grid (for the accurate solver: cells h/2 wide reaching h beyond the walls, for fluid and
+    boundary particles each), each at the bytes it takes in a running simulation."""
+    params = {**{k: s.default for k, s in PARAM_SPECS.items() if not s.derived}, **scene.params}
+    accurate = params["solver"] == "accurate"
+    lo, hi = np.array(scene.domain_lo), np.array(scene.domain_hi)
+    if accurate:
+        cells = 2 * make_grid(lo - h, hi + h, 0.5 * h).n_cells
+    else:
+        cells = make_grid(lo, hi, h).n_cells
+    boundary = (
+        _boundary_count(scene, spacing, h) if accurate and params["boundary"] == "particles" else 0
+    )
+    return MemoryEstimate(fluid=fluid, boundary=boundary, cells=cells)
+
+
+def memory_limit() -> tuple[float, str]:
+    """The most memory a scene may need, bytes, and where the limit comes from: the
+    environment variable HYBRIDFLUID_MAX_MEMORY_GB (GiB), else half the physical memory."""
+    text = os.environ.get(MEMORY_LIMIT_VARIABLE)
+    if text is not None:
+        try:
+            gib = float(text)
+        except ValueError:
+            gib = math.nan
+        if not (math.isfinite(gib) and gib > 0):
+            raise SceneError(
+                f"{MEMORY_LIMIT_VARIABLE} = {_show(text)}: expected a number of GiB > 0 (the "
+                f"most memory a scene may need)"
+            )
+        return gib * 2**30, f"set by {MEMORY_LIMIT_VARIABLE}"
+    try:
+        physical = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (AttributeError, ValueError, OSError):
+        physical = -1
+    if physical <= 0:
+        return (
+            DEFAULT_MEMORY_LIMIT_GB * 2**30,
+            f"the default; set {MEMORY_LIMIT_VARIABLE} to change it",
+        )
+    return MEMORY_FRACTION * physical, (
+        f"half of this machine's {physical / 2**30:.3g} GiB; set {MEMORY_LIMIT_VARIABLE} to "
+        f"change it"
+    )
+
+
+def _check_memory(where: str, estimate: MemoryEstimate) -> None:
+    limit, why = memory_limit()
+    if estimate.bytes > limit:
+        raise SceneError(
+            f"{where}: this scene needs about {estimate.bytes / 2**30:.3g} GiB of memory "
+            f"({estimate.parts_text()}); the limit is {limit / 2**30:.3g} GiB ({why}). "
+            f"Fewer particles, a smaller domain or a larger smoothing length need less"
+        )
+
+
+def _check_h_over_spacing(where: str, h: float, s: float, margin: float = 1.0) -> None:
+    """Refuse a smoothing length outside H_OVER_SPACING (widened by ``margin``) of the
+    spacing, before a lattice sum of (2 h/s + 1)^3 points is built."""
+    lo, hi = H_OVER_SPACING
+    ratio = h / s
+    if not lo / margin <= ratio <= hi * margin:
+        raise SceneError(
+            f"{where}: smoothing_length = {h:.4g} m is {ratio:.3g} x the particle spacing "
+            f"{s:.4g} m; it must be {lo:g} to {hi:g} x the spacing ({lo * s:.4g} to "
+            f"{hi * s:.4g} m)"
+        )
 
 
 def _check_geometry(scene: Scene, params: dict[str, Any]) -> None:
@@ -551,6 +948,20 @@ def _check_geometry(scene: Scene, params: dict[str, Any]) -> None:
         )
 
 
+def _check_region_speeds(where: str, scene: Scene, max_speed: float, derived: bool) -> None:
+    """A region faster than half of max_speed would stop the run as a blow-up at its first
+    step (the simulation refuses it, as a max_speed too low): name the region's velocity."""
+    for i, r in enumerate(scene.regions):
+        speed = math.sqrt(sum(c * c for c in r.velocity))
+        if 2.0 * speed > max_speed:
+            how = "derived" if derived else "given"
+            raise SceneError(
+                f"{where}: fluid[{i}].velocity = {list(r.velocity)} ({speed:.4g} m/s) is "
+                f"faster than half of max_speed = {max_speed:.4g} m/s ({how}): the run would "
+                f"stop as a blow-up; lower the velocity or set max_speed >= {2.0 * speed:.4g}"
+            )
+
+
 def density_kernel(solver: str) -> str:
     """The kernel a solver sums density with, as :func:`~hybridfluid.kernels.lattice_kernel_sum`
     names it: 'wendland' for the accurate solver, 'poly6' (the deck's) for the others."""
@@ -558,13 +969,34 @@ def density_kernel(solver: str) -> str:
 
 
 def resolve(scene: Scene) -> Resolved:
-    """Particles and concrete parameters of a scene: a pure function of the scene."""
+    """Particles and concrete parameters of a scene: a pure function of the scene.
+
+    Before anything is allocated, the smoothing length is checked against the spacing
+    (:data:`H_OVER_SPACING`) and the memory the scene needs against :func:`memory_limit`;
+    either raises :class:`SceneError` with the numbers."""
+    where = scene.source or f"scene {scene.name!r}"
     volume = sum(r.volume for r in scene.regions)
+    if not (math.isfinite(volume) and volume > 0):  # the loader's limits keep it finite
+        raise SceneError(f"{where}: the fluid regions' volume is {volume:g} m^3")
     nominal = (volume / scene.particles) ** (1.0 / 3.0)
+    counts = [max(1, int(round(scene.particles * r.volume / volume))) for r in scene.regions]
+    given = scene.params
+    defaults = {name: spec.default for name, spec in PARAM_SPECS.items() if not spec.derived}
+    values = {**defaults, **given}
+    _check_geometry(scene, values)
+    accurate = values["solver"] == "accurate"
+
+    # sizes first: the particles, the smoothing length, the memory; then the arrays
+    placed = sum(_fluid_count(r, nominal, c) for r, c in zip(scene.regions, counts, strict=True))
+    s_about = (volume / placed) ** (1.0 / 3.0)
+    h_about = given.get("smoothing_length", (3.0 if accurate else 2.0) * s_about)
+    exact = all(r.shape == "box" or r.fill == "random" for r in scene.regions)
+    _check_h_over_spacing(where, h_about, s_about, 1.0 if exact else 1.1)
+    _check_memory(where, estimate_memory(scene, s_about, h_about, placed))
+
     rng = np.random.default_rng(scene.seed)
     chunks, vels = [], []
-    for r in scene.regions:
-        count = max(1, int(round(scene.particles * r.volume / volume)))
+    for r, count in zip(scene.regions, counts, strict=True):
         pts = _fill_region(r, nominal, count, rng)
         chunks.append(pts)
         vels.append(np.broadcast_to(np.array(r.velocity), pts.shape))
@@ -586,9 +1018,6 @@ def resolve(scene: Scene) -> Resolved:
     if len(positions) == 0:
         raise SceneError(f"scene {scene.name!r}: the obstacles fill every fluid region")
 
-    given = scene.params
-    defaults = {name: spec.default for name, spec in PARAM_SPECS.items() if not spec.derived}
-    values = {**defaults, **given}
     derived: dict[str, Any] = {}
 
     def derive(name: str, value: Any) -> None:
@@ -596,18 +1025,18 @@ def resolve(scene: Scene) -> Resolved:
             values[name] = value
             derived[name] = value
 
-    _check_geometry(scene, values)
-    accurate = values["solver"] == "accurate"
     g = float(np.linalg.norm(values["gravity"]))
     fluid_top = float(positions[:, 1].max() + 0.5 * s - lo[1])
     derive("smoothing_length", (3.0 if accurate else 2.0) * s)
     h = values["smoothing_length"]
+    _check_h_over_spacing(where, h, s)
     kernel = density_kernel(values["solver"])
     derive("particle_mass", values["rest_density"] / lattice_kernel_sum(s, h, kernel))
     derive("sound_speed", max(10.0 * math.sqrt(2.0 * g * fluid_top), 1.0))
     derive("pointer_radius", 4.0 * h)
     box_height = float(hi[1] - lo[1])
     derive("max_speed", max(100.0 * math.sqrt(2.0 * g * box_height), 20.0 * values["sound_speed"]))
+    _check_region_speeds(where, scene, values["max_speed"], "max_speed" in derived)
     clean = {k: _param_value(k, v) for k, v in values.items()}
     derived_clean = {k: clean[k] for k in derived}
     derived_clean["particle_spacing"] = s

@@ -17,7 +17,7 @@ from ..kernels import lattice_gradient_sum2, poly6_coefficient, spiky_gradient_c
 from ..params import FluidParams
 from .timestep import SubstepResult, landing_step, pbf_step_limits
 
-__all__ = ["MAX_MOVE", "PBF", "full_neighbourhood_gradient2"]
+__all__ = ["MAX_MOVE", "MAX_RELAXATION", "NULL_STEP", "PBF", "full_neighbourhood_gradient2"]
 
 MAX_MOVE = 0.5
 """The most one projection pass may move a particle, in h. Normal flow needs less than a
@@ -25,6 +25,14 @@ third of it (measured: <= 0.16 h a pass in the 20k double dam break's collision,
 in the dam break); in a strongly compressed, one-sided clump (|g| = 124 m/s^2 slamming the
 fluid into a corner, relaxation 0.008) the Jacobi sum of the neighbours' corrections moved
 particles by up to 9 h a pass and the step ended at 130 m/s."""
+
+
+NULL_STEP = 1e-15
+"""s: a step shorter than this changes nothing (at the highest max_speed, 1e6 m/s, a
+particle would move 1e-9 m, 1e-4 of the smallest spacing); it only advances the time."""
+MAX_RELAXATION = 1e20
+"""The largest eps / S0 of a shortened step (:meth:`PBF._shortened`): a step 1e-10 of the
+scene's time_step; a shorter one corrects as little, and finitely (no division by zero)."""
 
 
 @functools.lru_cache(maxsize=64)
@@ -120,6 +128,10 @@ class PBF:
         b = self.backend
         limits = pbf_step_limits(params, vmax)
         dt = landing_step(limits.dt, max_dt)
+        if dt < NULL_STEP:
+            # a landing on a time this close (frame times 1e-308 s apart, say) moves no
+            # particle measurably, and its 1/dt^2 (the pressure) overflows: nothing moves
+            return SubstepResult(dt=dt, limits=limits, vmax=vmax, bad=0)
         c = self._constants(params, lo, hi, spacing)
         if dt < self.reference_dt:
             c = self._shortened(c, params, dt, spacing)
@@ -153,7 +165,9 @@ class PBF:
         g0 = 1.0 - (r / (1.0 + r)) ** k
         g = g0 * (dt / self.reference_dt) ** 2
         per_pass = -math.expm1(math.log1p(-g) / k)  # 1 - (1 - g)^(1/K), also for tiny g
-        rel = 1.0 / per_pass - 1.0  # eps / S0
+        # eps / S0; a step so short that g underflows (a landing 1e-308 s away) corrects
+        # nothing: the relaxation is capped where the correction is already negligible
+        rel = 1.0 / per_pass - 1.0 if per_pass > 1.0 / MAX_RELAXATION else MAX_RELAXATION
         s0 = full_neighbourhood_gradient2(params, spacing)
         f = self.backend.f
         return c._replace(eps=f(rel * s0), s_corr_k=f(params.scorr_k / (s0 * (1.0 + rel))))
