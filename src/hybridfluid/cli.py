@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import functools
+import json
 import math
 import os
 import platform
@@ -26,6 +27,7 @@ import sys
 import textwrap
 import threading
 import time
+import warnings
 from collections.abc import Callable, Sequence
 from datetime import UTC, datetime
 from importlib.metadata import PackageNotFoundError
@@ -45,7 +47,14 @@ from .params import (
     parse_value,
     unknown_key_message,
 )
-from .scenes import SCENE_SPECS, SceneError, builtin_scene_names, load_scene
+from .scenes import (
+    MEMORY_LIMIT_VARIABLE,
+    SCENE_SPECS,
+    SceneError,
+    SceneNameWarning,
+    builtin_scene_names,
+    load_scene,
+)
 
 __all__ = ["main"]
 
@@ -70,6 +79,13 @@ STATUS_FAILED = "failed"
 # state in and out of the solver's sorted buffers) stays negligible.
 _CHUNK_SECONDS = 0.2
 _MAX_CHUNK_STEPS = 100_000
+
+# The longest runs and the highest frame rate a run accepts: beyond them a run would not end
+# (a frame every 1e-308 s) or its numbers overflow; far past any real use.
+MAX_SECONDS = 1e6
+MAX_STEPS = 10**12
+MAX_FPS = 1e6
+MAX_BENCH_SECONDS = 3600.0
 
 
 class UserError(Exception):
@@ -123,11 +139,18 @@ output folder (--out DIR):
                  interrupted, blew up or failed
   frames/        frame_NNNNNN.npz: time, x, v, rho, p (read with hybridfluid.io.read_frames)
   vtk/           frame_NNNNNN.vtu and run.pvd for ParaView (not with --no-vtk)
+  --overwrite removes only what a run wrote there (manifest.json lists it under 'outputs'),
+  never the scene file being run, nor files of your own
 
 exit codes:
   0 done, 1 writing the output failed, 2 usage error, 3 the simulation blew up,
   130 interrupted (Ctrl-C: the run stops after the current batch of steps; the frames
   written so far stay intact; a second Ctrl-C stops at once)
+
+memory:
+  A scene is refused before it is built when the memory it needs (its fluid and boundary
+  particles, its grid cells) is over the limit: half the machine's memory, or
+  HYBRIDFLUID_MAX_MEMORY_GB (GiB) where that environment variable is set.
 
 checkpoints (--checkpoint-every T, --resume DIR):
   checkpoints/checkpoint.npz holds the state at a frame time; 'hybridfluid run --resume DIR'
@@ -537,11 +560,21 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
         return EXIT_USAGE
     try:
-        return args.func(args, argv)
+        with _notes_on_one_line():
+            return args.func(args, argv)
     except (UserError, SceneError, ParamError) as exc:
         # SceneError and ParamError are the library's own user-facing errors: their messages
         # name the key and the allowed values, so they are shown as they are.
         _error(str(exc))
+        return EXIT_USAGE
+    except MemoryError:
+        # The scene loader refuses scenes over the memory limit before building them; this
+        # is what is left (a limit set above the machine's memory, say).
+        _error(
+            f"out of memory: this machine cannot hold the scene; lower particles or the "
+            f"domain's size ({MEMORY_LIMIT_VARIABLE} sets the limit scenes are checked "
+            f"against)"
+        )
         return EXIT_USAGE
     except KeyboardInterrupt:
         # Ctrl-C outside a run's loop (while loading, compiling, listing): nothing to save.
@@ -553,6 +586,30 @@ def main(argv: Sequence[str] | None = None) -> int:
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())
         return EXIT_OK
+
+
+@contextlib.contextmanager
+def _notes_on_one_line():
+    """Show the library's notes to the user (a SceneNameWarning: a built-in scene name that
+    is also a file here) as one ``hybridfluid: note:`` line each; other warnings as usual."""
+    previous = warnings.showwarning
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        if issubclass(category, SceneNameWarning):
+            _note(str(message))
+        else:
+            previous(message, category, filename, lineno, file, line)
+
+    warnings.showwarning = show
+    try:
+        yield
+    finally:
+        warnings.showwarning = previous
+
+
+def _note(message: str) -> None:
+    """One note line on stderr."""
+    print(f"{PROG}: note: {' '.join(message.split())}", file=sys.stderr, flush=True)
 
 
 def _exit_code(code: Any) -> int:
@@ -607,9 +664,8 @@ def _parse_scene_key(key: str, text: str) -> int:
     except ValueError:
         number = math.nan
     if not (math.isfinite(number) and number.is_integer()):
-        raise UserError(
-            f"--set {key} = {text.strip()!r}: expected a whole number, {spec.range_text()}"
-        )
+        shown = text.strip() if len(text.strip()) <= 40 else text.strip()[:37] + "..."
+        raise UserError(f"--set {key} = {shown!r}: expected a whole number, {spec.range_text()}")
     value = int(number)
     if not spec.low <= value <= spec.high:
         raise UserError(f"--set {key} = {value} is out of range: {spec.range_text()}")
@@ -618,12 +674,20 @@ def _parse_scene_key(key: str, text: str) -> int:
 
 def _check_run_args(args: argparse.Namespace) -> None:
     """Refuse nonsensical lengths and frame rates before any work."""
-    if args.steps is not None and args.steps < 1:
-        raise UserError(f"--steps {args.steps}: expected a whole number >= 1")
-    if args.seconds is not None and not (math.isfinite(args.seconds) and args.seconds > 0):
-        raise UserError(f"--seconds {args.seconds:g}: expected a number of seconds > 0")
-    if not (math.isfinite(args.fps) and args.fps >= 0):
-        raise UserError(f"--fps {args.fps:g}: expected a frame rate >= 0 (0: first and last only)")
+    if args.steps is not None and not 1 <= args.steps <= MAX_STEPS:
+        steps = str(args.steps) if len(str(args.steps)) <= 20 else f"{float(args.steps):.3g}"
+        raise UserError(f"--steps {steps}: expected a whole number from 1 to {MAX_STEPS:g}")
+    if args.seconds is not None and not (
+        math.isfinite(args.seconds) and 0 < args.seconds <= MAX_SECONDS
+    ):
+        raise UserError(
+            f"--seconds {args.seconds:g}: expected a number of seconds > 0, at most {MAX_SECONDS:g}"
+        )
+    if not (math.isfinite(args.fps) and 0 <= args.fps <= MAX_FPS):
+        raise UserError(
+            f"--fps {args.fps:g}: expected a frame rate from 0 to {MAX_FPS:g} frames per "
+            f"simulated second (0: first and last only)"
+        )
     every = args.checkpoint_every
     if every is not None and not (math.isfinite(every) and every > 0):
         raise UserError(f"--checkpoint-every {every:g}: expected a number of seconds > 0")
@@ -632,17 +696,23 @@ def _check_run_args(args: argparse.Namespace) -> None:
             raise UserError(f"{flag} writes into the run folder: give --out DIR too")
 
 
-def _prepare_out_dir(out: Path, overwrite: bool) -> None:
+def _prepare_out_dir(out: Path, overwrite: bool, scene_file: Path | None) -> None:
     """Create the output folder (:func:`hybridfluid.io.frames.prepare_run_dir`): one that
-    holds a run is refused unless ``overwrite``; raises :class:`UserError`."""
+    holds a run is refused unless ``overwrite``, and then only the earlier run's files go,
+    never ``scene_file`` (the scene being run); a note says which scene files were kept.
+    Raises :class:`UserError`."""
     from .io.frames import prepare_run_dir
 
     try:
-        prepare_run_dir(out, overwrite)
+        kept = prepare_run_dir(out, overwrite, inputs=(scene_file,) if scene_file else ())
     except ValueError as exc:
         raise UserError(str(exc)) from None
     except OSError as exc:
         raise UserError(f"--out {str(out)!r}: {exc.strerror or exc}") from None
+    # scene.toml is written again at once, with the scene being run: not "kept"
+    kept = [(path, why) for path, why in kept if path != out / "scene.toml"]
+    if kept:
+        _note("--overwrite kept " + ", ".join(f"{path} ({why})" for path, why in kept))
 
 
 class _StopRequest:
@@ -753,6 +823,8 @@ class _RunRecord:
 
     def manifest(self) -> dict[str, Any]:
         """The manifest.json contents."""
+        from .io.frames import run_outputs
+
         sim, args = self.sim, self.args
         mean, peak = sim.density_error()
         sps, psps = self.rates()
@@ -781,6 +853,12 @@ class _RunRecord:
             "export": args.export.split(",") if args.export else [],
             "fields": args.fields.split(",") if args.fields else None,
             "checkpoint_every": args.checkpoint_every,
+            # what --overwrite may remove (hybridfluid.io.frames.prepare_run_dir)
+            "outputs": run_outputs(
+                vtk=not args.no_vtk,
+                exports=_formats_or_none(args.export),
+                checkpoints=args.checkpoint_every is not None,
+            ),
             "resumed": self.resumed,
             "frames": self.frames,
             "steps": sim.steps,
@@ -815,6 +893,17 @@ class _RunRecord:
         ]
         head = f"{PROG} run {sim.scene.name}: {self.status}"
         return "\n".join([head, *(f"  {k:<17} {v}" for k, v in rows)])
+
+
+def _formats_or_none(text: str | None) -> tuple[str, ...]:
+    """The --export formats, as the exporters name their folders (none if unreadable: the
+    run refuses them before it writes a frame)."""
+    from .io.export import parse_formats
+
+    try:
+        return tuple(parse_formats(text)) if text else ()
+    except ValueError:
+        return ()
 
 
 def _frame_times(fps: float) -> Callable[[int], float]:
@@ -862,7 +951,8 @@ def _cmd_run(args: argparse.Namespace, argv: Sequence[str]) -> int:
 
         try:
             if resume is None:
-                _prepare_out_dir(out, args.overwrite)
+                scene_file = None if scene.source.startswith("builtin:") else Path(scene.source)
+                _prepare_out_dir(out, args.overwrite, scene_file)
                 write_text(out / "scene.toml", sim.scene.to_toml(derived=sim.derived))
             else:
                 start = _restore_run(sim, out, resume, record)
@@ -946,8 +1036,6 @@ _RESUME_OWN = (
 def _resume_settings(args: argparse.Namespace, argv: Sequence[str]) -> dict[str, Any]:
     """Fill ``args`` with the settings of the run in ``args.resume`` (its manifest) and
     return its checkpoint; refuse settings given on the command line as well."""
-    import json
-
     from .io.checkpoint import read_checkpoint
 
     given = [flag for name, flag in _RESUME_OWN if getattr(args, name) not in (None, [], False)]
@@ -957,32 +1045,114 @@ def _resume_settings(args: argparse.Namespace, argv: Sequence[str]) -> dict[str,
             f"--resume continues the run with its own settings: drop {', '.join(given)}"
         )
     run_dir = Path(args.resume)
+    path = run_dir / "manifest.json"
     try:
-        manifest = json.loads((run_dir / "manifest.json").read_text(encoding="utf-8"))
+        manifest = json.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise UserError(
             f"--resume {str(run_dir)!r}: no manifest.json there: not a run folder"
         ) from None
+    except OSError as exc:
+        raise UserError(f"--resume: {path} cannot be read: {exc.strerror or exc}") from None
+    except RecursionError:
+        raise UserError(f"--resume: {path} is unreadable: JSON nested too deeply") from None
     except ValueError as exc:
-        raise UserError(f"--resume {str(run_dir)!r}: manifest.json is unreadable: {exc}") from None
+        raise UserError(f"--resume: {path} is unreadable: {exc}") from None
+    if not isinstance(manifest, dict):
+        raise UserError(f"--resume: {path} is not a run's manifest (expected a JSON object)")
+    settings = _manifest_settings(manifest, path)
     if manifest.get("status") == STATUS_COMPLETE:
         raise UserError(f"--resume {str(run_dir)!r}: that run is complete; nothing to resume")
     try:
         checkpoint = read_checkpoint(run_dir)
     except (FileNotFoundError, ValueError) as exc:
         raise UserError(f"--resume {str(run_dir)!r}: {exc}") from None
-    requested = manifest["requested"]
-    args.seconds, args.steps = requested.get("seconds"), requested.get("steps")
-    args.fps = manifest["fps"]
-    args.no_vtk = not manifest["vtk"]
-    args.backend = manifest["backend"]
-    args.precision = manifest["precision"]
-    args.export = ",".join(manifest.get("export") or []) or None
-    args.fields = ",".join(manifest["fields"]) if manifest.get("fields") is not None else None
-    args.checkpoint_every = manifest.get("checkpoint_every")
+    for name, value in settings.items():
+        setattr(args, name, value)
     args.out = str(run_dir)
     args.resumed_manifest = manifest
     return checkpoint
+
+
+def _manifest_settings(manifest: dict[str, Any], path: Path) -> dict[str, Any]:
+    """The run's settings from its manifest (``args`` names), each checked: a missing key or
+    a wrong type raises :class:`UserError` naming the manifest and the key."""
+    from .backends import BACKENDS
+
+    def bad(key: str, expected: str) -> NoReturn:
+        if key not in manifest:
+            raise UserError(
+                f"--resume: {path}: {key!r} is missing (expected {expected}); the run cannot "
+                f"be resumed"
+            )
+        raise UserError(f"--resume: {path}: {key!r} = {_shown(manifest[key])}: expected {expected}")
+
+    def number(x: Any) -> bool:
+        return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
+
+    def strings(x: Any) -> bool:
+        return isinstance(x, list) and all(isinstance(s, str) for s in x)
+
+    requested = manifest.get("requested")
+    length = 'a table {"seconds": T} or {"steps": N}'
+    if not isinstance(requested, dict) or len(requested) != 1:
+        bad("requested", length)
+    seconds, steps = requested.get("seconds"), requested.get("steps")
+    if seconds is not None and not (number(seconds) and 0 < seconds <= MAX_SECONDS):
+        bad("requested", f"{length}, T from 0 to {MAX_SECONDS:g} s")
+    if steps is not None and not (
+        isinstance(steps, int) and not isinstance(steps, bool) and 1 <= steps <= MAX_STEPS
+    ):
+        bad("requested", f"{length}, N from 1 to {MAX_STEPS:g}")
+    if seconds is None and steps is None:
+        bad("requested", length)
+    fps = manifest.get("fps")
+    if not (number(fps) and 0 <= fps <= MAX_FPS):
+        bad("fps", f"a frame rate from 0 to {MAX_FPS:g}")
+    if not isinstance(manifest.get("vtk"), bool):
+        bad("vtk", "true or false")
+    if manifest.get("backend") not in BACKENDS:
+        bad("backend", " or ".join(repr(b) for b in BACKENDS))
+    if manifest.get("precision") not in ("f32", "f64"):
+        bad("precision", "'f32' or 'f64'")
+    if manifest.get("export") is not None and not strings(manifest["export"]):
+        bad("export", "a list of formats")
+    if manifest.get("fields") is not None and not strings(manifest["fields"]):
+        bad("fields", "a list of fields")
+    every = manifest.get("checkpoint_every")
+    if every is not None and not (number(every) and every > 0):
+        bad("checkpoint_every", "a number of seconds > 0")
+    for key in ("command_line", "started_at"):
+        if not isinstance(manifest.get(key), str):
+            bad(key, "a string")
+    resumed = manifest.get("resumed", [])
+    if not (isinstance(resumed, list) and all(isinstance(r, dict) for r in resumed)):
+        bad("resumed", "a list of tables")
+    return {
+        "seconds": seconds,
+        "steps": steps,
+        "fps": fps,
+        "no_vtk": not manifest["vtk"],
+        "backend": manifest["backend"],
+        "precision": manifest["precision"],
+        "export": ",".join(manifest.get("export") or []) or None,
+        "fields": ",".join(manifest["fields"]) if manifest.get("fields") is not None else None,
+        "checkpoint_every": every,
+    }
+
+
+def _shown(value: Any) -> str:
+    """A manifest value in a message, cut short."""
+    text = json.dumps(value) if _jsonable(value) else repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _jsonable(value: Any) -> bool:
+    try:
+        json.dumps(value)
+    except (TypeError, ValueError, RecursionError):
+        return False
+    return True
 
 
 def _restore_run(sim: Any, out: Path, checkpoint: dict[str, Any], record: _RunRecord) -> tuple:
@@ -1334,8 +1504,11 @@ def _say(line: str) -> None:
 def _cmd_bench(args: argparse.Namespace, argv: Sequence[str]) -> int:
     """``hybridfluid bench``: the engine benchmark table."""
     sizes = _parse_sizes(args.sizes)
-    if not (math.isfinite(args.seconds) and args.seconds > 0):
-        raise UserError(f"--seconds {args.seconds:g}: expected a number of seconds > 0")
+    if not (math.isfinite(args.seconds) and 0 < args.seconds <= MAX_BENCH_SECONDS):
+        raise UserError(
+            f"--seconds {args.seconds:g}: expected a number of seconds > 0, at most "
+            f"{MAX_BENCH_SECONDS:g}"
+        )
     overrides = parse_overrides(args.overrides)
     if "particles" in overrides:
         raise UserError("--set particles: the benchmark's --sizes set the particle counts")

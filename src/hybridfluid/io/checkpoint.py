@@ -12,6 +12,7 @@ time, exactly where the interrupted one was.
 from __future__ import annotations
 
 import json
+import math
 import os
 from pathlib import Path
 from typing import Any
@@ -77,11 +78,28 @@ def read_checkpoint(run_dir: str | os.PathLike[str]) -> dict[str, Any]:
         with np.load(path, allow_pickle=False) as data:
             meta = json.loads(str(data["meta"]))
             arrays = {name: data[name] for name in _ARRAYS}
-    except (OSError, KeyError, ValueError) as exc:
+    except (OSError, KeyError, ValueError, RecursionError) as exc:
         raise ValueError(f"{str(path)!r} is not a readable checkpoint: {exc}") from None
-    if meta.get("format") != _FORMAT:
+    if not isinstance(meta, dict) or meta.get("format") != _FORMAT:
+        found = meta.get("format") if isinstance(meta, dict) else None
         raise ValueError(
-            f"{str(path)!r} has checkpoint format {meta.get('format')!r}; this version reads "
-            f"format {_FORMAT}"
+            f"{str(path)!r} has checkpoint format {found!r}; this version reads format {_FORMAT}"
         )
+    for key, ok in _META_CHECKS.items():
+        if not ok(meta.get(key)):
+            raise ValueError(f"{str(path)!r} is not a readable checkpoint: bad or no {key!r}")
     return {**meta, **arrays}
+
+
+def _whole(x: Any, low: int) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool) and x >= low
+
+
+# the types the resumed run relies on
+_META_CHECKS = {
+    "time": lambda x: isinstance(x, int | float) and not isinstance(x, bool) and 0 <= x < math.inf,
+    "steps": lambda x: _whole(x, 0),
+    "params": lambda x: isinstance(x, dict),
+    "frames": lambda x: _whole(x, 1),
+    "next_frame": lambda x: _whole(x, 0),
+}

@@ -34,6 +34,7 @@ __all__ = [
     "VTK_DIR",
     "Frame",
     "FrameWriter",
+    "OUTPUTS_KEY",
     "frame_files",
     "frame_name",
     "prepare_run_dir",
@@ -41,6 +42,7 @@ __all__ = [
     "read_frame",
     "read_frames",
     "remove_tmp_files",
+    "run_outputs",
 ]
 
 #: Sub-folder of a run folder holding the ``.npz`` frames.
@@ -326,12 +328,94 @@ def remove_tmp_files(folder: Path) -> None:
             Path(entry.path).unlink(missing_ok=True)
 
 
-def prepare_run_dir(out: str | os.PathLike[str], overwrite: bool) -> None:
+#: The manifest's key listing what a run wrote into its folder (see :func:`prepare_run_dir`).
+OUTPUTS_KEY = "outputs"
+# What a run, a replay or an export writes: top-level files, and per folder the names of
+# the files it writes there (a folder's other files are the user's).
+_RUN_FILE_RE = re.compile(r"^(manifest\.json|scene(_\d+)?\.toml)$")
+_FRAME_FILE_RE = re.compile(r"^frame_\d{6,}\.[a-z0-9]+$")
+_RUN_FOLDERS: dict[str, tuple[str, ...]] = {
+    FRAMES_DIR: (),
+    VTK_DIR: (PVD_NAME,),
+    "checkpoints": ("checkpoint.npz",),
+    "surface": ("surface.json",),
+}
+_EXPORT_DIR = "export"
+_EXPORT_FILES = (PVD_NAME, "export.json")
+
+
+def run_outputs(
+    *, vtk: bool, exports: tuple[str, ...] = (), checkpoints: bool = False
+) -> list[str]:
+    """The manifest's ``outputs`` of a run: the files and folders it writes (folders end
+    with ``/``), relative to the run folder."""
+    return [
+        "manifest.json",
+        "scene.toml",
+        f"{FRAMES_DIR}/",
+        *([f"{VTK_DIR}/"] if vtk else []),
+        *(f"{_EXPORT_DIR}/{fmt}/" for fmt in exports),
+        *(["checkpoints/"] if checkpoints else []),
+    ]
+
+
+def _listed_outputs(out: Path) -> list[str] | None:
+    """The ``outputs`` the manifest in ``out`` lists, or None where it lists none (an older
+    version's manifest, a replay's, an unreadable one)."""
+    import json
+
+    try:
+        manifest = json.loads((out / "manifest.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError, RecursionError):
+        return None
+    listed = manifest.get(OUTPUTS_KEY) if isinstance(manifest, dict) else None
+    if not isinstance(listed, list) or not all(isinstance(x, str) for x in listed):
+        return None
+    return listed
+
+
+def _run_files(folder: Path, own: tuple[str, ...]) -> list[Path]:
+    """The files a run (or an export) writes in one of its folders: frames, ``own`` names,
+    temporary files of a killed writer."""
+    if not folder.is_dir():
+        return []
+    return [
+        Path(entry.path)
+        for entry in os.scandir(folder)
+        if entry.is_file(follow_symlinks=False)
+        and (_FRAME_FILE_RE.match(entry.name) or entry.name in own or is_tmp_name(entry.name))
+    ]
+
+
+def _same_file(path: Path, inputs: list[Path]) -> bool:
+    for other in inputs:
+        try:
+            if os.path.samefile(path, other):
+                return True
+        except OSError:
+            continue
+    return False
+
+
+def prepare_run_dir(
+    out: str | os.PathLike[str], overwrite: bool, *, inputs: tuple = ()
+) -> list[tuple[Path, str]]:
     """Create the run folder ``out`` for a new run. One that already holds a run (frames or a
     manifest) is refused with a ``ValueError`` unless ``overwrite``; then that run's files,
-    and only those (the folder may hold the user's own), are removed first: frames, the
-    manifest, ``scene*.toml``, the VTK files, the checkpoint, the exports' and surfaces'
-    frame files. ``OSError`` from the file system passes through."""
+    and only those (the folder may hold the user's own), are removed first:
+
+    * the files its manifest lists under ``outputs`` (:func:`run_outputs`); a manifest
+      without the list (an older version, a replay) counts as listing ``manifest.json``,
+      ``scene.toml`` and ``scene_N.toml``;
+    * in the run folders (``frames/``, ``vtk/``, ``checkpoints/``, ``export/FORMAT/``,
+      ``surface/``) the files a run or an export writes there (``frame_NNNNNN.*``,
+      ``run.pvd``, ``checkpoint.npz``, ``export.json``, ``surface.json``, temporary files);
+      a folder left empty goes too.
+
+    Never removed: any file among ``inputs`` (the scene being run, say), and any other file.
+    Returns the scene files the earlier rule (every ``scene*.toml``) would have removed but
+    that were kept, each with the reason, so the caller can say so. ``OSError`` from the
+    file system passes through."""
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {str(out)!r} exists and is not a folder")
@@ -343,20 +427,39 @@ def prepare_run_dir(out: str | os.PathLike[str], overwrite: bool) -> None:
             f"--out {str(out)!r} already holds a run ({what}); choose another folder or pass "
             f"--overwrite to replace it"
         )
-    if overwrite:
-        doomed = [
-            *frames,
-            manifest,
-            *out.glob("scene*.toml"),
-            out / VTK_DIR / PVD_NAME,
-            out / "checkpoints" / "checkpoint.npz",
-            *(out / VTK_DIR).glob("frame_*.vtu"),
-            *out.glob("export/*/frame_*"),
-            *out.glob("surface/frame_*"),
-        ]
+    kept: list[tuple[Path, str]] = []
+    if overwrite and out.is_dir():
+        inputs = [Path(p) for p in inputs]
+        listed = _listed_outputs(out)
+        top = {
+            name
+            for name in (listed if listed is not None else os.listdir(out))
+            if _RUN_FILE_RE.match(name)
+        }
+        for path in sorted(out.glob("scene*.toml")):
+            candidate = path.name in top
+            if _same_file(path, inputs) and (candidate or listed is None):
+                kept.append((path, "this run's input scene"))
+            elif not candidate and listed is None:
+                kept.append((path, "not a file a run writes"))
+        doomed = [out / name for name in sorted(top) if (out / name).is_file()]
+        folders = [out / name for name in _RUN_FOLDERS]
+        exports = out / _EXPORT_DIR
+        export_folders = (
+            sorted(p for p in exports.iterdir() if p.is_dir()) if exports.is_dir() else []
+        )
+        for folder in folders:
+            doomed += _run_files(folder, _RUN_FOLDERS[folder.name])
+        for folder in export_folders:
+            doomed += _run_files(folder, _EXPORT_FILES)
         for path in doomed:
-            path.unlink(missing_ok=True)
+            if not _same_file(path, inputs):
+                path.unlink(missing_ok=True)
+        for folder in [*export_folders, exports, *folders]:
+            if folder.is_dir() and not any(folder.iterdir()):
+                folder.rmdir()
     out.mkdir(parents=True, exist_ok=True)
+    return kept
 
 
 def scene_spacing(scene: dict, source: str) -> float:
