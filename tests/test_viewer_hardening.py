@@ -6,7 +6,7 @@ attack that once made a user wait, dropped a client or printed a traceback.
   batch after the substep in progress, a batch ends after BATCH_BUDGET_S, and the receive loop
   never waits for the simulation;
 * floods of cheap messages (hellos, pings, pushes) froze the server, queued without limit or
-  dropped a client that read everything; now the welcome is cached, pushes are coalesced, the
+  dropped a client that read everything; now the welcome is cached, waiting pushes are bounded, the
   receive loop yields after each message and each client is rate-limited with error replies;
 * integers beyond the largest float raised OverflowError (a traceback and a misleading 1008);
 * two viewers on one host shared a cookie; malformed HTTP printed tracebacks; half-sent HTTP
@@ -34,8 +34,10 @@ from typing import Any
 import aiohttp
 import pytest
 
+from hybridfluid import Simulation, load_scene
 from hybridfluid.params import PARAM_SPECS
 from hybridfluid.session import read_session
+from hybridfluid.simulation import MAX_PENDING_PUSHES
 from hybridfluid.viewer import protocol
 from hybridfluid.viewer import runner as runner_module
 from hybridfluid.viewer import server as server_module
@@ -147,7 +149,7 @@ def test_a_step_publishes_as_it_goes_and_a_pause_ends_it(tmp_path: Path) -> None
         runner.stop()
 
 
-def test_queued_pushes_are_coalesced(tmp_path: Path) -> None:
+def test_queued_pushes_are_bounded(tmp_path: Path) -> None:
     runner = heavy_runner(tmp_path)
     try:
         runner.start().result(WAIT_S)
@@ -160,15 +162,27 @@ def test_queued_pushes_are_coalesced(tmp_path: Path) -> None:
             for k in range(10_000)
         ]
         path = Path(runner.stop_recording().result(WAIT_S))
-        for fut in pushes:
-            assert isinstance(fut.result(WAIT_S), bool)  # each one answered
+        results = [fut.result(WAIT_S) for fut in pushes]  # each one answered
+        assert all(isinstance(hit, bool) for hit in results)
+        assert results.count(False) >= 10_000 - 4 * MAX_PENDING_PUSHES  # dropped ones
         lines = [r for r in read_session(path).records if r.kind == "push"]
-        # only the newest queued push reaches the simulation at each batch's end (before:
-        # all 10,000, queued without limit)
-        assert 1 <= len(lines) <= 20, len(lines)
+        # only the newest MAX_PENDING_PUSHES queued reach the simulation at a batch's end
+        # (before: all 10,000, queued without limit)
+        assert MAX_PENDING_PUSHES <= len(lines) <= 4 * MAX_PENDING_PUSHES, len(lines)
         assert lines[-1].fields["origin"][0] == pytest.approx(0.05 + 1e-5 * 9_999)
+
     finally:
         runner.stop()
+
+
+def test_pushes_waiting_for_a_step_are_bounded() -> None:
+    sim = Simulation(load_scene("dam_break", particles=PARTICLES))
+    for k in range(1000):  # a pointer held over a paused simulation for 17 s
+        sim.push([0.05 + 1e-4 * k, 0.79, 0.2], [0, -1, 0], [3.0, 0, 0], radius=0.02)
+    assert len(sim._pushes) == MAX_PENDING_PUSHES
+    assert sim._pushes[-1].origin[0] == pytest.approx(0.05 + 1e-4 * 999)  # the newest kept
+    sim.step(1)
+    assert not sim._pushes
 
 
 def test_a_session_with_batches_cut_short_replays_bit_for_bit(tmp_path: Path) -> None:

@@ -25,6 +25,9 @@ __all__ = ["BlowUpError", "Simulation"]
 
 # h / (initial spacing) outside this range cannot give a working fluid: below it a particle
 # has (almost) no neighbours; above it the neighbour count, and the cost, explodes.
+MAX_PENDING_PUSHES = 64
+"""The most pointer pushes that wait for the next step (:meth:`Simulation.push`): a second
+of a hovering pointer, the page's 60 pushes a second."""
 H_OVER_SPACING = (1.2, 5.0)
 # The density the particles would have at their initial spacing, over the rest density:
 # outside this range the fluid must expand or collapse several-fold to reach rest density
@@ -292,7 +295,9 @@ class Simulation:
         ray first meets the fluid to ``depth`` beyond it (default 2 x radius) is affected,
         so the push acts where the pointer touches the fluid, not through the whole body;
         ``depth=math.inf`` takes the whole ray. Returns whether the ray meets the fluid now
-        (False: the push will touch nothing).
+        (False: the push will touch nothing). At most :data:`MAX_PENDING_PUSHES` pushes wait
+        for the next step; a newer one drops the oldest (a pointer held over a paused
+        simulation sends 60 a second).
         """
         origin = np.asarray(ray_origin, dtype=np.float64).reshape(3)
         direction = np.asarray(ray_dir, dtype=np.float64).reshape(3)
@@ -308,6 +313,7 @@ class Simulation:
         depth = 2.0 * radius if depth is None else float(depth)
         with self._lock:
             self._pushes.append(_Push(origin, direction / norm, vel, radius, depth))
+            del self._pushes[:-MAX_PENDING_PUSHES]
             return self.pointer_hit(origin, direction, radius) < math.inf
 
     def pointer_hit(self, ray_origin, ray_dir, radius: float | None = None) -> float:

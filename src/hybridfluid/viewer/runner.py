@@ -15,8 +15,9 @@ wall time: so a command is applied within one substep of its arrival, and frames
 at least every budget whatever ``substeps`` and ``pbf_iterations`` are (a scene file may ask
 for 1000 substeps a frame; the panel offers fewer, :attr:`ParamSpec.live_high`). Pushes do
 not end a batch (a hovering mouse sends 60 a second): they wait for the batch's end, at most
-the budget, and are **coalesced**: a push still queued is replaced by a newer one (only the
-latest matters; its Future resolves with the newer one's result). A Step is
+the budget, and at most :data:`~hybridfluid.simulation.MAX_PENDING_PUSHES` of them wait:
+a newer one drops the oldest still queued (its Future resolves to False), so a flood of
+pushes costs a bounded queue, while a swipe's pushes within one batch all act. A Step is
 ``params.substeps`` substeps in batches of the same kind; a start, pause, reset, scene load
 or another Step in the meantime ends it.
 
@@ -51,7 +52,6 @@ from __future__ import annotations
 
 import collections
 import concurrent.futures
-import functools
 import logging
 import math
 import threading
@@ -65,7 +65,7 @@ import numpy as np
 from ..params import ParamError
 from ..scenes import Scene, SceneError, load_scene
 from ..session import RecordingError, SessionRecorder, scene_fields, state_digest
-from ..simulation import BlowUpError, Simulation
+from ..simulation import MAX_PENDING_PUSHES, BlowUpError, Simulation
 from . import protocol
 
 __all__ = ["DEFAULT_COLOUR_MODE", "DEFAULT_RECORD_DIR", "RunnerStoppedError", "SimRunner"]
@@ -159,8 +159,8 @@ class SimRunner:
 
         self._cond = threading.Condition()
         self._commands: collections.deque[_Entry] = collections.deque()
-        # the push in _commands, if any, and the Futures its result goes to (coalesced)
-        self._queued_push: tuple[_Entry, list[concurrent.futures.Future]] | None = None
+        # the pushes in _commands, oldest first (at most MAX_PENDING_PUSHES)
+        self._queued_pushes: collections.deque[_Entry] = collections.deque()
         self._interrupt = False  # a command other than a push is queued: end the batch
         self._running = False
         self._stopping = False
@@ -297,9 +297,10 @@ class SimRunner:
     def push(self, *, origin, direction, velocity) -> concurrent.futures.Future:
         """Pointer forcing along a ray: at the next step the particles within
         ``pointer_radius`` of the ray (near where it meets the fluid) get ``velocity``
-        x ``pointer_strength``. Resolves to whether the ray meets the fluid."""
+        x ``pointer_strength``. Resolves to whether the ray meets the fluid (False also when
+        it was dropped: more than MAX_PENDING_PUSHES pushes queued behind a batch)."""
         return self._submit(
-            lambda: self._do_push(origin, direction, velocity), interrupts=False, coalesce=True
+            lambda: self._do_push(origin, direction, velocity), interrupts=False, bounded=True
         )
 
     def load_scene(
@@ -395,28 +396,24 @@ class SimRunner:
     # --- the simulation thread ---------------------------------------------------------------
 
     def _submit(
-        self, fn: Callable[[], Any], *, interrupts: bool = True, coalesce: bool = False
+        self, fn: Callable[[], Any], *, interrupts: bool = True, bounded: bool = False
     ) -> concurrent.futures.Future:
         """Queue a command for the simulation thread. ``interrupts``: end the batch in
-        progress after its current substep. ``coalesce`` (pushes): replace the push still
-        queued, if any; its Future then resolves as the new one's does."""
+        progress after its current substep. ``bounded`` (pushes): at most
+        MAX_PENDING_PUSHES such commands stay queued; a newer one drops the oldest, whose
+        Future resolves to False (it touched nothing)."""
         fut: concurrent.futures.Future = concurrent.futures.Future()
+        dropped: _Entry | None = None
         with self._cond:
             if self._stopping:
                 fut.set_exception(RunnerStoppedError("the simulation runner has stopped"))
                 return fut
             entry = (fn, fut)
-            if coalesce:
-                # the queue holds one push, run under a Future of its own whose outcome goes
-                # to every caller's; a newer push takes the older one's callers over
-                waiters = [fut]
-                if self._queued_push is not None:
-                    older, older_waiters = self._queued_push
-                    self._commands.remove(older)
-                    waiters = older_waiters + waiters
-                entry = (fn, concurrent.futures.Future())
-                entry[1].add_done_callback(functools.partial(_resolve_all, waiters))
-                self._queued_push = (entry, waiters)
+            if bounded:
+                self._queued_pushes.append(entry)
+                if len(self._queued_pushes) > MAX_PENDING_PUSHES:
+                    dropped = self._queued_pushes.popleft()
+                    self._commands.remove(dropped)
             self._commands.append(entry)
             if interrupts:
                 self._interrupt = True
@@ -426,6 +423,8 @@ class SimRunner:
                     target=self._main, name="hybridfluid-sim", daemon=True
                 )
                 self._thread.start()
+        if dropped is not None and dropped[1].set_running_or_notify_cancel():
+            dropped[1].set_result(False)
         return fut
 
     def _main(self) -> None:
@@ -441,7 +440,7 @@ class SimRunner:
                         break
                     commands = list(self._commands)
                     self._commands.clear()
-                    self._queued_push = None
+                    self._queued_pushes.clear()
                     self._interrupt = False
                 self._apply_commands(commands)
                 if self._running:
@@ -456,7 +455,7 @@ class SimRunner:
                 self._stopping = True
                 left = list(self._commands)
                 self._commands.clear()
-                self._queued_push = None
+                self._queued_pushes.clear()
             self._recorder.close(self.sim)  # a recording in progress ends with its stop line
             stopped = RunnerStoppedError("the simulation runner has stopped")
             for _, fut in left:
@@ -749,18 +748,3 @@ class SimRunner:
         except RuntimeError:  # the loop is closed: nobody is listening any more
             return False
         return True
-
-
-def _resolve_all(
-    waiters: list[concurrent.futures.Future], source: concurrent.futures.Future
-) -> None:
-    """Resolve each of ``waiters`` as ``source`` was resolved (coalesced pushes)."""
-    exc = None if source.cancelled() else source.exception()
-    for fut in waiters:
-        if source.cancelled():
-            fut.cancel()
-        elif fut.set_running_or_notify_cancel():
-            if exc is not None:
-                fut.set_exception(exc)
-            else:
-                fut.set_result(source.result())

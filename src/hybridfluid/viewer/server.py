@@ -552,7 +552,7 @@ class ViewerServer:
             }[request["action"]]
             return command()
         if kind == "push":
-            # pushes are coalesced by the runner: one still queued is replaced by this one
+            # the runner keeps at most MAX_PENDING_PUSHES queued: a newer one drops the oldest
             return runner.push(
                 origin=request["origin"],
                 direction=request["direction"],
