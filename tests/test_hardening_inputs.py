@@ -490,3 +490,29 @@ def test_the_loaders_smoothing_length_range_is_the_simulations() -> None:
     from hybridfluid import simulation
 
     assert scenes.H_OVER_SPACING == simulation.H_OVER_SPACING
+
+
+@pytest.mark.usefixtures("warm_kernels")
+@pytest.mark.parametrize("text", [b"a = " + b"[" * 100_000, b"name = '\xee'\n"])
+def test_export_surface_of_a_broken_scene_toml_is_one_line(tmp_path: Path, text, capsys) -> None:
+    """export --surface reads the run's scene.toml for its spacing: nested too deeply, it
+    was a RecursionError traceback."""
+    out = tmp_path / "run"
+    assert main(["run", "dam_break", *SMALL, "--steps", "1", "-q", "--out", str(out)]) == 0
+    (out / "scene.toml").write_bytes(text)
+    capsys.readouterr()
+    line = _usage_error(["export", str(out), "--surface", "-q"], capsys)
+    assert str(out / "scene.toml") in line
+
+
+@pytest.mark.usefixtures("warm_kernels")
+def test_export_over_a_broken_export_record_exports_again(tmp_path: Path, capsys) -> None:
+    """export.json nested too deeply (its record of the fields) was a RecursionError; now
+    it is unreadable, so the frames are exported again."""
+    out = tmp_path / "run"
+    assert main(["run", "dam_break", *SMALL, "--steps", "1", "-q", "--out", str(out)]) == 0
+    assert main(["export", str(out), "--format", "csv", "-q"]) == 0
+    (out / "export" / "csv" / "export.json").write_text("[" * 100_000, encoding="utf-8")
+    capsys.readouterr()
+    assert main(["export", str(out), "--format", "csv", "-q"]) == 0
+    assert "csv: 2 frame(s) written, 0 already done" in capsys.readouterr().out

@@ -232,7 +232,7 @@ class Exporter:
 def _read_options(path: Path) -> dict | None:
     try:
         return json.loads(path.read_text(encoding="utf-8"))
-    except (FileNotFoundError, ValueError):
+    except (OSError, ValueError, RecursionError):  # unreadable: exported again
         return None
 
 

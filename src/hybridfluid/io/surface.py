@@ -198,8 +198,15 @@ def _run_particle_radius(run_dir: Path) -> float:
             f"no {str(scene_path)!r}: {str(run_dir)!r} is not a run folder (hybridfluid run "
             "--out DIR writes scene.toml); give particle_radius explicitly instead"
         )
-    with open(scene_path, "rb") as f:
-        scene = tomllib.load(f)
+    try:
+        with open(scene_path, "rb") as f:
+            scene = tomllib.load(f)
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{scene_path}: not readable as TOML: {exc}") from None
+    except RecursionError:  # tomllib parses nested arrays recursively
+        raise ValueError(f"{scene_path}: not readable as TOML: nested too deeply") from None
+    except OSError as exc:
+        raise ValueError(f"{scene_path}: cannot be read: {exc.strerror or exc}") from None
     try:
         return scene_spacing(scene, repr(str(scene_path))) / 2.0
     except ValueError as exc:
