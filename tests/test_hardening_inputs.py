@@ -147,6 +147,10 @@ def test_a_box_no_machine_holds_is_refused_at_any_limit(monkeypatch) -> None:
 
 
 def test_the_memory_limit_variable_is_checked(monkeypatch) -> None:
+    monkeypatch.setenv("HYBRIDFLUID_MAX_MEMORY_GB", "")  # empty: not set
+    assert "half of this machine's" in scenes.memory_limit()[1]
+    monkeypatch.setenv("HYBRIDFLUID_MAX_MEMORY_GB", "2.5")
+    assert scenes.memory_limit() == (2.5 * 2**30, "set by HYBRIDFLUID_MAX_MEMORY_GB")
     monkeypatch.setenv("HYBRIDFLUID_MAX_MEMORY_GB", "lots")
     with pytest.raises(SceneError, match=r"HYBRIDFLUID_MAX_MEMORY_GB = 'lots'.*number of GiB > 0"):
         resolve(hf.load_scene("dam_break", particles=500))

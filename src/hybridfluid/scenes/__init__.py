@@ -876,8 +876,8 @@ def estimate_memory(scene: Scene, spacing: float, h: float, fluid: int) -> Memor
 def memory_limit() -> tuple[float, str]:
     """The most memory a scene may need, bytes, and where the limit comes from: the
     environment variable HYBRIDFLUID_MAX_MEMORY_GB (GiB), else half the physical memory."""
-    text = os.environ.get(MEMORY_LIMIT_VARIABLE)
-    if text is not None:
+    text = os.environ.get(MEMORY_LIMIT_VARIABLE, "").strip()
+    if text:  # set and not empty
         try:
             gib = float(text)
         except ValueError:
