@@ -520,3 +520,20 @@ def test_export_over_a_broken_export_record_exports_again(tmp_path: Path, capsys
     capsys.readouterr()
     assert main(["export", str(out), "--format", "csv", "-q"]) == 0
     assert "csv: 2 frame(s) written, 0 already done" in capsys.readouterr().out
+
+
+def test_resume_from_a_checkpoint_without_its_frame_count_is_one_line(
+    interrupted_run: Path, capsys
+) -> None:
+    """A checkpoint whose meta lacks 'frames' was a KeyError traceback in the resume."""
+    path = interrupted_run / "checkpoints" / "checkpoint.npz"
+    with np.load(path) as data:
+        arrays = {k: data[k] for k in data.files}
+    meta = json.loads(str(arrays["meta"]))
+    del meta["frames"]
+    arrays["meta"] = np.array(json.dumps(meta))
+    with open(path, "wb") as f:
+        np.savez(f, **arrays)
+    capsys.readouterr()
+    line = _usage_error(["run", "--resume", str(interrupted_run), "-q"], capsys)
+    assert str(path) in line and "'frames'" in line

@@ -100,6 +100,6 @@ _META_CHECKS = {
     "time": lambda x: isinstance(x, int | float) and not isinstance(x, bool) and 0 <= x < math.inf,
     "steps": lambda x: _whole(x, 0),
     "params": lambda x: isinstance(x, dict),
-    "frames": lambda x: _whole(x, 1),
+    "frames": lambda x: _whole(x, 0),
     "next_frame": lambda x: _whole(x, 0),
 }
