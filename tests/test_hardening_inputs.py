@@ -488,14 +488,6 @@ def test_overwrite_of_an_older_run_folder_keeps_scene_files_and_says_so(tmp_path
     assert err.strip() == (f"hybridfluid: note: --overwrite kept {mine} (this run's input scene)")
 
 
-def test_the_loaders_smoothing_length_range_is_the_simulations() -> None:
-    """The loader refuses h/spacing before its lattice sums with the range the simulation
-    refuses a live change with."""
-    from hybridfluid import simulation
-
-    assert scenes.H_OVER_SPACING == simulation.H_OVER_SPACING
-
-
 @pytest.mark.usefixtures("warm_kernels")
 @pytest.mark.parametrize("text", [b"a = " + b"[" * 100_000, b"name = '\xee'\n"])
 def test_export_surface_of_a_broken_scene_toml_is_one_line(tmp_path: Path, text, capsys) -> None:

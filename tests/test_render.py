@@ -481,9 +481,19 @@ def test_bad_run_folders_exit_2(
     with (bad_obstacle / "scene.toml").open("a", encoding="utf-8") as f:
         f.write('\n[[obstacle]]\nshape = "sphere"\ncenter = [0.5, 0.5, 0.2]\nradius = -1.0\n')
     cases.append((bad_obstacle, "obstacles[0].radius"))
+    # a scene.toml nested too deeply, or not UTF-8: tracebacks once (issue 12)
+    for name, text, message in (
+        ("nested", b"a = " + b"[" * 100_000, "nested too deeply"),
+        ("latin1", b"name = '\xee'\n", "not a UTF-8 text file"),
+    ):
+        broken = tmp_path / name
+        shutil.copytree(run_dir, broken)
+        (broken / "scene.toml").write_bytes(text)
+        cases.append((broken, message))
     for folder, message in cases:
         code, err = render_cli([str(folder), "--out", out], capsys)
         assert code == 2 and "RUN_DIR" in err and message in err, err
+        assert err.count("\n") == 1 and "Traceback" not in err, err
 
 
 def test_a_folder_of_other_pngs_is_not_overwritten(

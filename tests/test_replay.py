@@ -207,6 +207,14 @@ def test_replay_command_writes_a_run_folder(live, tmp_path: Path, capsys) -> Non
     # a second replay into the same folder is refused unless --overwrite
     assert cli([str(live["path"]), "--out", str(out), "--quiet"]) == 2
     assert "already holds a run" in capsys.readouterr().err
+    # the manifest lists what the replay wrote: --overwrite removes that, not the user's files
+    assert manifest["outputs"] == ["manifest.json", "scene.toml", "frames/"]
+    notes = out / "scene_notes.toml"
+    notes.write_text("# mine\n")
+    (out / "frames" / "README.txt").write_text("mine too\n")
+    assert cli([str(live["path"]), "--out", str(out), "--no-vtk", "--quiet", "--overwrite"]) == 0
+    assert notes.read_text() == "# mine\n" and (out / "frames" / "README.txt").exists()
+    assert len(read_frames(out)) == len(frames)
 
 
 def test_replay_command_exports_after_the_frames(live, tmp_path: Path) -> None:
@@ -430,6 +438,10 @@ BROKEN = {
     "bad scene": (
         _edit_line("header", lambda r: r.update(scene=r["scene"].replace("[domain]", "[dom]"))),
         "header: scene:",
+    ),
+    "scene nested too deeply": (
+        _edit_line("header", lambda r: r.update(scene="a = " + "[" * 5000)),
+        "header: scene: not valid TOML: nested too deeply",
     ),
     "unknown kind": (_edit_line("batch", lambda r: r.update(kind="teleport")), "unknown kind"),
     "bad radius": (

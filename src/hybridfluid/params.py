@@ -26,6 +26,7 @@ __all__ = [
     "default_text",
     "markdown_table",
     "parse_value",
+    "short_repr",
     "spec_dicts",
     "unknown_key_message",
     "validate_value",
@@ -260,7 +261,8 @@ class FluidParams:
         live=True,
         derived="2 x particle spacing (about 30 neighbours); 3 x for solver 'accurate' "
         "(Wendland C2, about 110)",
-        help="Kernel support radius h: particles closer than h interact.",
+        help="Kernel support radius h: particles closer than h interact. It must be 1.2 to 5 "
+        "x the particle spacing (checked when the scene loads, and at a live change).",
     )
     particle_mass: float = _param(
         unit="kg",
@@ -508,7 +510,7 @@ def _spec(name: str) -> ParamSpec:
         raise ParamError(unknown_key_message(name, list(PARAM_SPECS), "parameter")) from None
 
 
-def _show(value: Any) -> str:
+def short_repr(value: Any) -> str:
     """``repr(value)``, cut short: an error message never echoes a 4,000-digit number."""
     text = repr(value)
     return text if len(text) <= 60 else f"{text[:40]}... ({len(text)} characters)"
@@ -517,7 +519,7 @@ def _show(value: Any) -> str:
 def _number(spec: ParamSpec, value: Any, shown: Any, *, live: bool = False) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ParamError(
-            f"{spec.name} = {_show(shown)}: expected a number ({spec.unit or 'no unit'}), "
+            f"{spec.name} = {short_repr(shown)}: expected a number ({spec.unit or 'no unit'}), "
             f"{spec.range_text(live=live)}"
         )
     try:
@@ -537,7 +539,7 @@ def _number(spec: ParamSpec, value: Any, shown: Any, *, live: bool = False) -> f
             else ""
         )
         raise ParamError(
-            f"{spec.name} = {_show(shown)} is out of range: "
+            f"{spec.name} = {short_repr(shown)} is out of range: "
             f"{spec.range_text(live=live)}{unit}{more}"
         )
     return x
@@ -555,20 +557,21 @@ def validate_value(name: str, value: Any, *, live: bool = False) -> Any:
             value = int(value)
         if isinstance(value, bool) or not isinstance(value, int):
             raise ParamError(
-                f"{name} = {_show(value)}: expected a whole number, {spec.range_text(live=live)}"
+                f"{name} = {short_repr(value)}: expected a whole number, "
+                f"{spec.range_text(live=live)}"
             )
         return int(_number(spec, value, value, live=live))
     if spec.kind == "bool":
         if not isinstance(value, bool):
-            raise ParamError(f"{name} = {_show(value)}: expected true or false")
+            raise ParamError(f"{name} = {short_repr(value)}: expected true or false")
         return value
     if spec.kind == "choice":
         if value not in spec.choices:
-            raise ParamError(f"{name} = {_show(value)}: expected {spec.range_text()}")
+            raise ParamError(f"{name} = {short_repr(value)}: expected {spec.range_text()}")
         return value
     if spec.kind == "vec3":
         if not isinstance(value, (list, tuple)) or len(value) != 3:
-            raise ParamError(f"{name} = {_show(value)}: expected three numbers [x, y, z]")
+            raise ParamError(f"{name} = {short_repr(value)}: expected three numbers [x, y, z]")
         return tuple(_number(spec, c, value, live=live) for c in value)
     raise AssertionError(f"unhandled parameter kind {spec.kind!r}")  # a declaration bug
 

@@ -189,12 +189,22 @@ def load_run(run_dir: str | os.PathLike[str]) -> RunInfo:
             f"RUN_DIR {str(folder)!r} is not a run folder: it needs scene.toml and "
             f"{FRAMES_DIR}/ (hybridfluid run SCENE --out DIR writes them)"
         )
-    scene_text = scene_path.read_text(encoding="utf-8")
+    try:
+        scene_text = scene_path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise RenderError(
+            f"RUN_DIR {str(folder)!r}: scene.toml is not a UTF-8 text file ({exc.reason} at "
+            f"byte {exc.start})"
+        ) from None
     try:
         scene = tomllib.loads(scene_text)
         lo = tuple(float(c) for c in scene["domain"]["lo"])
         hi = tuple(float(c) for c in scene["domain"]["hi"])
-    except (tomllib.TOMLDecodeError, KeyError, TypeError, ValueError) as exc:
+    except RecursionError:
+        raise RenderError(
+            f"RUN_DIR {str(folder)!r}: scene.toml is not valid TOML (nested too deeply)"
+        ) from None
+    except (tomllib.TOMLDecodeError, KeyError, TypeError, ValueError, OverflowError) as exc:
         raise RenderError(
             f"RUN_DIR {str(folder)!r}: scene.toml has no readable [domain] lo/hi ({exc})"
         ) from exc

@@ -450,7 +450,18 @@ class _Run:
             "steps": sim.steps if sim is not None else 0,
             "simulated_seconds": sim.time if sim is not None else 0.0,
             "wall_seconds": _time.perf_counter() - self.wall_start,
+            # what --overwrite may remove (hybridfluid.io.frames.prepare_run_dir)
+            "outputs": self.outputs(),
         }
+
+    def outputs(self) -> list[str]:
+        """The files and folders this replay writes in its run folder."""
+        from .io.export import parse_formats
+        from .io.frames import run_outputs
+
+        exports = tuple(parse_formats(self.args.export)) if self.args.export else ()
+        listed = run_outputs(vtk=not self.args.no_vtk, exports=exports)
+        return listed + [f"scene_{k}.toml" for k in range(1, self.scenes_written)]
 
     def write_manifest(self) -> None:
         if self.out is not None:

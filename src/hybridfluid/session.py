@@ -434,6 +434,8 @@ def _scene(text: Any, where: str) -> Scene:
         return scene_from_dict(tomllib.loads(text), source=where)
     except tomllib.TOMLDecodeError as exc:
         raise _FieldError(f"scene: not valid TOML: {exc}") from None
+    except RecursionError:
+        raise _FieldError("scene: not valid TOML: nested too deeply") from None
     except SceneError as exc:
         raise _FieldError(f"scene: {exc}") from None
 

@@ -16,19 +16,20 @@ import numpy as np
 from .backends import make_backend
 from .kernels import lattice_kernel_sum
 from .params import PARAM_SPECS, FluidParams, ParamError, unknown_key_message
-from .scenes import Scene, density_kernel, load_scene, resolve
+
+# H_OVER_SPACING: h / (initial spacing) outside it cannot give a working fluid (below, a
+# particle has almost no neighbours; above, the neighbour count and the cost explode);
+# declared with the loader, which checks it before its lattice sums
+from .scenes import H_OVER_SPACING, Scene, density_kernel, load_scene, resolve
 from .solver import SOLVERS, Geometry, PBFLimits, StepLimits, pbf_step_limits
 from .solver.timestep import sound_speed
 from .state import ParticleState
 
 __all__ = ["BlowUpError", "Simulation"]
 
-# h / (initial spacing) outside this range cannot give a working fluid: below it a particle
-# has (almost) no neighbours; above it the neighbour count, and the cost, explodes.
 MAX_PENDING_PUSHES = 64
 """The most pointer pushes that wait for the next step (:meth:`Simulation.push`): a second
 of a hovering pointer, the page's 60 pushes a second."""
-H_OVER_SPACING = (1.2, 5.0)
 # The density the particles would have at their initial spacing, over the rest density:
 # outside this range the fluid must expand or collapse several-fold to reach rest density
 # (a stiff WCSPH fluid explodes; PBF's projections move particles by ~h per pass, at speeds

@@ -46,6 +46,7 @@ from ..params import (
     FluidParams,
     ParamError,
     ParamSpec,
+    short_repr,
     unknown_key_message,
     validate_value,
 )
@@ -93,9 +94,9 @@ MAX_REGION_SPEED = 5e5
 MAX_SCENE_FILE_BYTES = 10 * 2**20
 """A scene file is a few kilobytes of TOML; a larger one is not read into memory."""
 H_OVER_SPACING = (1.2, 5.0)
-"""The smoothing lengths that work, in particle spacings (the same range as
-``hybridfluid.simulation.H_OVER_SPACING``, which refuses a live change; a test keeps them
-equal). Checked before the lattice sums, whose lattice grows as (h / spacing)^3."""
+"""The smoothing lengths that work, in particle spacings: checked here before the lattice
+sums, whose lattice grows as (h / spacing)^3, and by ``Simulation.set_params`` for a live
+change."""
 MEMORY_LIMIT_VARIABLE = "HYBRIDFLUID_MAX_MEMORY_GB"
 """The environment variable that sets the memory limit of a scene, GiB."""
 MEMORY_FRACTION = 0.5
@@ -277,23 +278,19 @@ class Scene:
         return head + tomli_w.dumps(d)
 
 
-def _show(value: Any) -> str:
-    """``repr(value)``, cut short: a message never echoes a 400-digit number."""
-    text = repr(value)
-    return text if len(text) <= 60 else f"{text[:40]}... ({len(text)} characters)"
-
-
 def _scene_value(key: str, value: Any) -> Any:
     spec = SCENE_SPECS[key]
     if isinstance(value, str):
         raise SceneError(
-            f"{key} = {_show(value)}: expected a whole number, not a string (write "
+            f"{key} = {short_repr(value)}: expected a whole number, not a string (write "
             f"{key} = {value.strip() or 'N'} without quotes), {spec.range_text()}"
         )
     if isinstance(value, bool) or not isinstance(value, int):
-        raise SceneError(f"{key} = {_show(value)}: expected a whole number, {spec.range_text()}")
+        raise SceneError(
+            f"{key} = {short_repr(value)}: expected a whole number, {spec.range_text()}"
+        )
     if not (spec.low <= value <= spec.high):
-        raise SceneError(f"{key} = {_show(value)} is out of range: {spec.range_text()}")
+        raise SceneError(f"{key} = {short_repr(value)} is out of range: {spec.range_text()}")
     return value
 
 
@@ -313,14 +310,16 @@ def _vec3(
         or len(value) != 3
         or not all(isinstance(c, int | float) and not isinstance(c, bool) for c in value)
     ):
-        raise SceneError(f"{where} = {_show(value)}: expected three numbers [x, y, z] ({unit})")
+        raise SceneError(
+            f"{where} = {short_repr(value)}: expected three numbers [x, y, z] ({unit})"
+        )
     try:
         xyz = tuple(float(c) for c in value)
     except OverflowError:  # a TOML integer beyond the largest float
         xyz = (math.inf,)
     if not all(math.isfinite(c) and abs(c) <= limit for c in xyz):
         raise SceneError(
-            f"{where} = {_show(value)} is out of range: each number from {-limit:g} to "
+            f"{where} = {short_repr(value)} is out of range: each number from {-limit:g} to "
             f"{limit:g} {unit}"
         )
     return xyz
@@ -330,7 +329,7 @@ def _length(where: str, value: Any) -> float:
     """A length from MIN_LENGTH to MAX_COORDINATE, m."""
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise SceneError(
-            f"{where} = {_show(value)}: expected a length from {MIN_LENGTH:g} to "
+            f"{where} = {short_repr(value)}: expected a length from {MIN_LENGTH:g} to "
             f"{MAX_COORDINATE:g} m"
         )
     try:
@@ -339,7 +338,7 @@ def _length(where: str, value: Any) -> float:
         x = math.inf
     if not (MIN_LENGTH <= x <= MAX_COORDINATE):
         raise SceneError(
-            f"{where} = {_show(value)}: expected a length from {MIN_LENGTH:g} to "
+            f"{where} = {short_repr(value)}: expected a length from {MIN_LENGTH:g} to "
             f"{MAX_COORDINATE:g} m"
         )
     return x
@@ -396,7 +395,7 @@ def _region(i: int, raw: Any, lo: np.ndarray, hi: np.ndarray) -> FluidRegion:
     speed = math.sqrt(sum(c * c for c in velocity))
     if speed > MAX_REGION_SPEED:
         raise SceneError(
-            f"{where}.velocity = {_show(raw['velocity'])} ({speed:.3g} m/s) is out of range: "
+            f"{where}.velocity = {short_repr(raw['velocity'])} ({speed:.3g} m/s) is out of range: "
             f"at most {MAX_REGION_SPEED:g} m/s (half the highest max_speed)"
         )
     if shape == "box":
@@ -884,7 +883,7 @@ def memory_limit() -> tuple[float, str]:
             gib = math.nan
         if not (math.isfinite(gib) and gib > 0):
             raise SceneError(
-                f"{MEMORY_LIMIT_VARIABLE} = {_show(text)}: expected a number of GiB > 0 (the "
+                f"{MEMORY_LIMIT_VARIABLE} = {short_repr(text)}: expected a number of GiB > 0 (the "
                 f"most memory a scene may need)"
             )
         return gib * 2**30, f"set by {MEMORY_LIMIT_VARIABLE}"
