@@ -59,8 +59,13 @@ Server -> client events (:func:`event`):
                                                 error: why it stopped by itself (a write
                                                 failed), else null
     error       {message, ref}                  reply to a message that was refused (ref
-                                                null: the simulation itself failed)
-    ack         {ref}                           reply to an accepted message that has an id
+                                                null: the simulation itself failed, or the
+                                                message had no readable id), or dropped (more
+                                                than the server's rate limit: 200 a second,
+                                                bursts of 400)
+    ack         {ref}                           reply to an accepted message that has an id,
+                                                sent once the simulation has applied it
+                                                (within a substep of its arrival)
     pong        {t}
 
 HTTP: ``GET /?token=T`` sets the ``hf_token_PORT`` cookie and redirects to ``/``; every other
