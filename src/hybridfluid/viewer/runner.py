@@ -84,10 +84,12 @@ STATS_WINDOW_S = 1.0
 
 BATCH_BUDGET_S = 0.05
 """The wall time a batch of substeps may run before it ends early (after the substep in
-progress) and publishes its frame: frames at 20 a second or more whatever the settings, and
-no command waits for more than one substep. The built-in live scenes' batch (4 PBF substeps
-at ~20k particles, ~30-40 ms on 2 cores) fits in it, so they still show ``substeps`` steps
-a frame."""
+progress) and publishes its frame: frames at up to 20 a second whatever the settings (fewer
+where one substep takes longer). Where 4 substeps fit in it (a 20k PBF substep took 7 ms on
+2 cores in issue 4's measurements) the built-in scenes' batches are whole; where they do
+not (23 ms on 2026-12-18) they are cut to 2 or 3. ``benchmarks/bench_viewer.py --budgets
+0.05,inf`` measures what it costs: there, 14-15 frames/s against 6-10 with no budget, push
+latency 82-110 ms against 110-176 ms (medians), steps/s within the machine's noise."""
 
 _Entry = tuple[Callable[[], Any], concurrent.futures.Future]
 
