@@ -96,3 +96,12 @@ def static_dir(tmp_path: Path) -> Path:
     (static / ".hidden").write_text(STATIC_SECRET)
     (tmp_path / "secret.txt").write_text(STATIC_SECRET)
     return static
+
+
+def assert_one_error_line(err: str) -> str:
+    """A command's stderr is one ``hybridfluid: error:`` line, no traceback; returns it."""
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, f"expected one line on stderr, got:\n{err}"
+    assert lines[0].startswith("hybridfluid: error: "), lines[0]
+    assert "Traceback" not in err
+    return lines[0]

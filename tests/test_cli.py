@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 
 import hybridfluid
+from conftest import assert_one_error_line
 from hybridfluid import Simulation, load_scene
 from hybridfluid.cli import main, parse_overrides
 from hybridfluid.io import read_frames
@@ -49,14 +50,6 @@ def _cli_command() -> list[str]:
 
 def _manifest(run_dir: Path) -> dict:
     return json.loads((run_dir / "manifest.json").read_text(encoding="utf-8"))
-
-
-def _assert_one_error_line(err: str) -> str:
-    lines = err.strip().splitlines()
-    assert len(lines) == 1, f"expected one line on stderr, got:\n{err}"
-    assert lines[0].startswith("hybridfluid: error: "), lines[0]
-    assert "Traceback" not in err
-    return lines[0]
 
 
 # --- runs ------------------------------------------------------------------------------------
@@ -164,7 +157,7 @@ def test_existing_run_dir_needs_overwrite(tmp_path: Path, capsys) -> None:
     capsys.readouterr()
 
     assert main(first) == 2
-    line = _assert_one_error_line(capsys.readouterr().err)
+    line = assert_one_error_line(capsys.readouterr().err)
     assert "--overwrite" in line and "already holds a run" in line
 
     second = ["run", "dam_break", *SMALL, "--steps", "3", "--fps", "0", "-q", "--out", str(out)]
@@ -180,7 +173,7 @@ def test_blow_up_exits_3_and_keeps_finite_frames(tmp_path: Path, capsys) -> None
     argv = ["run", "dam_break", *SMALL, *UNSTABLE, "--seconds", "0.5", "--no-vtk", "-q"]
     assert main([*argv, "--out", str(out)]) == 3
     captured = capsys.readouterr()
-    line = _assert_one_error_line(captured.err)
+    line = assert_one_error_line(captured.err)
     assert "blew up" in line and "time_step" in line
     assert "hybridfluid run dam_break: blew up" in captured.out  # the summary still comes
 
@@ -275,7 +268,7 @@ def test_user_errors_are_one_line(argv: list[str], needles: list[str], capsys) -
     """Each mistake: exit 2, one 'hybridfluid: error:' line naming the problem."""
     assert main(argv) == 2
     captured = capsys.readouterr()
-    line = _assert_one_error_line(captured.err)
+    line = assert_one_error_line(captured.err)
     for needle in needles:
         assert needle in line
     assert captured.out == ""
@@ -286,7 +279,7 @@ def test_bad_scene_file_is_a_user_error(tmp_path: Path, capsys) -> None:
     bad = tmp_path / "bad.toml"
     bad.write_text('name = "x"\nwobble = 3\n', encoding="utf-8")
     assert main(["run", str(bad)]) == 2
-    line = _assert_one_error_line(capsys.readouterr().err)
+    line = assert_one_error_line(capsys.readouterr().err)
     assert "bad.toml" in line and "wobble" in line
 
 
@@ -295,7 +288,7 @@ def test_out_that_is_a_file_is_a_user_error(tmp_path: Path, capsys) -> None:
     target = tmp_path / "file"
     target.write_text("x", encoding="utf-8")
     assert main(["run", "dam_break", *SMALL, "--out", str(target)]) == 2
-    assert "not a folder" in _assert_one_error_line(capsys.readouterr().err)
+    assert "not a folder" in assert_one_error_line(capsys.readouterr().err)
     assert target.read_text(encoding="utf-8") == "x"
 
 
@@ -423,7 +416,7 @@ def test_non_finite_state_is_a_blow_up(tmp_path: Path, monkeypatch, capsys) -> N
     out = tmp_path / "r"
     argv = ["run", "dam_break", *SMALL, "--seconds", "0.1", "--fps", "100", "-q", "--no-vtk"]
     assert main([*argv, "--out", str(out)]) == 3
-    line = _assert_one_error_line(capsys.readouterr().err)
+    line = assert_one_error_line(capsys.readouterr().err)
     assert "blew up" in line and "non-finite" in line
     manifest = _manifest(out)
     assert manifest["status"] == "blew up"

@@ -23,6 +23,7 @@ import numpy as np
 import pytest
 
 import hybridfluid as hf
+from conftest import assert_one_error_line
 from hybridfluid import scenes
 from hybridfluid.cli import main
 from hybridfluid.io import read_frames
@@ -65,20 +66,12 @@ def _write(folder: Path, text: str, name: str = "scene.toml") -> Path:
     return path
 
 
-def _assert_one_error_line(err: str) -> str:
-    lines = err.strip().splitlines()
-    assert len(lines) == 1, f"expected one line on stderr, got:\n{err}"
-    assert lines[0].startswith("hybridfluid: error: "), lines[0]
-    assert "Traceback" not in err
-    return lines[0]
-
-
 def _usage_error(argv: list[str], capsys) -> str:
     """Run ``argv``; expect exit 2 and one error line, which is returned."""
     code = main(argv)
     captured = capsys.readouterr()
     assert code == 2, captured.err
-    return _assert_one_error_line(captured.err)
+    return assert_one_error_line(captured.err)
 
 
 def _limited(gib: float):
@@ -104,7 +97,7 @@ def test_huge_smoothing_length_is_refused_before_the_lattice_sum(tmp_path: Path)
         check=False,
         preexec_fn=_limited(3),
     )
-    line = _assert_one_error_line(proc.stderr)
+    line = assert_one_error_line(proc.stderr)
     assert proc.returncode == 2
     for needle in (str(path), "smoothing_length = 10 m", "x the particle spacing", "1.2 to 5"):
         assert needle in line
@@ -128,7 +121,7 @@ def test_big_box_of_boundary_particles_is_estimated_and_refused(tmp_path: Path) 
         preexec_fn=_limited(3),
         env=env,
     )
-    line = _assert_one_error_line(proc.stderr)
+    line = assert_one_error_line(proc.stderr)
     assert proc.returncode == 2
     assert str(path) in line
     for needle in ("needs about", "GiB", "boundary particles", "the limit is 1 GiB"):
