@@ -81,6 +81,23 @@ def _limited(gib: float):
     return lambda: resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
 
 
+def _run_in_3_gib(path: Path, env: dict[str, str] | None = None) -> str:
+    """``hybridfluid run PATH --steps 1`` in a child held to 3 GiB of address space; expect
+    exit 2 and one error line, which is returned."""
+    proc = subprocess.run(
+        [*_cli_command(), "run", str(path), "--steps", "1", "-q"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+        preexec_fn=_limited(3),
+        env=env,
+    )
+    line = assert_one_error_line(proc.stderr)
+    assert proc.returncode == 2
+    return line
+
+
 # --- 1. memory exhaustion before validation ---------------------------------------------------
 
 
@@ -89,16 +106,7 @@ def test_huge_smoothing_length_is_refused_before_the_lattice_sum(tmp_path: Path)
     check built a 691^3 meshgrid (5.3 GB) and died. Now: refused by its ratio to the
     spacing before anything is built (the child has 3 GiB of address space)."""
     path = _write(tmp_path, BOX.replace("viscosity = 0.2", "smoothing_length = 10"))
-    proc = subprocess.run(
-        [*_cli_command(), "run", str(path), "--steps", "1", "-q"],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        check=False,
-        preexec_fn=_limited(3),
-    )
-    line = assert_one_error_line(proc.stderr)
-    assert proc.returncode == 2
+    line = _run_in_3_gib(path)
     for needle in (str(path), "smoothing_length = 10 m", "x the particle spacing", "1.2 to 5"):
         assert needle in line
 
@@ -111,18 +119,7 @@ def test_big_box_of_boundary_particles_is_estimated_and_refused(tmp_path: Path) 
         "viscosity = 0.2", 'solver = "accurate"'
     )
     path = _write(tmp_path, text)
-    env = {**os.environ, "HYBRIDFLUID_MAX_MEMORY_GB": "1"}
-    proc = subprocess.run(
-        [*_cli_command(), "run", str(path), "--steps", "1", "-q"],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        check=False,
-        preexec_fn=_limited(3),
-        env=env,
-    )
-    line = assert_one_error_line(proc.stderr)
-    assert proc.returncode == 2
+    line = _run_in_3_gib(path, env={**os.environ, "HYBRIDFLUID_MAX_MEMORY_GB": "1"})
     assert str(path) in line
     for needle in ("needs about", "GiB", "boundary particles", "the limit is 1 GiB"):
         assert needle in line

@@ -43,6 +43,7 @@ from hybridfluid.viewer import runner as runner_module
 from hybridfluid.viewer import server as server_module
 from hybridfluid.viewer.runner import SimRunner
 from hybridfluid.viewer.server import ServerThread, ViewerServer
+from test_replay import WAIT_S, wait_until
 from test_viewer_server import (
     TIMEOUT,
     TOKEN,
@@ -63,15 +64,6 @@ HEAVY = {"substeps": 1000, "pbf_iterations": 50}
 """A scene's settings that make one batch take ~1000 costly substeps (40 s and more here):
 the attack's 197 s reset."""
 PARTICLES = 1500
-WAIT_S = 60.0
-
-
-def wait_until(predicate, what: str, timeout: float = WAIT_S) -> None:
-    deadline = time.monotonic() + timeout
-    while not predicate():
-        if time.monotonic() > deadline:
-            pytest.fail(f"timed out waiting for {what}")
-        time.sleep(0.002)
 
 
 def substep_seconds(runner: SimRunner) -> float:

@@ -1142,17 +1142,12 @@ def _manifest_settings(manifest: dict[str, Any], path: Path) -> dict[str, Any]:
 
 
 def _shown(value: Any) -> str:
-    """A manifest value in a message, cut short."""
-    text = json.dumps(value) if _jsonable(value) else repr(value)
-    return text if len(text) <= 60 else text[:57] + "..."
-
-
-def _jsonable(value: Any) -> bool:
+    """A manifest value in a message, as JSON (repr where it has none), cut short."""
     try:
-        json.dumps(value)
+        text = json.dumps(value)
     except (TypeError, ValueError, RecursionError):
-        return False
-    return True
+        text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
 
 
 def _restore_run(sim: Any, out: Path, checkpoint: dict[str, Any], record: _RunRecord) -> tuple:

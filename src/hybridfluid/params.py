@@ -25,6 +25,7 @@ __all__ = [
     "PARAM_SPECS",
     "default_text",
     "markdown_table",
+    "as_number",
     "parse_value",
     "short_repr",
     "spec_dicts",
@@ -516,16 +517,26 @@ def short_repr(value: Any) -> str:
     return text if len(text) <= 60 else f"{text[:40]}... ({len(text)} characters)"
 
 
+def as_number(value: Any) -> float | None:
+    """A JSON or TOML number as a float, an integer beyond the largest float (~1.8e308) as
+    +-inf (``float()`` raises OverflowError there); None for anything else, booleans
+    included. The one reading of a number that the scene loader, the parameters and the
+    viewer's protocol all use before their range checks."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        return None
+    try:
+        return float(value)
+    except OverflowError:
+        return math.inf if value > 0 else -math.inf
+
+
 def _number(spec: ParamSpec, value: Any, shown: Any, *, live: bool = False) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
+    x = as_number(value)
+    if x is None:
         raise ParamError(
             f"{spec.name} = {short_repr(shown)}: expected a number ({spec.unit or 'no unit'}), "
             f"{spec.range_text(live=live)}"
         )
-    try:
-        x = float(value)
-    except OverflowError:  # a JSON or TOML integer beyond the largest float (~1.8e308)
-        x = math.inf
     high = spec.top(live=live)
     if (
         not math.isfinite(x)

@@ -16,11 +16,7 @@ import numpy as np
 from .backends import make_backend
 from .kernels import lattice_kernel_sum
 from .params import PARAM_SPECS, FluidParams, ParamError, unknown_key_message
-
-# H_OVER_SPACING: h / (initial spacing) outside it cannot give a working fluid (below, a
-# particle has almost no neighbours; above, the neighbour count and the cost explode);
-# declared with the loader, which checks it before its lattice sums
-from .scenes import H_OVER_SPACING, Scene, density_kernel, load_scene, resolve
+from .scenes import Scene, density_kernel, h_over_spacing_problem, load_scene, resolve
 from .solver import SOLVERS, Geometry, PBFLimits, StepLimits, pbf_step_limits
 from .solver.timestep import sound_speed
 from .state import ParticleState
@@ -456,14 +452,9 @@ def _check_combination(
     """Refuse parameter combinations that cannot give a working fluid (raises ParamError
     with the reason and the way out); ``vmax`` is the top speed now."""
     h = params.smoothing_length
-    ratio = h / spacing
-    lo, hi = H_OVER_SPACING
-    if not lo <= ratio <= hi:
-        raise ParamError(
-            f"smoothing_length = {h:.4g} m is {ratio:.2f} x the particle "
-            f"spacing {spacing:.4g} m; it must be {lo:g} to {hi:g} x the spacing "
-            f"({lo * spacing:.4g} to {hi * spacing:.4g} m)"
-        )
+    problem = h_over_spacing_problem(h, spacing)
+    if problem is not None:
+        raise ParamError(problem)
     kernel = density_kernel(params.solver)
     fit = params.particle_mass * lattice_kernel_sum(spacing, h, kernel)  # the lattice's density
     packed = fit / params.rest_density

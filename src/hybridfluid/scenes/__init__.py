@@ -46,6 +46,7 @@ from ..params import (
     FluidParams,
     ParamError,
     ParamSpec,
+    as_number,
     short_repr,
     unknown_key_message,
     validate_value,
@@ -68,6 +69,7 @@ __all__ = [
     "builtin_scene_names",
     "density_kernel",
     "estimate_memory",
+    "h_over_spacing_problem",
     "load_scene",
     "memory_limit",
     "resolve",
@@ -94,9 +96,10 @@ MAX_REGION_SPEED = 5e5
 MAX_SCENE_FILE_BYTES = 10 * 2**20
 """A scene file is a few kilobytes of TOML; a larger one is not read into memory."""
 H_OVER_SPACING = (1.2, 5.0)
-"""The smoothing lengths that work, in particle spacings: checked here before the lattice
-sums, whose lattice grows as (h / spacing)^3, and by ``Simulation.set_params`` for a live
-change."""
+"""The smoothing lengths that work, in particle spacings (below, a particle has almost no
+neighbours; above, the neighbour count and the cost explode): checked here before the
+lattice sums, whose lattice grows as (h / spacing)^3, and by ``Simulation.set_params`` for a
+live change (:func:`h_over_spacing_problem`)."""
 MEMORY_LIMIT_VARIABLE = "HYBRIDFLUID_MAX_MEMORY_GB"
 """The environment variable that sets the memory limit of a scene, GiB."""
 MEMORY_FRACTION = 0.5
@@ -305,18 +308,11 @@ def _vec3(
     where: str, value: Any, *, limit: float = MAX_COORDINATE, unit: str = "m"
 ) -> tuple[float, float, float]:
     """Three finite numbers, each within +-``limit``."""
-    if (
-        not isinstance(value, list | tuple)
-        or len(value) != 3
-        or not all(isinstance(c, int | float) and not isinstance(c, bool) for c in value)
-    ):
+    xyz = tuple(as_number(c) for c in value) if isinstance(value, list | tuple) else ()
+    if len(xyz) != 3 or None in xyz:
         raise SceneError(
             f"{where} = {short_repr(value)}: expected three numbers [x, y, z] ({unit})"
         )
-    try:
-        xyz = tuple(float(c) for c in value)
-    except OverflowError:  # a TOML integer beyond the largest float
-        xyz = (math.inf,)
     if not all(math.isfinite(c) and abs(c) <= limit for c in xyz):
         raise SceneError(
             f"{where} = {short_repr(value)} is out of range: each number from {-limit:g} to "
@@ -327,16 +323,8 @@ def _vec3(
 
 def _length(where: str, value: Any) -> float:
     """A length from MIN_LENGTH to MAX_COORDINATE, m."""
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise SceneError(
-            f"{where} = {short_repr(value)}: expected a length from {MIN_LENGTH:g} to "
-            f"{MAX_COORDINATE:g} m"
-        )
-    try:
-        x = float(value)
-    except OverflowError:
-        x = math.inf
-    if not (MIN_LENGTH <= x <= MAX_COORDINATE):
+    x = as_number(value)
+    if x is None or not (MIN_LENGTH <= x <= MAX_COORDINATE):
         raise SceneError(
             f"{where} = {short_repr(value)}: expected a length from {MIN_LENGTH:g} to "
             f"{MAX_COORDINATE:g} m"
@@ -912,17 +900,24 @@ def _check_memory(where: str, estimate: MemoryEstimate) -> None:
         )
 
 
-def _check_h_over_spacing(where: str, h: float, s: float, margin: float = 1.0) -> None:
-    """Refuse a smoothing length outside H_OVER_SPACING (widened by ``margin``) of the
-    spacing, before a lattice sum of (2 h/s + 1)^3 points is built."""
+def h_over_spacing_problem(h: float, s: float, margin: float = 1.0) -> str | None:
+    """What is wrong with a smoothing length ``h`` at particle spacing ``s`` (outside
+    H_OVER_SPACING, widened by ``margin``), or None: the one check of the loader (before a
+    lattice sum of (2 h/s + 1)^3 points is built) and of ``Simulation.set_params``."""
     lo, hi = H_OVER_SPACING
     ratio = h / s
-    if not lo / margin <= ratio <= hi * margin:
-        raise SceneError(
-            f"{where}: smoothing_length = {h:.4g} m is {ratio:.3g} x the particle spacing "
-            f"{s:.4g} m; it must be {lo:g} to {hi:g} x the spacing ({lo * s:.4g} to "
-            f"{hi * s:.4g} m)"
-        )
+    if lo / margin <= ratio <= hi * margin:
+        return None
+    return (
+        f"smoothing_length = {h:.4g} m is {ratio:.3g} x the particle spacing {s:.4g} m; it "
+        f"must be {lo:g} to {hi:g} x the spacing ({lo * s:.4g} to {hi * s:.4g} m)"
+    )
+
+
+def _check_h_over_spacing(where: str, h: float, s: float, margin: float = 1.0) -> None:
+    problem = h_over_spacing_problem(h, s, margin)
+    if problem is not None:
+        raise SceneError(f"{where}: {problem}")
 
 
 def _check_geometry(scene: Scene, params: dict[str, Any]) -> None:

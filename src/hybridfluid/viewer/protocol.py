@@ -83,7 +83,7 @@ from typing import Any
 
 import numpy as np
 
-from ..params import PARAM_SPECS, ParamError, validate_value
+from ..params import PARAM_SPECS, ParamError, as_number, validate_value
 
 __all__ = [
     "COLOUR_MODES",
@@ -334,20 +334,9 @@ def error_event(message: str, ref: Any = None) -> str:
     return event("error", message=message, ref=ref)
 
 
-def _as_float(value: Any) -> float | None:
-    """A JSON number as a float (an integer beyond the largest float, ~1.8e308, is inf);
-    None for anything else (booleans included)."""
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        return None
-    try:
-        return float(value)
-    except OverflowError:
-        return math.inf if value > 0 else -math.inf
-
-
 def _vec3(msg: dict, key: str, *, nonzero: bool = False, limit: float = 1e6) -> list[float]:
     value = msg.get(key)
-    out = [_as_float(c) for c in value] if isinstance(value, list) else []
+    out = [as_number(c) for c in value] if isinstance(value, list) else []
     if len(out) != 3 or any(c is None for c in out):
         raise ProtocolError(f"{key}: expected three numbers [x, y, z]")
     if not all(math.isfinite(c) and abs(c) <= limit for c in out):
@@ -446,7 +435,7 @@ def parse_client_message(text: str | bytes, *, scene_names: list[str]) -> dict[s
         out["action"] = action
     elif kind == "ping":
         _only(msg, ("t",))
-        t = _as_float(msg.get("t"))
+        t = as_number(msg.get("t"))
         if t is None or not math.isfinite(t):
             raise ProtocolError("ping: t must be a finite number")
         out["t"] = msg["t"]
