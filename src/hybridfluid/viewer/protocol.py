@@ -17,7 +17,8 @@ Two kinds of traffic share one WebSocket:
   validates type, fields, ranges and size, and raises :class:`ProtocolError` with a message
   for the error reply. The server then goes on.
 
-Client -> server events (validated by :func:`parse_client_message`):
+Client -> server events (the table :data:`COMMANDS`, which :func:`parse_client_message`
+checks them against and the server dispatches on):
 
     hello       {version}                       first message; a wrong version gets an error
     set_params  {params: {name: value, ...}}    live parameters only, each validated
@@ -78,6 +79,7 @@ from __future__ import annotations
 import json
 import math
 import struct
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -87,6 +89,7 @@ from ..params import PARAM_SPECS, ParamError, as_number, validate_value
 
 __all__ = [
     "COLOUR_MODES",
+    "COMMANDS",
     "CONTROL_ACTIONS",
     "FRAME_HEADER",
     "MAX_MESSAGE_BYTES",
@@ -94,6 +97,7 @@ __all__ = [
     "PROTOCOL_VERSION",
     "RECORD_ACTIONS",
     "SCENE_INFO_KEYS",
+    "Command",
     "DecodedFrame",
     "ProtocolError",
     "decode_frame",
@@ -352,9 +356,124 @@ def _only(msg: dict, allowed: tuple[str, ...]) -> None:
         raise ProtocolError(f"{msg['type']}: unknown field(s) {', '.join(extra)}")
 
 
-def parse_client_message(text: str | bytes, *, scene_names: list[str]) -> dict[str, Any]:
-    """Validate one client message and return it as a clean dict; raises
-    :class:`ProtocolError` saying what is wrong."""
+def _one_of(msg: dict, kind: str, key: str, choices: Sequence[str]) -> str:
+    value = msg.get(key)
+    if value not in choices:
+        raise ProtocolError(f"{kind}: {key} must be one of {', '.join(choices)}")
+    return value
+
+
+# --- client messages: one table ---------------------------------------------------------------
+#
+# Each parser gets the message (its fields already held to the command's) and the built-in
+# scene names, and returns the clean fields; it raises ProtocolError saying what is wrong.
+
+
+def _parse_hello(msg: dict, scene_names: Sequence[str]) -> dict[str, Any]:
+    version = msg.get("version")
+    if isinstance(version, bool) or not isinstance(version, int) or version != PROTOCOL_VERSION:
+        raise ProtocolError(
+            f"protocol version {version!r} is not supported: the server speaks "
+            f"version {PROTOCOL_VERSION}; reload the page"
+        )
+    return {}
+
+
+def _parse_set_params(msg: dict, scene_names: Sequence[str]) -> dict[str, Any]:
+    params = msg.get("params")
+    if not isinstance(params, dict) or not params:
+        raise ProtocolError("set_params: params must be a non-empty object")
+    clean = {}
+    for name, value in params.items():
+        spec = PARAM_SPECS.get(name)
+        if spec is None:
+            raise ProtocolError(f"set_params: unknown parameter {name!r}")
+        if not spec.live:
+            raise ProtocolError(f"set_params: {name} cannot change live (it needs a reset)")
+        try:
+            clean[name] = validate_value(name, value, live=True)
+        except ParamError as exc:
+            raise ProtocolError(f"set_params: {exc}") from None
+    return {"params": clean}
+
+
+def _parse_control(msg: dict, scene_names: Sequence[str]) -> dict[str, Any]:
+    return {"action": _one_of(msg, "control", "action", CONTROL_ACTIONS)}
+
+
+def _parse_push(msg: dict, scene_names: Sequence[str]) -> dict[str, Any]:
+    return {
+        "origin": _vec3(msg, "origin"),
+        "direction": _vec3(msg, "direction", nonzero=True),
+        "velocity": _vec3(msg, "velocity", limit=1e3),
+    }
+
+
+def _parse_load_scene(msg: dict, scene_names: Sequence[str]) -> dict[str, Any]:
+    name = _one_of(msg, "load_scene", "scene", scene_names)
+    particles = msg.get("particles")
+    if particles is not None and (
+        isinstance(particles, bool)
+        or not isinstance(particles, int)
+        or not 100 <= particles <= MAX_PARTICLES
+    ):
+        raise ProtocolError(
+            f"load_scene: particles must be a whole number in [100, {MAX_PARTICLES}]"
+        )
+    return {"scene": name, "particles": particles}
+
+
+def _parse_view(msg: dict, scene_names: Sequence[str]) -> dict[str, Any]:
+    return {"colour_by": _one_of(msg, "view", "colour_by", COLOUR_MODES)}
+
+
+def _parse_record(msg: dict, scene_names: Sequence[str]) -> dict[str, Any]:
+    return {"action": _one_of(msg, "record", "action", RECORD_ACTIONS)}
+
+
+def _parse_ping(msg: dict, scene_names: Sequence[str]) -> dict[str, Any]:
+    t = as_number(msg.get("t"))
+    if t is None or not math.isfinite(t):
+        raise ProtocolError("ping: t must be a finite number")
+    return {"t": msg["t"]}  # echoed as sent
+
+
+@dataclass(frozen=True)
+class Command:
+    """One client message type: the fields it may carry (besides ``type`` and ``id``), the
+    function that checks them, and who carries it out."""
+
+    name: str
+    fields: tuple[str, ...]
+    parse: Callable[[dict, Sequence[str]], dict[str, Any]]
+    """``parse(msg, scene_names)``: the clean fields; raises :class:`ProtocolError`."""
+    by_runner: bool
+    """True: the simulation thread applies it (:class:`~hybridfluid.viewer.runner.SimRunner`,
+    between two batches), and its ack waits for that; False: the server answers at once."""
+
+
+COMMANDS: dict[str, Command] = {
+    c.name: c
+    for c in (
+        Command("hello", ("version",), _parse_hello, by_runner=False),
+        Command("set_params", ("params",), _parse_set_params, by_runner=True),
+        Command("control", ("action",), _parse_control, by_runner=True),
+        Command("push", ("origin", "direction", "velocity"), _parse_push, by_runner=True),
+        Command("load_scene", ("scene", "particles"), _parse_load_scene, by_runner=True),
+        Command("view", ("colour_by",), _parse_view, by_runner=False),
+        Command("record", ("action",), _parse_record, by_runner=True),
+        Command("ping", ("t",), _parse_ping, by_runner=False),
+    )
+}
+"""The client -> server messages (the module docstring's list, in its order): the one table
+that :func:`parse_client_message` checks against and the server dispatches on
+(:meth:`ViewerServer._handle <hybridfluid.viewer.server.ViewerServer._handle>`)."""
+
+
+def parse_client_message(text: str | bytes, *, scene_names: Sequence[str]) -> dict[str, Any]:
+    """Validate one client message and return it as a clean dict (``type``, ``id`` and the
+    fields its :data:`COMMANDS` entry gives); raises :class:`ProtocolError` saying what is
+    wrong."""
     if isinstance(text, bytes | bytearray):
         raise ProtocolError("binary messages are not accepted from clients")
     if len(text.encode("utf-8", "surrogatepass")) > MAX_MESSAGE_BYTES:
@@ -369,77 +488,9 @@ def parse_client_message(text: str | bytes, *, scene_names: list[str]) -> dict[s
     ref = msg.get("id")
     if ref is not None and not (isinstance(ref, int | str) and len(str(ref)) <= 64):
         raise ProtocolError("id: expected a short string or integer")
-    out: dict[str, Any] = {"type": kind, "id": ref}
-    if kind == "hello":
-        _only(msg, ("version",))
-        version = msg.get("version")
-        if isinstance(version, bool) or not isinstance(version, int) or version != PROTOCOL_VERSION:
-            raise ProtocolError(
-                f"protocol version {version!r} is not supported: the server speaks "
-                f"version {PROTOCOL_VERSION}; reload the page"
-            )
-    elif kind == "set_params":
-        _only(msg, ("params",))
-        params = msg.get("params")
-        if not isinstance(params, dict) or not params:
-            raise ProtocolError("set_params: params must be a non-empty object")
-        clean = {}
-        for name, value in params.items():
-            spec = PARAM_SPECS.get(name)
-            if spec is None:
-                raise ProtocolError(f"set_params: unknown parameter {name!r}")
-            if not spec.live:
-                raise ProtocolError(f"set_params: {name} cannot change live (it needs a reset)")
-            try:
-                clean[name] = validate_value(name, value, live=True)
-            except ParamError as exc:
-                raise ProtocolError(f"set_params: {exc}") from None
-        out["params"] = clean
-    elif kind == "control":
-        _only(msg, ("action",))
-        action = msg.get("action")
-        if action not in CONTROL_ACTIONS:
-            raise ProtocolError(f"control: action must be one of {', '.join(CONTROL_ACTIONS)}")
-        out["action"] = action
-    elif kind == "push":
-        _only(msg, ("origin", "direction", "velocity"))
-        out["origin"] = _vec3(msg, "origin")
-        out["direction"] = _vec3(msg, "direction", nonzero=True)
-        out["velocity"] = _vec3(msg, "velocity", limit=1e3)
-    elif kind == "load_scene":
-        _only(msg, ("scene", "particles"))
-        name = msg.get("scene")
-        if name not in scene_names:
-            raise ProtocolError(f"load_scene: scene must be one of {', '.join(scene_names)}")
-        particles = msg.get("particles")
-        if particles is not None and (
-            isinstance(particles, bool)
-            or not isinstance(particles, int)
-            or not 100 <= particles <= MAX_PARTICLES
-        ):
-            raise ProtocolError(
-                f"load_scene: particles must be a whole number in [100, {MAX_PARTICLES}]"
-            )
-        out["scene"], out["particles"] = name, particles
-    elif kind == "view":
-        _only(msg, ("colour_by",))
-        mode = msg.get("colour_by")
-        if mode not in COLOUR_MODES:
-            raise ProtocolError(f"view: colour_by must be one of {', '.join(COLOUR_MODES)}")
-        out["colour_by"] = mode
-    elif kind == "record":
-        _only(msg, ("action",))
-        action = msg.get("action")
-        if action not in RECORD_ACTIONS:
-            raise ProtocolError(f"record: action must be one of {', '.join(RECORD_ACTIONS)}")
-        out["action"] = action
-    elif kind == "ping":
-        _only(msg, ("t",))
-        t = as_number(msg.get("t"))
-        if t is None or not math.isfinite(t):
-            raise ProtocolError("ping: t must be a finite number")
-        out["t"] = msg["t"]
-    else:
-        known = "hello, set_params, control, push, load_scene, view, record, ping"
+    command = COMMANDS.get(kind) if isinstance(kind, str) else None
+    if command is None:
+        known = ", ".join(COMMANDS)
         raise ProtocolError(f"unknown message type {kind!r}: expected one of {known}")
-    return out
+    _only(msg, command.fields)
+    return {"type": kind, "id": ref, **command.parse(msg, scene_names)}

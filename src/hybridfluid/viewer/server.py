@@ -120,6 +120,8 @@ STOP_TIMEOUT_S = 5.0
 compiles the kernels can take longer; the thread is a daemon and does not hold the exit)."""
 
 _SERVER_KEY = web.AppKey("viewer", object)
+_Pending = concurrent.futures.Future
+"""What a handler returns for a command the runner applies: its reply waits for it."""
 _JS_TYPES = {".js": "text/javascript", ".mjs": "text/javascript", ".wasm": "application/wasm"}
 
 
@@ -294,6 +296,20 @@ class ViewerServer:
         """Every open WebSocket, welcomed or not (closed on shutdown)."""
         self._welcome_cache: tuple[tuple[Any, ...], str] | None = None
         self._specs = spec_dicts()
+        self._handlers: dict[str, Callable[[_Client, dict[str, Any]], _Pending | None]] = {
+            "hello": self._on_hello,
+            "set_params": self._on_set_params,
+            "control": self._on_control,
+            "push": self._on_push,
+            "load_scene": self._on_load_scene,
+            "view": self._on_view,
+            "record": self._on_record,
+            "ping": self._on_ping,
+        }
+        """Each client message type (:data:`protocol.COMMANDS
+        <hybridfluid.viewer.protocol.COMMANDS>`) and its handler: ``handler(client,
+        request)`` returns the runner's Future for a command the runner applies, None for
+        one answered here."""
         self.app = self._make_app()
 
     # --- URLs -------------------------------------------------------------------------------
@@ -529,51 +545,57 @@ class ViewerServer:
         return text
 
     def _handle(self, client: _Client, request: dict[str, Any]) -> concurrent.futures.Future | None:
-        """Carry out one valid message; returns the runner's Future for a command (the reply
-        waits for it), None when it is done (raises what the reply should say)."""
-        kind = request["type"]
-        runner = self.runner
-        if kind == "hello":
-            client.send_event(self._welcome())
-            if not client.welcomed:
-                client.welcomed = True
-                self.clients.add(client)
-                self._update_modes()
-                client.wake.set()
-            return None
-        if kind == "set_params":
-            return runner.set_params(**request["params"])
-        if kind == "control":
-            command = {
-                "start": runner.start,
-                "pause": runner.pause,
-                "step": runner.step_once,
-                "reset": runner.reset,
-            }[request["action"]]
-            return command()
-        if kind == "push":
-            # the runner keeps at most MAX_PENDING_PUSHES queued: a newer one drops the oldest
-            return runner.push(
-                origin=request["origin"],
-                direction=request["direction"],
-                velocity=request["velocity"],
-            )
-        if kind == "load_scene":
-            return runner.load_scene(request["scene"], particles=request["particles"])
-        if kind == "record":
-            # the runner emits the recording event (with the file's path) to every client
-            action = request["action"]
-            return runner.start_recording() if action == "start" else runner.stop_recording()
-        if kind == "view":
-            client.mode = request["colour_by"]
-            client.last_sent = None
+        """Carry out one valid message with its handler (:attr:`_handlers`, one per entry of
+        :data:`protocol.COMMANDS <hybridfluid.viewer.protocol.COMMANDS>`); returns the
+        runner's Future for a command (the reply waits for it), None when it is done (raises
+        what the reply should say)."""
+        return self._handlers[request["type"]](client, request)
+
+    # --- the handlers, one per client message type ----------------------------------------
+
+    def _on_hello(self, client: _Client, request: dict[str, Any]) -> None:
+        client.send_event(self._welcome())
+        if not client.welcomed:
+            client.welcomed = True
+            self.clients.add(client)
             self._update_modes()
             client.wake.set()
-            return None
-        if kind == "ping":
-            client.send_event(protocol.event("pong", t=request["t"]))
-            return None
-        raise AssertionError(f"unhandled message type {kind!r}")  # parse_client_message's list
+
+    def _on_set_params(self, client: _Client, request: dict[str, Any]) -> _Pending:
+        return self.runner.set_params(**request["params"])
+
+    def _on_control(self, client: _Client, request: dict[str, Any]) -> _Pending:
+        runner = self.runner
+        command = {
+            "start": runner.start,
+            "pause": runner.pause,
+            "step": runner.step_once,
+            "reset": runner.reset,
+        }[request["action"]]
+        return command()
+
+    def _on_push(self, client: _Client, request: dict[str, Any]) -> _Pending:
+        # the runner keeps at most MAX_PENDING_PUSHES queued: a newer one drops the oldest
+        return self.runner.push(
+            origin=request["origin"], direction=request["direction"], velocity=request["velocity"]
+        )
+
+    def _on_load_scene(self, client: _Client, request: dict[str, Any]) -> _Pending:
+        return self.runner.load_scene(request["scene"], particles=request["particles"])
+
+    def _on_view(self, client: _Client, request: dict[str, Any]) -> None:
+        client.mode = request["colour_by"]
+        client.last_sent = None
+        self._update_modes()
+        client.wake.set()
+
+    def _on_record(self, client: _Client, request: dict[str, Any]) -> _Pending:
+        # the runner emits the recording event (with the file's path) to every client
+        runner = self.runner
+        return runner.start_recording() if request["action"] == "start" else runner.stop_recording()
+
+    def _on_ping(self, client: _Client, request: dict[str, Any]) -> None:
+        client.send_event(protocol.event("pong", t=request["t"]))
 
     def _update_modes(self) -> None:
         self.runner.set_colour_modes({c.mode for c in self.clients})
