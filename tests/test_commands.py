@@ -1,7 +1,8 @@
-"""The viewer's command vocabulary in one table (hybridfluid.viewer.protocol.COMMANDS) and
-those who read it: the server's handlers, the page's copy of the protocol's constants
+"""The viewer's command vocabulary in one table (hybridfluid.viewer.protocol.COMMANDS), the
+session's line kinds in another (hybridfluid.session.LINE_KINDS), and those who read them:
+the server's handlers, the recorder, the replay, the page's copy of the protocol's constants
 (static/*.js, compared here with the Python ones: the page has no build step that could
-generate them), and the docstrings that list the commands.
+generate them), and the docstrings that list the commands and kinds.
 
 No simulation runs here: the server is built around a stub runner.
 """
@@ -18,6 +19,10 @@ from typing import Any
 
 import pytest
 
+from hybridfluid import session
+from hybridfluid.replay.engine import ON_KIND
+from hybridfluid.session import LINE_KINDS
+from hybridfluid.session.kinds import line_text
 from hybridfluid.viewer import protocol
 from hybridfluid.viewer.protocol import COMMANDS
 
@@ -27,15 +32,33 @@ STATIC = Path(protocol.__file__).parent / "static"
 # --- the table and the docstring ------------------------------------------------------------
 
 
-def _docstring_names(doc: str, heading: str) -> list[str]:
-    """The names at the start of the indented lines of one list in a docstring."""
-    part = doc.split(heading, 1)[1].split("\n\n", 2)[1]
-    return [m.group(1) for m in re.finditer(r"^    (\w+) +\{", part, flags=re.MULTILINE)]
+def _docstring_table(doc: str) -> dict[str, set[str]]:
+    """The lines ``    name   {field, field: ..., ...}`` of a docstring: each name and the
+    fields (the words before ``:``, ``|`` or ``,`` at the braces' top level)."""
+    out = {}
+    for m in re.finditer(r"^    (\w+) +\{(.*)$", doc, flags=re.MULTILINE):
+        depth, top = 1, ""
+        for ch in m.group(2):
+            depth += {"{": 1, "}": -1}.get(ch, 0)
+            if depth == 0:
+                break
+            top += ch if depth == 1 else ""
+        out[m.group(1)] = {re.match(r"\s*(\w*)", part).group(1) for part in top.split(",")} - {""}
+    return out
 
 
 def test_the_protocol_docstring_lists_the_table_in_its_order() -> None:
-    names = _docstring_names(protocol.__doc__ or "", "Client -> server events")
-    assert names == list(COMMANDS)
+    doc = (protocol.__doc__ or "").split("Client -> server events", 1)[1]
+    listed = _docstring_table(doc.split("Server -> client events", 1)[0])
+    assert list(listed) == list(COMMANDS)
+    assert listed == {name: set(c.fields) for name, c in COMMANDS.items()}
+
+
+def test_the_session_docstring_lists_the_line_kinds_in_their_order() -> None:
+    listed = _docstring_table(session.__doc__ or "")
+    stamped = {name: set(k.fields) for name, k in LINE_KINDS.items() if name != "header"}
+    assert list(listed) == list(stamped)
+    assert listed == stamped
 
 
 def test_the_unknown_type_error_lists_the_table() -> None:
@@ -46,6 +69,32 @@ def test_the_unknown_type_error_lists_the_table() -> None:
 
 def test_each_entry_is_named_by_its_key() -> None:
     assert all(name == c.name for name, c in COMMANDS.items())
+
+
+def test_the_replay_does_something_with_every_kind_of_line() -> None:
+    assert list(ON_KIND) == [name for name in LINE_KINDS if name != "header"]
+
+
+def test_the_session_actions_are_the_protocol_ones() -> None:
+    """A control line is a control message the runner logged (a reset has its own line);
+    a record line, a record message."""
+    assert tuple(a for a in protocol.CONTROL_ACTIONS if a != "reset") == session.CONTROL_ACTIONS
+    assert session.RECORD_ACTIONS == protocol.RECORD_ACTIONS
+
+
+def test_a_line_is_written_in_the_tables_order() -> None:
+    fields = {"depth": None, "radius": 0.1, "origin": (0, 0, 0), "direction": [0, 0, 1]}
+    text = line_text("push", {**fields, "velocity": [1, 2, 3]}, stamp=(3, 0.5))
+    assert list(json.loads(text)) == ["kind", "step", "t", *LINE_KINDS["push"].fields]
+    assert '"origin": [0, 0, 0]' in text  # a tuple is written as a list
+
+
+@pytest.mark.parametrize(
+    "fields", [{"action": "start", "extra": 1}, {}, {"actions": "start"}], ids=str
+)
+def test_a_line_with_other_fields_than_its_kinds_is_a_bug(fields) -> None:
+    with pytest.raises(TypeError, match="a record line has the fields action"):
+        line_text("record", fields, stamp=(0, 0.0))
 
 
 # --- the server's handlers ------------------------------------------------------------------

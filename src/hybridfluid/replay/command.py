@@ -1,62 +1,24 @@
-"""``hybridfluid replay SESSION``: a session recorded live in the viewer, run again headless.
-
-The replay starts from the session's scene at its initial state and calls the
-:class:`~hybridfluid.Simulation` API in the sequence the viewer's runner did, line by line
-(:mod:`hybridfluid.session` has the format):
-
-* ``batch``: ``sim.step(n)``, the same batching of substeps (the first substep of a call
-  starts from the state's own top speed, so ``step(8)`` is not ``step(4); step(4)`` bit for
-  bit), then, once recording had started, a frame;
-* ``set_params``, ``push``, ``reset``, ``scene``: the same call at the same step count;
-  ``control`` lines change nothing by themselves (a step's batch is its own line).
-
-So at the session's own particle count the replay reproduces the live run's frames bit for
-bit; it checks each batch's end (step, time, and a CRC of positions and velocities) against
-the session and says where it departs, if it does (another machine or library version).
-
-With ``particles=N`` every scene of the session is rebuilt at N particles, and the session
-is replayed by simulated time instead: ``advance_to`` each batch's end time (a frame there),
-the events applied at the times they were applied live, the pointer pushes along the same
-world-space rays with the same radius and forced velocity. Two live parameters are tied to
-the particle spacing, and are rescaled by the ratio of the spacings so that they keep their
-meaning (:data:`SPACING_POWERS`): ``smoothing_length`` (the neighbour count) and
-``particle_mass`` (the rest density). A batch that blew up live is skipped; a live change the
-resized simulation refuses is skipped with a warning.
-
-The frames (``--out DIR``) are those after ``record start``: the state then, and the state
-after each batch, reset or scene switch, as the page was sent them. The run folder is that of
-``hybridfluid run --out``: ``scene.toml`` (the scene at the start of the recording; a later
-scene switch adds ``scene_1.toml``, ...), ``frames/`` (:class:`~hybridfluid.io.FrameWriter`),
-``vtk/`` unless ``--no-vtk``, and ``manifest.json``.
+"""``hybridfluid replay SESSION``'s command line: :func:`add_arguments` and :func:`main` (the
+run folder, the manifest, the progress bar, the summary); the replay itself is
+:func:`hybridfluid.replay.replay`.
 """
 
 from __future__ import annotations
 
 import argparse
-import contextlib
 import platform
 import shlex
 import sys
 import time as _time
-from collections.abc import Callable
-from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from .params import ParamError
-from .scenes import SCENE_SPECS, Scene, SceneError
-from .session import Session, SessionError, SessionRecord, read_session, state_digest
-from .simulation import BlowUpError, Simulation
-
-__all__ = [
-    "SPACING_POWERS",
-    "FrameInfo",
-    "ReplayResult",
-    "add_arguments",
-    "main",
-    "replay",
-]
+from ..params import ParamError
+from ..scenes import SCENE_SPECS, Scene, SceneError
+from ..session import Session, SessionError, read_session
+from ..simulation import BlowUpError, Simulation
+from .engine import FrameInfo, ReplayResult, replay
 
 PROG = "hybridfluid replay"
 EXIT_OK = 0
@@ -64,223 +26,6 @@ EXIT_FAILED = 1
 EXIT_USAGE = 2
 EXIT_BLEW_UP = 3
 EXIT_INTERRUPTED = 130
-
-SPACING_POWERS = {"smoothing_length": 1, "particle_mass": 3}
-"""Live parameters proportional to a power of the particle spacing (h = 2 s by default; the
-mass of a lattice particle is rho0 / sum W, which scales as s^3 at fixed h/s): a replay at
-another particle count multiplies a recorded change by (s_new / s_live) ** power."""
-
-
-@dataclass(frozen=True)
-class FrameInfo:
-    """Where a replayed frame comes from."""
-
-    index: int
-    """The frame's number in the replay's output (0: the state when recording started)."""
-    line: int
-    """The session line after which it was taken."""
-    time: float
-    steps: int
-
-
-@dataclass
-class ReplayResult:
-    """What a replay did."""
-
-    sim: Simulation
-    """The simulation as the replay left it."""
-    frames: int = 0
-    batches: int = 0
-    exact: bool = True
-    """Whether every scene ran at its live particle count (the bit-for-bit replay)."""
-    verified: bool | None = None
-    """Exact replays: whether every batch ended on the live run's step, time and state
-    digest (None when not exact)."""
-    warnings: list[str] = field(default_factory=list)
-    segments: list[dict[str, Any]] = field(default_factory=list)
-    """One per scene replayed after recording started: first frame, scene, particles."""
-
-
-class _Segment:
-    """One scene of the session (the header's, or a scene line's) as replayed."""
-
-    def __init__(self, sim: Simulation, *, live_n: int, live_spacing: float, exact: bool):
-        self.sim = sim
-        self.live_n = live_n
-        self.exact = exact
-        self.ratio = sim.spacing / live_spacing
-
-
-def _build(scene: Scene, backend: str, particles: int | None) -> tuple[Simulation, bool]:
-    """The session's scene, at ``particles`` when given; whether it is the live one."""
-    exact = particles is None or particles == scene.particles
-    if not exact:
-        scene = scene.with_overrides(particles=particles)
-    return Simulation(scene, backend=backend), exact
-
-
-def replay(
-    session: Session | str | Path,
-    *,
-    particles: int | None = None,
-    on_frame: Callable[[Simulation, FrameInfo], None] | None = None,
-    on_batch: Callable[[Simulation, int], None] | None = None,
-    on_warning: Callable[[str], None] | None = None,
-) -> ReplayResult:
-    """Replay a session (a :class:`~hybridfluid.session.Session` or a file path).
-
-    ``particles``: rebuild every scene at this many particles (None: as recorded, the
-    bit-for-bit replay). ``on_frame(sim, info)`` is called with each frame's state (read
-    ``sim.state``; copy what you keep); ``on_batch(sim, batches_done)`` after each batch
-    line; ``on_warning(text)`` for each warning (also in :attr:`ReplayResult.warnings`).
-    Raises :class:`BlowUpError` (its message names the session line) when the replay blows
-    up where the live run did not, SceneError/ParamError when a scene cannot be rebuilt.
-    """
-    if not isinstance(session, Session):
-        session = read_session(session)
-    header = session.header
-    backend = header["backend"]
-    sim, exact = _build(session.scene, backend, particles)
-    seg = _Segment(sim, live_n=header["particles"], live_spacing=header["spacing"], exact=exact)
-    result = ReplayResult(sim=sim, exact=exact, verified=True if exact else None)
-
-    def warn(text: str) -> None:
-        result.warnings.append(text)
-        if on_warning is not None:
-            on_warning(text)
-
-    def depart(rec: SessionRecord, what: str) -> None:
-        # first departure only: after it, every later check would fail as well
-        if result.verified:
-            result.verified = False
-            warn(
-                f"line {rec.line}: the replay departs from the live run here ({what}); the "
-                f"frames from here on are this machine's, not the live run's"
-            )
-
-    recording = False
-
-    def frame(rec: SessionRecord) -> None:
-        if not recording:
-            return
-        info = FrameInfo(result.frames, rec.line, seg.sim.time, seg.sim.steps)
-        if on_frame is not None:
-            on_frame(seg.sim, info)
-        result.frames += 1
-
-    def segment_note(rec: SessionRecord) -> None:
-        if recording:
-            s = seg.sim
-            result.segments.append(
-                {
-                    "first_frame": result.frames,
-                    "line": rec.line,
-                    "scene": s.scene.name,
-                    "particles": s.n,
-                    "live_particles": seg.live_n,
-                }
-            )
-
-    for rec in session.records:
-        s = seg.sim
-        if seg.exact and result.verified and (s.steps, s.time) != (rec.step, rec.t):
-            depart(
-                rec,
-                f"the live run was at step {rec.step}, t = {rec.t!r} s; the "
-                f"replay is at step {s.steps}, t = {s.time!r} s",
-            )
-        if rec.kind == "batch":
-            _batch(rec, seg, result, depart, frame)
-            result.batches += 1
-            if on_batch is not None:
-                on_batch(seg.sim, result.batches)
-        elif rec.kind == "set_params":
-            params = rec.fields["params"]
-            if not seg.exact:
-                params = {
-                    k: v * seg.ratio ** SPACING_POWERS[k] if k in SPACING_POWERS else v
-                    for k, v in params.items()
-                }
-            try:
-                s.set_params(**params)
-            except ParamError as exc:
-                warn(f"line {rec.line}: set_params skipped: the replay refuses it: {exc}")
-                if seg.exact:
-                    depart(rec, "a parameter change the live run accepted was refused")
-        elif rec.kind == "push":
-            f = rec.fields
-            s.push(f["origin"], f["direction"], f["velocity"], f["radius"], depth=f["depth"])
-        elif rec.kind == "reset":
-            s.reset()
-            frame(rec)
-        elif rec.kind == "scene":
-            f = rec.fields
-            assert rec.scene is not None
-            sim, exact = _build(rec.scene, f["backend"], particles)
-            seg = _Segment(sim, live_n=f["particles"], live_spacing=f["spacing"], exact=exact)
-            result.sim = sim
-            if not exact:
-                result.exact = False
-                result.verified = None
-            segment_note(rec)
-            frame(rec)
-        elif rec.kind == "record":
-            if rec.fields["action"] == "start":
-                recording = True
-                segment_note(rec)
-                frame(rec)
-            else:
-                break
-        # control lines: start and pause change no state; a step's batch is its own line
-    return result
-
-
-def _batch(
-    rec: SessionRecord,
-    seg: _Segment,
-    result: ReplayResult,
-    depart: Callable[[SessionRecord, str], None],
-    frame: Callable[[SessionRecord], None],
-) -> None:
-    """One batch line: the same call (exact) or the same end time (resized), then a frame."""
-    s = seg.sim
-    f = rec.fields
-    live_ok = f["outcome"] == "ok"
-    if not seg.exact:
-        if not live_ok:
-            return  # the live state did not move; the resized one must not either
-        try:
-            s.advance_to(f["end_t"])
-        except BlowUpError as exc:
-            raise _at_line(exc, rec) from None
-        frame(rec)
-        return
-    try:
-        s.step(f["n"])
-    except BlowUpError as exc:
-        if live_ok:
-            raise _at_line(exc, rec) from None
-        return  # blew up live as well: the state is left where it was, as it was live
-    if not live_ok:
-        depart(rec, "the live run blew up in this batch; the replay did not")
-    elif (s.steps, s.time) != (f["end_step"], f["end_t"]):
-        depart(
-            rec,
-            f"the batch ended at step {s.steps}, t = {s.time!r} s, live at step "
-            f"{f['end_step']}, t = {f['end_t']!r} s",
-        )
-    elif state_digest(s.state) != f["digest"]:
-        depart(rec, "the particles' positions or velocities differ after this batch")
-    frame(rec)
-
-
-def _at_line(exc: BlowUpError, rec: SessionRecord) -> BlowUpError:
-    return BlowUpError(
-        f"session line {rec.line}: {exc}", step=exc.step, time=exc.time, cause=exc.cause
-    )
-
-
-# --- the command line --------------------------------------------------------------------------
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -351,7 +96,7 @@ def _check_args(args: argparse.Namespace) -> str | None:
         return None
     if args.out is None:
         raise _UsageError("--export needs --out DIR (it exports the frames written there)")
-    from .io.export import parse_formats
+    from ..io.export import parse_formats
 
     try:
         formats = parse_formats(args.export)
@@ -365,7 +110,7 @@ def _check_args(args: argparse.Namespace) -> str | None:
 def _prepare_out(out: Path, overwrite: bool) -> None:
     """Create the run folder (:func:`hybridfluid.io.frames.prepare_run_dir`, as ``run
     --out`` does); raises _UsageError."""
-    from .io.frames import prepare_run_dir
+    from ..io.frames import prepare_run_dir
 
     try:
         prepare_run_dir(out, overwrite)
@@ -395,7 +140,7 @@ class _Run:
         if self.out is None:
             self.frames += 1
             return
-        from .io import FrameWriter, write_text
+        from ..io import FrameWriter, write_text
 
         if sim.scene is not self._scene_of_last:
             # the scene at the start of the recording, then one file per scene switch
@@ -417,7 +162,7 @@ class _Run:
     _scene_of_last: Scene | None = None
 
     def manifest(self) -> dict[str, Any]:
-        from . import __version__
+        from .. import __version__
 
         r = self.result
         sim = r.sim if r is not None else None
@@ -456,8 +201,8 @@ class _Run:
 
     def outputs(self) -> list[str]:
         """The files and folders this replay writes in its run folder."""
-        from .io.export import parse_formats
-        from .io.frames import run_outputs
+        from ..io.export import parse_formats
+        from ..io.frames import run_outputs
 
         exports = tuple(parse_formats(self.args.export)) if self.args.export else ()
         listed = run_outputs(vtk=not self.args.no_vtk, exports=exports)
@@ -465,7 +210,7 @@ class _Run:
 
     def write_manifest(self) -> None:
         if self.out is not None:
-            from .io import write_json
+            from ..io import write_json
 
             write_json(self.out / "manifest.json", self.manifest())
 
@@ -532,7 +277,7 @@ def main(args: argparse.Namespace) -> int:
         _error(f"cannot write {out / 'manifest.json'}: {exc}")
         code = code or EXIT_FAILED
     if code == EXIT_OK and export is not None and out is not None:
-        from .io.export import export_run
+        from ..io.export import export_run
 
         try:
             done = export_run(out, export)
@@ -591,10 +336,3 @@ def _summary(run: _Run) -> str:
     ]
     head = f"{PROG} {run.session.scene.name}: {run.status}"
     return "\n".join([head, *(f"  {k:<15} {v}" for k, v in rows)])
-
-
-if __name__ == "__main__":  # python -m hybridfluid.replay SESSION ...
-    _parser = argparse.ArgumentParser(prog=PROG)
-    add_arguments(_parser)
-    with contextlib.suppress(KeyboardInterrupt):
-        sys.exit(main(_parser.parse_args()))
