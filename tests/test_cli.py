@@ -444,10 +444,10 @@ def test_internal_error_shows_traceback_and_marks_manifest(
 def test_run_says_when_its_first_step_is_slow(monkeypatch, capsys) -> None:
     """A first step that outlasts COMPILE_NOTE_S (on a first run: the kernels compiling)
     gets one line above the progress bar; a run whose first step is quick gets none."""
-    import hybridfluid.cli as cli
+    import hybridfluid.cli.run as cli_run
 
     assert main(["run", "dam_break", "--steps", "2", "--set", "particles=1000"]) == 0
     assert "compiling" not in capsys.readouterr().err  # warm kernels, 3 s default
-    monkeypatch.setattr(cli, "COMPILE_NOTE_S", 0.005)
+    monkeypatch.setattr(cli_run, "COMPILE_NOTE_S", 0.005)
     assert main(["run", "dam_break", "--steps", "2", "--set", "particles=100000"]) == 0
     assert capsys.readouterr().err.count("compiling the simulation kernels") == 1
