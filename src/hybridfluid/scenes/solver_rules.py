@@ -1,0 +1,89 @@
+"""What a scene assumes of its solver, in one place: the smoothing length a scene gets and
+the range it must lie in, the kernel the particle mass is summed with, the neighbour grids
+and boundary particles the memory estimate counts, and the geometry (obstacles, periodic
+axes) that needs the accurate solver.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from ..grid import make_grid
+from .model import Scene, SceneError
+
+H_OVER_SPACING = (1.2, 5.0)
+"""The smoothing lengths that work, in particle spacings (below, a particle has almost no
+neighbours; above, the neighbour count and the cost explode): checked by ``resolve`` before the
+lattice sums, whose lattice grows as (h / spacing)^3, and by ``Simulation.set_params`` for a
+live change (:func:`h_over_spacing_problem`)."""
+
+
+def smoothing_length_per_spacing(solver: str) -> float:
+    """The smoothing length a scene gets where it sets none, in particle spacings: 3 for the
+    accurate solver, 2 for the others."""
+    return 3.0 if solver == "accurate" else 2.0
+
+
+def h_over_spacing_problem(h: float, s: float, margin: float = 1.0) -> str | None:
+    """What is wrong with a smoothing length ``h`` at particle spacing ``s`` (outside
+    H_OVER_SPACING, widened by ``margin``), or None: the one check of the loader (before a
+    lattice sum of (2 h/s + 1)^3 points is built) and of ``Simulation.set_params``."""
+    lo, hi = H_OVER_SPACING
+    ratio = h / s
+    if lo / margin <= ratio <= hi * margin:
+        return None
+    return (
+        f"smoothing_length = {h:.4g} m is {ratio:.3g} x the particle spacing {s:.4g} m; it "
+        f"must be {lo:g} to {hi:g} x the spacing ({lo * s:.4g} to {hi * s:.4g} m)"
+    )
+
+
+def _check_h_over_spacing(where: str, h: float, s: float, margin: float = 1.0) -> None:
+    problem = h_over_spacing_problem(h, s, margin)
+    if problem is not None:
+        raise SceneError(f"{where}: {problem}")
+
+
+def _check_geometry(scene: Scene, params: dict[str, Any]) -> None:
+    """Obstacles and periodic axes need the accurate solver's boundary particles."""
+    wants = []
+    if scene.obstacles:
+        wants.append("obstacles")
+    if any(scene.periodic):
+        wants.append("periodic axes")
+    if not wants:
+        return
+    what = " and ".join(wants)
+    if params["solver"] != "accurate":
+        raise SceneError(
+            f"scene {scene.name!r} has {what}: they need solver = 'accurate' (boundary "
+            f"particles), not {params['solver']!r}"
+        )
+    if scene.obstacles and params["boundary"] != "particles":
+        raise SceneError(
+            f"scene {scene.name!r} has obstacles: they need boundary = 'particles', not "
+            f"{params['boundary']!r}"
+        )
+
+
+def density_kernel(solver: str) -> str:
+    """The kernel a solver sums density with, as :func:`~hybridfluid.kernels.lattice_kernel_sum`
+    names it: 'wendland' for the accurate solver, 'poly6' (the deck's) for the others."""
+    return "wendland" if solver == "accurate" else "poly6"
+
+
+def uses_boundary_particles(params: dict[str, Any]) -> bool:
+    """Whether a scene with these parameter values has boundary particles: solver
+    'accurate' with boundary 'particles'."""
+    return params["solver"] == "accurate" and params["boundary"] == "particles"
+
+
+def grid_cells(solver: str, lo: np.ndarray, hi: np.ndarray, h: float) -> int:
+    """The cells of the neighbour grids a solver builds over the box ``lo``..``hi``: for the
+    accurate solver cells h/2 wide reaching h beyond the walls, for fluid and boundary
+    particles each; for the others one grid of cells h wide."""
+    if solver == "accurate":
+        return 2 * make_grid(lo - h, hi + h, 0.5 * h).n_cells
+    return make_grid(lo, hi, h).n_cells
