@@ -11,10 +11,12 @@ import numpy as np
 import pytest
 
 import hybridfluid as hf
-from hybridfluid.backends import numba_accurate, resolve_backend
+from hybridfluid.backends import resolve_backend
 from hybridfluid.kernels import grad_w_wendland, lattice_kernel_sum, w_wendland
 from hybridfluid.params import ParamError
 from hybridfluid.scenes import SceneError, builtin_scene_names, resolve, scene_from_dict
+from hybridfluid.solver.accurate import numba as numba_accurate
+from hybridfluid.solver.accurate.consts import Domain, Integration
 
 
 def box_scene(
@@ -257,10 +259,10 @@ def test_the_guard_puts_a_fast_particle_back_out_of_an_obstacle():
     vel = np.array([[80.0, 0.0], [0.0, 0.0], [0.0, 80.0]])
     boxes = np.array([[0.45, 0.45, 0.45, 0.55, 0.55, 0.55]])
     spheres = np.array([[0.3, 0.3, 0.32, 0.05]])
-    _, bad, guarded = numba_accurate.integrate(
-        pos, vel, np.zeros((3, 2)), 1e-3, np.zeros(3), np.ones(3), np.zeros(3, np.bool_),
-        0.0, 0.0, 0.0, boxes, spheres, 1e-9, 1e12,
-    )  # fmt: skip
+    lo, hi = np.zeros(3), np.ones(3)
+    dom = Domain(lo, hi, hi - lo, np.zeros(3, np.bool_), boxes, spheres)
+    walls = Integration(reach=0.0, k_wall=0.0, damp=0.0, margin=1e-9, limit2=1e12)
+    _, bad, guarded = numba_accurate.integrate(pos, vel, np.zeros((3, 2)), 1e-3, dom, walls)
     assert (bad, guarded) == (0, 2)
     assert pos[:, 0] == pytest.approx([0.45, 0.5, 0.5], abs=1e-8)
     assert vel[:, 0].tolist() == [0.0, 0.0, 0.0]
@@ -276,10 +278,10 @@ def test_the_guard_never_puts_a_particle_out_of_the_domain():
     vel = np.zeros((3, 2))
     boxes = np.array([[0.4, 0.0, 0.4, 0.6, 0.2, 0.6]])  # on the floor, y 0..0.2
     spheres = np.array([[0.3, 0.02, 0.3, 0.05]])  # centre 2 cm above the floor
-    _, bad, guarded = numba_accurate.integrate(
-        pos, vel, np.zeros((3, 2)), 1e-6, np.zeros(3), np.ones(3), np.zeros(3, np.bool_),
-        0.0, 0.0, 0.0, boxes, spheres, 1e-9, 1e12,
-    )  # fmt: skip
+    lo, hi = np.zeros(3), np.ones(3)
+    dom = Domain(lo, hi, hi - lo, np.zeros(3, np.bool_), boxes, spheres)
+    walls = Integration(reach=0.0, k_wall=0.0, damp=0.0, margin=1e-9, limit2=1e12)
+    _, bad, guarded = numba_accurate.integrate(pos, vel, np.zeros((3, 2)), 1e-6, dom, walls)
     assert (bad, guarded) == (0, 2)
     assert np.all(pos >= 0.0) and np.all(pos <= 1.0)
     assert pos[0, 0] == pytest.approx(0.4, abs=1e-8)  # out through the nearest side face

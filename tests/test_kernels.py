@@ -10,7 +10,8 @@ from scipy import integrate
 
 from conftest import binned_backend
 from hybridfluid import kernels as K  # noqa: N812 (K for kernel, as in the papers)
-from hybridfluid.backends import numba_kernels as nk
+from hybridfluid.solver.wcsph import consts as nk
+from hybridfluid.solver.wcsph.numba import Stages as WCSPHStages
 
 H = 0.1
 SCALAR_KERNELS = [K.w_poly6, K.w_spiky, K.w_viscosity]
@@ -94,7 +95,9 @@ def test_compiled_density_equals_reference_kernel(rng):
     x, v, h, lo, hi = _random_fluid(rng)
     m = 0.002
     b, _ = binned_backend(x, v, h, lo, hi)
-    b.density(nk.DensityConsts(inv_h2=1 / h**2, m_poly6=m * K.poly6_coefficient(h) * h**6))
+    WCSPHStages(b).density(
+        nk.DensityConsts(inv_h2=1 / h**2, m_poly6=m * K.poly6_coefficient(h) * h**6)
+    )
     xs = b.cur.pos.T
     r = np.linalg.norm(xs[:, None] - xs[None, :], axis=-1)
     ref = m * K.w_poly6(r, h).sum(axis=1)
@@ -106,7 +109,9 @@ def test_compiled_forces_equal_reference_formula(rng):
     x, v, h, lo, hi = _random_fluid(rng)
     m, mu, g = 0.002, 0.3, (0.0, -9.81, 0.5)
     b, _ = binned_backend(x, v, h, lo, hi)
-    b.density(nk.DensityConsts(inv_h2=1 / h**2, m_poly6=m * K.poly6_coefficient(h) * h**6))
+    WCSPHStages(b).density(
+        nk.DensityConsts(inv_h2=1 / h**2, m_poly6=m * K.poly6_coefficient(h) * h**6)
+    )
     b.pressure("tait", float(b.rho.mean()), 5000.0, False)  # pressures of both signs
     c = nk.ForceConsts(
         inv_h2=1 / h**2,
@@ -117,7 +122,7 @@ def test_compiled_forces_equal_reference_formula(rng):
         gy=g[1],
         gz=g[2],
     )
-    b.forces(c)
+    WCSPHStages(b).forces(c)
     xs, vs, rho, p = b.cur.pos.T, b.cur.vel.T, b.rho, b.p
     x_ij = xs[:, None, :] - xs[None, :, :]
     grad = K.grad_w_spiky(x_ij, h)

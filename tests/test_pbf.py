@@ -16,12 +16,13 @@ import pytest
 import hybridfluid as hf
 from conftest import binned_backend
 from hybridfluid import ParamError
-from hybridfluid.backends import numba_pbf, numba_walls
 from hybridfluid.kernels import grad_w_spiky, w_poly6
 from hybridfluid.params import PARAM_SPECS, FluidParams, spec_dicts
 from hybridfluid.scenes import scene_from_dict
 from hybridfluid.solver import PBF, SOLVERS, PBFLimits
 from hybridfluid.solver.pbf import MAX_MOVE, full_neighbourhood_gradient2
+from hybridfluid.solver.pbf import numba as numba_pbf
+from hybridfluid.walls import wall_record
 
 G = 9.81
 
@@ -118,15 +119,11 @@ def test_lambda_and_delta_p_match_a_brute_force(rng):
     b, _ = binned_backend(x, np.zeros_like(x), h, lo, hi)
     c = PBF(b, params)._constants(params, lo, hi, spacing)
     pos = b.cur.pos.copy()  # sorted
-    F, G_ = numba_walls.wall_tables(round(spacing / h, 6))
+    walls = wall_record(lo, hi, h, spacing)
     rho, inv_rho, lam, lam_sum = (np.zeros(n) for _ in range(4))
-    numba_pbf.pbf_lambda(
-        pos, b.start, b.cell, b.grid, c, lo, hi, 1 / h, F, G_, rho, inv_rho, lam, lam_sum, True
-    )
+    numba_pbf.pbf_lambda(pos, b.start, b.cell, b.grid, c, walls, rho, inv_rho, lam, lam_sum, True)
     out = np.zeros_like(pos)
-    numba_pbf.pbf_delta(
-        pos, lam, b.start, b.cell, b.grid, c, lo, hi, 1 / h, F, G_, out, pos, pos, 1.0, False
-    )
+    numba_pbf.pbf_delta(pos, lam, b.start, b.cell, b.grid, c, walls, out, pos, pos, 1.0, False)
 
     m, rho0 = params.particle_mass, params.rest_density
     xs = pos.T
@@ -172,12 +169,10 @@ def test_vorticity_of_a_rigid_rotation_is_twice_its_rate():
     b, _ = binned_backend(x, v, h, lo, hi)
     c = PBF(b, params)._constants(params, lo, hi, spacing)
     n = len(x)
-    F, G_ = numba_walls.wall_tables(round(spacing / h, 6))
+    walls = wall_record(lo, hi, h, spacing)
     rho, inv_rho, lam, lam_sum, rho_out, w_mag = (np.zeros(n) for _ in range(6))
     pos = b.cur.pos
-    numba_pbf.pbf_lambda(
-        pos, b.start, b.cell, b.grid, c, lo, hi, 1 / h, F, G_, rho, inv_rho, lam, lam_sum, True
-    )
+    numba_pbf.pbf_lambda(pos, b.start, b.cell, b.grid, c, walls, rho, inv_rho, lam, lam_sum, True)
     vel_out, w = np.zeros_like(pos), np.zeros_like(pos)
     numba_pbf.pbf_xsph(
         pos,
@@ -188,11 +183,7 @@ def test_vorticity_of_a_rigid_rotation_is_twice_its_rate():
         b.grid,
         c,
         0.05,
-        lo,
-        hi,
-        1 / h,
-        F,
-        G_,
+        walls,
         True,
         vel_out,
         rho_out,

@@ -10,9 +10,10 @@ import pytest
 import hybridfluid as hf
 from conftest import binned_backend
 from hybridfluid import ParamError
-from hybridfluid.backends import numba_kernels as nk
 from hybridfluid.kernels import poly6_coefficient, spiky_gradient_coefficient
 from hybridfluid.kernels import viscosity_laplacian_coefficient as visc_coef
+from hybridfluid.solver.wcsph import consts as nk
+from hybridfluid.solver.wcsph.numba import Stages as WCSPHStages
 
 
 def small(name="dam_break", n=3000, **kw):
@@ -25,7 +26,9 @@ def test_pair_forces_sum_to_zero_without_walls(rng):
     x = rng.uniform(0.1, 0.4, (n, 3))
     v = rng.normal(0, 1.0, (n, 3))
     b, _ = binned_backend(x, v, h, (0, 0, 0), (0.5, 0.5, 0.5))
-    b.density(nk.DensityConsts(inv_h2=1 / h**2, m_poly6=m * poly6_coefficient(h) * h**6))
+    WCSPHStages(b).density(
+        nk.DensityConsts(inv_h2=1 / h**2, m_poly6=m * poly6_coefficient(h) * h**6)
+    )
     b.pressure("ideal", 1000.0, 50.0, False)
     c = nk.ForceConsts(
         inv_h2=1 / h**2,
@@ -36,7 +39,7 @@ def test_pair_forces_sum_to_zero_without_walls(rng):
         gy=0.0,
         gz=0.0,
     )
-    b.forces(c)
+    WCSPHStages(b).forces(c)
     total = (m * b.acc).sum(axis=1)
     scale = (m * np.abs(b.acc)).sum()
     assert scale > 0

@@ -81,6 +81,9 @@ class Twins:
         self.st_w = self.wb.adopt_state(st.copy())
         self.nb.begin(self.st_n)
         self.wb.begin(self.st_w)
+        cls = {"wcsph": WCSPH, "pbf": PBF}[solver]
+        self.sn = cls(self.nb, self.params).stages  # the method's kernels on each backend
+        self.sw = cls(self.wb, self.params).stages
 
     def ids(self) -> tuple[np.ndarray, np.ndarray]:
         return self.nb.cur.ids, self.wb.cur.ids.numpy()
@@ -132,13 +135,13 @@ def test_wcsph_stages_match_numba(rng):
         b.bin(h, lo, hi)
     ids_n, ids_w = t.ids()
     np.testing.assert_array_equal(ids_n, ids_w)  # the same sort, slot for slot
-    for b in (t.nb, t.wb):
-        b.density(dens)
+    for st in (t.sn, t.sw):
+        st.density(dens)
     close_rel(*t.scalar(t.nb.rho, t.wb.rho), 1e-5)
     rho = t.scalar(t.nb.rho, t.wb.rho)[0]
     assert rho.max() > 3 * p.rest_density  # the clump: the test covers strong compression
-    for b in (t.nb, t.wb):
-        b.wall_density(lo, hi, h, p.rest_density, t.spacing)
+    for st in (t.sn, t.sw):
+        st.wall_density(lo, hi, h, p.rest_density, t.spacing)
     close_rel(*t.scalar(t.nb.rho, t.wb.rho), 1e-5)
     close_rel(*t.scalar(t.nb.inv_rho, t.wb.inv_rho), 1e-5)
     for eos, clamp in (("ideal", True), ("tait", False)):
@@ -149,20 +152,20 @@ def test_wcsph_stages_match_numba(rng):
         close_to_max(*t.scalar(t.nb.p_rho2, t.wb.p_rho2), 1e-5)
     # viscosity alone (no pressure; the clump's pressure forces would dwarf it), then all
     for k in (0.0, stiffness):
-        for b in (t.nb, t.wb):
+        for b, st in ((t.nb, t.sn), (t.wb, t.sw)):
             b.pressure("ideal" if k == 0.0 else "tait", p.rest_density, k, False)
-            b.forces(force)
+            st.forces(force)
         acc_n, acc_w = t.vec("acc")
         g = np.asarray(p.gravity)
         assert np.abs(acc_n - g).max() > 1.0  # m/s^2: there is something to compare
         close_to_max(acc_n - g, acc_w - g, 1e-5)
-    for b in (t.nb, t.wb):
-        b.wall_pressure(lo, hi, h, p.rest_density, t.spacing)
+    for st in (t.sn, t.sw):
+        st.wall_pressure(lo, hi, h, p.rest_density, t.spacing)
     close_to_max(*t.vec("acc"), 1e-5)
     a2n, a2w = t.nb.max_accel2(), t.wb.max_accel2()
     assert a2w == pytest.approx(a2n, rel=1e-5)
     dt = 1e-5
-    (v2n, bad_n), (v2w, bad_w) = (b.integrate(dt, walls, p.max_speed) for b in (t.nb, t.wb))
+    (v2n, bad_n), (v2w, bad_w) = (st.integrate(dt, walls, p.max_speed) for st in (t.sn, t.sw))
     assert bad_w == bad_n > 0  # the clump's particles shoot off past max_speed: counted alike
     assert v2w == pytest.approx(v2n, rel=1e-5)
     close_to_max(*t.vec("vel"), 1e-5)
@@ -184,14 +187,14 @@ def test_pbf_stages_match_numba(rng):
     p, lo, hi, h, sp = t.params, t.lo, t.hi, t.h, t.spacing
     c = PBF(t.nb, p)._constants(p, lo, hi, sp)
     dt = p.time_step
-    for b in (t.nb, t.wb):
-        b.pbf_predict_bin(dt, c, h, lo, hi)
+    for st in (t.sn, t.sw):
+        st.predict_bin(dt, c, h, lo, hi)
     np.testing.assert_array_equal(*t.ids())
     close_to_max(*t.vec("pos"), 1e-7)
-    for b in (t.nb, t.wb):
-        b.pbf_project(c, 1, dt, lo, hi, h, sp)
+    for st in (t.sn, t.sw):
+        st.project(c, 1, dt, lo, hi, h, sp)
     close_rel(*t.scalar(t.nb.rho, t.wb.rho), 1e-5)
-    lam_n, lam_w = t.scalar(t.nb._pbf.lam, t.wb._pbf.lam)
+    lam_n, lam_w = t.scalar(t.sn.w.lam, t.sw.w.lam)
     assert (lam_n < 0).sum() > 50  # many compressed particles
     # lambda ~ -C_i / S with C_i = rho_i/rho0 - 1: where C_i is small its float32 rounding
     # (rho to 1e-7) dominates, so the tolerance is 1e-5 of lambda plus the lambda of a
@@ -201,25 +204,25 @@ def test_pbf_stages_match_numba(rng):
     unit = np.median(np.abs(lam_n[con > 1e-3]) / con[con > 1e-3])  # lambda per unit C
     close_lambda(lam_n, lam_w, 3e-7 * unit)
     # the clump's corrections hit the max_move cap: the cap is part of what is compared
-    xs_n, xs_w = t.scalar(t.nb._pbf.xs.T, t.wb._pbf.xs)
+    xs_n, xs_w = t.scalar(t.sn.w.xs.T, t.sw.w.xs)
     x0_n = t.vec("pos")[0]
     moved = np.linalg.norm(xs_n - x0_n, axis=1)
     assert moved.max() > 0.45 * h
     assert np.abs(xs_n - xs_w).max() < 1e-6  # m
     close_to_max(*t.vec("vel"), 1e-5)  # v = (x* - x) / dt
-    for b in (t.nb, t.wb):
-        b.pbf_project(c, 3, dt, lo, hi, h, sp)
-    close_lambda(*t.scalar(t.nb._pbf.lam_sum, t.wb._pbf.lam_sum), 3 * 3e-7 * unit)
+    for st in (t.sn, t.sw):
+        st.project(c, 3, dt, lo, hi, h, sp)
+    close_lambda(*t.scalar(t.sn.w.lam_sum, t.sw.w.lam_sum), 3 * 3e-7 * unit)
     close_to_max(*t.vec("vel"), 1e-5)
     for eps in (0.0, 0.05):  # XSPH alone, then with vorticity confinement
-        for b in (t.nb, t.wb):
-            b.pbf_velocity(c, 0.02, eps, dt, lo, hi, h, sp)
+        for st in (t.sn, t.sw):
+            st.velocity(c, 0.02, eps, dt, lo, hi, h, sp)
         close_to_max(*t.vec("vel"), 1e-5)
         close_rel(*t.scalar(t.nb.rho, t.wb.rho), 1e-5)
         if eps:
-            close_to_max(*t.scalar(t.nb._pbf.omega.T, t.wb._pbf.omega), 1e-4)
-    for b in (t.nb, t.wb):
-        b.pbf_pressure(p.rest_density, dt)
+            close_to_max(*t.scalar(t.sn.w.omega.T, t.sw.w.omega), 1e-4)
+    for st in (t.sn, t.sw):
+        st.pressure(p.rest_density, dt)
     close_to_max(*t.scalar(t.nb.p, t.wb.p), 1e-4)
     (v2n, bad_n), (v2w, bad_w) = (b.speed_check(p.max_speed) for b in (t.nb, t.wb))
     assert bad_n == bad_w == 0
@@ -242,7 +245,7 @@ def test_blow_up_counts_match_numba(rng):
     walls = WCSPH(t.nb)._constants(t.params, t.lo, t.hi)[2]
     t.nb.acc[...] = 0.0
     t.wb.acc.zero_()
-    counts = [b.integrate(1e-5, walls, t.params.max_speed)[1] for b in (t.nb, t.wb)]
+    counts = [st.integrate(1e-5, walls, t.params.max_speed)[1] for st in (t.sn, t.sw)]
     assert counts == [3, 3]
 
 
@@ -467,7 +470,9 @@ def test_on_cuda_the_same_checks_pass(monkeypatch, rng):
 def test_kernels_compile_for_the_h100(tmp_path):
     """The CUDA code of every kernel, compiled ahead of time for sm_90 by Warp's NVRTC (no
     GPU needed): a kernel that only the CPU device compiles is caught here, on any CI."""
-    from hybridfluid.backends import warp_kernels, warp_pbf
+    from hybridfluid.backends import warp_kernels
+    from hybridfluid.solver.pbf import warp as warp_pbf
+    from hybridfluid.solver.wcsph import warp as warp_wcsph
 
     try:
         from warp._src.context import runtime  # Warp's own record of what NVRTC targets
@@ -477,6 +482,6 @@ def test_kernels_compile_for_the_h100(tmp_path):
         archs = set()
     if 90 not in archs:
         pytest.skip("this Warp build cannot compile CUDA code without a driver (no NVRTC)")
-    for module in (warp_kernels, warp_pbf):
+    for module in (warp_kernels, warp_wcsph, warp_pbf):
         paths = wp.compile_aot_module(module, arch=90, module_dir=tmp_path)
         assert paths and all(p.exists() and p.stat().st_size > 10_000 for p in paths)

@@ -20,6 +20,7 @@ from typing import Any
 
 __all__ = [
     "FluidParams",
+    "add_choice",
     "ParamError",
     "ParamSpec",
     "PARAM_SPECS",
@@ -495,6 +496,14 @@ class FluidParams:
 PARAM_SPECS: dict[str, ParamSpec] = {
     f.name: ParamSpec(name=f.name, **f.metadata["spec"]) for f in dataclasses.fields(FluidParams)
 }
+
+
+def add_choice(name: str, value: str) -> None:
+    """Accept ``value`` for the choice parameter ``name`` from now on (a solver registered
+    by :func:`hybridfluid.solver.register` becomes a choice of ``solver``)."""
+    spec = PARAM_SPECS[name]
+    if value not in spec.choices:
+        PARAM_SPECS[name] = dataclasses.replace(spec, choices=(*spec.choices, value))
 
 
 def unknown_key_message(key: str, known: list[str] | tuple[str, ...], where: str) -> str:

@@ -16,9 +16,8 @@ import numpy as np
 from .backends import make_backend
 from .kernels import lattice_kernel_sum
 from .params import PARAM_SPECS, FluidParams, ParamError, unknown_key_message
-from .scenes import Scene, density_kernel, h_over_spacing_problem, load_scene, resolve
-from .solver import SOLVERS, Geometry, PBFLimits, StepLimits, pbf_step_limits
-from .solver.timestep import sound_speed
+from .scenes import Scene, h_over_spacing_problem, load_scene, resolve
+from .solver import Geometry, PBFLimits, StepLimits, solver_class
 from .state import ParticleState
 
 __all__ = ["BlowUpError", "Simulation"]
@@ -31,17 +30,6 @@ of a hovering pointer, the page's 60 pushes a second."""
 # (a stiff WCSPH fluid explodes; PBF's projections move particles by ~h per pass, at speeds
 # h/dt); rest_density and particle_mass must change together.
 LATTICE_DENSITY_RATIO = (1.0 / 3.0, 3.0)
-# PBF's largest Mach number: a Jacobi projection carries a correction about one
-# neighbourhood (h) per pass, so the fluid behaves as if its sound speed were
-# pbf_iterations h / dt. A flow near that speed compresses without bound: measured in the
-# dam break at 1/120 s (h = 0.031 m, free fall across the box ~6 m/s), 1 projection
-# (Mach 1.6) ran away, 2 (0.8) and more held (see _check_combination).
-PBF_MAX_MACH = 1.0
-# PBF's artificial pressure s_corr at one particle spacing, as the constraint error whose
-# lambda it equals: above this it is a repulsion between all nearest neighbours rather than
-# a short-range guard (the defaults: 0.005; scorr_k 0.5, scorr_dq 0.45, scorr_n 5 gave 0.19
-# and particles at 115 m/s in a dam break).
-PBF_MAX_SCORR_AT_SPACING = 0.05
 # max_speed must leave this much room above the free fall across the box (and twice the top
 # speed now): the blow-up detector stops a run that reaches it.
 MAX_SPEED_OVER_FREE_FALL = 10.0
@@ -128,7 +116,7 @@ class Simulation:
         ``writable`` (handed out, or about to be written) makes the host copy the master
         until the next step, which uploads it."""
         b = self._backend
-        if getattr(b, "resident", False):
+        if b.resident:
             b.download(self._state)
             if writable:
                 b.host_changed()
@@ -160,7 +148,7 @@ class Simulation:
         guard put a particle back, the boundary particles' pressure having let it reach a
         wall or enter an obstacle (a count of particle-steps; the guarantee behind "no
         leaks"). None for the other solvers."""
-        return getattr(self._solver, "guarded", None)
+        return self._solver.guarded
 
     @property
     def derived(self) -> dict[str, Any]:
@@ -189,12 +177,13 @@ class Simulation:
             self._lo = np.array(self.scene.domain_lo, dtype=np.float64)
             self._hi = np.array(self.scene.domain_hi, dtype=np.float64)
             self._backend = make_backend(self.backend_name, self._state.n, dtype)
-            if getattr(self._backend, "resident", False):  # its host mirror (pinned on CUDA)
+            if self._backend.resident:  # its host mirror (pinned on CUDA)
                 self._state = self._backend.adopt_state(self._state)
             geometry = Geometry(
                 r.boundary, self.scene.obstacles, self.scene.periodic, domain=(self._lo, self._hi)
             )
-            self._solver = SOLVERS[self._params.solver](self._backend, self._params, geometry)
+            cls = solver_class(self._params.solver)
+            self._solver = cls(self._backend, self._params, geometry)
             self._time = 0.0
             self._steps = 0
             self._limits: StepLimits | PBFLimits | None = None
@@ -265,9 +254,7 @@ class Simulation:
             vel = self._host_state(writable=False).vel.astype(np.float64)
             vmax = float(np.sqrt((vel * vel).sum(axis=0).max()))
             _check_combination(new, self.spacing, self._box_diagonal, vmax)
-            check = getattr(self._solver, "check_params", None)
-            if check is not None:
-                check(new)
+            self._solver.check_params(new)
             for name in live:
                 old = getattr(self._params, name)
                 if getattr(new, name) != old:
@@ -434,9 +421,8 @@ class Simulation:
         return len(pi) / n
 
     def _blow_up(self, res, step: int, time: float) -> BlowUpError:
-        cause = _likely_cause(
-            self._params, res.dt, self._limits or res.limits, self._changes, time, self.spacing
-        )
+        recent = _recent_change(self._changes, time)
+        cause = self._solver.likely_cause(self._params, res.dt, self._limits or res.limits, recent)
         kind = "a particle's speed became NaN/inf or passed max_speed"
         msg = (
             f"simulation blew up at step {step}, t = {time:.4g} s ({res.bad} particle(s): "
@@ -455,8 +441,9 @@ def _check_combination(
     problem = h_over_spacing_problem(h, spacing)
     if problem is not None:
         raise ParamError(problem)
-    kernel = density_kernel(params.solver)
-    fit = params.particle_mass * lattice_kernel_sum(spacing, h, kernel)  # the lattice's density
+    solver = solver_class(params.solver)
+    # the lattice's density
+    fit = params.particle_mass * lattice_kernel_sum(spacing, h, solver.density_kernel)
     packed = fit / params.rest_density
     lo, hi = LATTICE_DENSITY_RATIO
     if not lo <= packed <= hi:
@@ -479,75 +466,7 @@ def _check_combination(
             f"({vmax:.3g} m/s); the run would stop as a blow-up. Raise max_speed (or lower "
             f"gravity)"
         )
-    if params.solver == "pbf":
-        w_dq = (1.0 - params.scorr_dq**2) ** 3
-        w_s = max(1.0 - (spacing / h) ** 2, 0.0) ** 3
-        s_corr = params.scorr_k * (w_s / w_dq) ** params.scorr_n
-        if s_corr > PBF_MAX_SCORR_AT_SPACING:
-            raise ParamError(
-                f"scorr_k = {params.scorr_k:g}, scorr_n = {params.scorr_n}, scorr_dq = "
-                f"{params.scorr_dq:g}: the artificial pressure s_corr at one particle spacing "
-                f"is the lambda of a {100 * s_corr:.3g} % constraint error (at most "
-                f"{100 * PBF_MAX_SCORR_AT_SPACING:g} %): a repulsion between all neighbours, "
-                f"not a guard against clumping; lower scorr_k or scorr_dq, or raise scorr_n"
-            )
-        limits = pbf_step_limits(params, 0.0)
-        c_eff = params.pbf_iterations * h / limits.dt
-        mach = v_fall / c_eff
-        if mach > PBF_MAX_MACH:
-            need = math.ceil(v_fall * limits.dt / (PBF_MAX_MACH * h))
-            dt_max = PBF_MAX_MACH * params.pbf_iterations * h / v_fall
-            raise ParamError(
-                f"pbf_iterations = {params.pbf_iterations} at time_step = "
-                f"{params.time_step:.3g} s (dt = {limits.dt:.3g} s) cannot hold this fluid: the "
-                f"projections carry corrections at {c_eff:.3g} m/s (pbf_iterations x h / dt), "
-                f"the free fall across the box reaches {v_fall:.3g} m/s (Mach {mach:.2f} > "
-                f"{PBF_MAX_MACH:g}); use pbf_iterations >= {need} or time_step <= "
-                f"{dt_max:.3g} s"
-            )
-
-
-def _likely_cause(
-    params: FluidParams,
-    dt: float,
-    limits: StepLimits | PBFLimits,
-    changes: list[tuple[float, str, Any, Any]],
-    time: float,
-    spacing: float,
-) -> str:
-    """Name what most likely made the step unstable."""
-    if isinstance(limits, PBFLimits):
-        return _likely_cause_pbf(params, dt, changes, time)
-    reasons = []
-    cfl = params.cfl_number
-    c = sound_speed(params)
-    stiff_name = "sound_speed" if params.eos == "tait" else "gas_constant"
-    ratios = {
-        "acoustic": dt / (limits.acoustic / cfl),
-        "viscous": dt / (limits.viscous / cfl),
-        "wall": dt / (limits.wall / cfl),
-    }
-    worst = max(ratios, key=ratios.get)
-    if ratios[worst] > 1.0:
-        advice = {
-            "acoustic": f"time step too large for the fluid's stiffness (c = {c:.3g} m/s): "
-            f"lower time_step or {stiff_name}",
-            "viscous": "viscosity too high for the time step: lower viscosity or time_step",
-            "wall": "wall_stiffness too high for the time step: lower wall_stiffness or time_step",
-        }[worst]
-        mode = "" if params.time_stepping == "cfl" else ", or use time_stepping = 'cfl'"
-        reasons.append(
-            f"{advice}{mode} (dt = {dt:.3g} s is {ratios[worst]:.1f} x the {worst} limit)"
-        )
-    reasons.extend(_recent_change(changes, time))
-    if cfl > 0.6:
-        reasons.append(f"cfl_number = {cfl:g} is high: try 0.4 or less")
-    if not reasons:
-        reasons.append(
-            f"{stiff_name} too high or time step too large for this flow: lower cfl_number "
-            f"(now {cfl:g}) or time_step"
-        )
-    return "; ".join(reasons)
+    solver.check_scene(params, spacing, v_fall)
 
 
 def _recent_change(changes: list[tuple[float, str, Any, Any]], time: float) -> list[str]:
@@ -557,17 +476,3 @@ def _recent_change(changes: list[tuple[float, str, Any, Any]], time: float) -> l
         return []
     t, name, old, new = recent[-1]
     return [f"{name} changed from {old!r} to {new!r} at t = {t:.3g} s"]
-
-
-def _likely_cause_pbf(
-    params: FluidParams, dt: float, changes: list[tuple[float, str, Any, Any]], time: float
-) -> str:
-    """What most likely made a PBF step unstable: the projection has no sound speed to
-    outrun, so a recent parameter change or a particle pushed past max_speed."""
-    reasons = _recent_change(changes, time)
-    reasons.append(
-        f"a particle was moved faster than max_speed = {params.max_speed:.3g} m/s in one step "
-        f"(dt = {dt:.3g} s): lower time_step or cfl_number (now {params.cfl_number:g}), raise "
-        f"pbf_relaxation (now {params.pbf_relaxation:g}) or max_speed"
-    )
-    return "; ".join(reasons)

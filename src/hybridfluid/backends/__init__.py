@@ -1,7 +1,7 @@
-"""Compute backends, chosen by name. Each provides the same stages (WCSPH: ``begin, bin,
-density, wall_density, pressure, forces, wall_pressure, max_accel2, integrate, finish,
-abandon, max_speed2``; PBF: ``pbf_predict_bin, pbf_project, pbf_velocity, pbf_pressure,
-speed_check``; ``pointer_hit``, ``pointer_push``, ``f``, ``name``) over its own buffers.
+"""Compute backends, chosen by name. Each provides the services of :class:`.base.Backend`
+(the sorted buffers, binning, equations of state, reductions, write-back, pointer forcing)
+over its own memory; each method's kernels for it live in the method's folder
+(``solver/<method>/<backend>.py``).
 
 - ``numba``: the CPU backend (the default of the library).
 - ``warp``: NVIDIA Warp, on a CUDA GPU if there is one, else on Warp's CPU device (for tests).
@@ -77,10 +77,13 @@ def cuda_device_present() -> bool:
 def resolve_backend(name: str, *, precision: str | None = None, solver: str | None = None) -> str:
     """A backend name from a requested one: ``"auto"`` is ``"warp"`` where Warp is
     installed and a CUDA device is present, else ``"numba"`` (also for ``precision="f64"``,
-    which the warp backend does not run, and for ``solver="accurate"``, which runs on numba
-    only); the others are returned as they are (ValueError for an unknown name)."""
+    which the warp backend does not run, and for a ``solver`` without Warp kernels, such as
+    'accurate'); the others are returned as they are (ValueError for an unknown name)."""
     if name == "auto":
-        if precision == "f64" or solver == "accurate":
+        from ..solver import SOLVERS  # the solvers name the backends they have kernels for
+
+        cls = SOLVERS.get(solver) if solver is not None else None
+        if precision == "f64" or (cls is not None and "warp" not in cls.backends):
             return "numba"
         return "warp" if warp_installed() and cuda_device_present() else "numba"
     if name not in BACKENDS:

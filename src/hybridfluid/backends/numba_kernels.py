@@ -1,4 +1,6 @@
-"""The CPU backend's kernels: each stage of the step as a Numba kernel.
+"""The Numba backend's shared kernels: the gather and scatter of the sorted buffers, the
+neighbour windows that every method's loops slide along, the equations of state and the
+reductions. Each method's own kernels live in its folder (``solver/<method>/numba.py``).
 
 All kernels are ``cache=True`` (compiled once per precision, then loaded from disk),
 ``nogil=True`` (the viewer steps the simulation in a thread) and, where the work is per
@@ -38,75 +40,26 @@ in the same order whichever thread computes them.
 
 from __future__ import annotations
 
-from typing import NamedTuple
-
 import numpy as np
 from numba import njit, prange
 
 from ..grid import counting_sort
 
 __all__ = [
-    "DensityConsts",
-    "ForceConsts",
-    "WallConsts",
-    "density_summation",
-    "forces",
+    "FASTMATH",
+    "N_BLOCKS",
+    "WINDOW_CAP",
+    "WINDOW_PAD",
+    "counting_sort",
     "gather",
-    "integrate",
     "max_norm2",
-    "pointer_push",
-    "pointer_hit",
     "pressure_ideal",
     "pressure_tait",
     "scatter_back",
-    "counting_sort",
+    "speed_check",
 ]
 
 FASTMATH = {"reassoc", "contract", "arcp", "nsz"}
-
-
-class DensityConsts(NamedTuple):
-    """``inv_h2`` = 1/h^2; ``m_poly6`` = particle mass x 315/(64 pi h^3), so that
-    m W_poly6(r) = m_poly6 (1 - r^2/h^2)^3."""
-
-    inv_h2: float
-    m_poly6: float
-
-
-class ForceConsts(NamedTuple):
-    """Constants of the force loop (all in the state's float type). With s = r/h,
-    gradW_spiky = -45/(pi h^6) h^2 (1 - s)^2 x_ij/r and lapW_visc = 45/(pi h^6) h (1 - s)."""
-
-    inv_h2: float
-    r_min2: float
-    """Added to r^2/h^2 so that a particle's own term divides by no zero (its x_ij is 0)."""
-    m_spiky: float
-    """particle mass x 45/(pi h^6) x h (the other h of h^2 cancels against
-    x_ij/r = x_ij/(h s))."""
-    mu_m_visc: float
-    """viscosity x particle mass x 45/(pi h^6) x h."""
-    gx: float
-    gy: float
-    gz: float
-
-
-class WallConsts(NamedTuple):
-    """Box walls: low and high corners, contact distance, penalty stiffness and damping."""
-
-    lo_x: float
-    lo_y: float
-    lo_z: float
-    hi_x: float
-    hi_y: float
-    hi_z: float
-    reach: float
-    """Contact distance (h/4): closer than this to a wall, the penalty force acts."""
-    stiffness: float
-    """1/s^2."""
-    damping: float
-    """1/s."""
-    margin: float
-    """Positions are clamped to [lo + margin, hi - margin]: no particle ever leaves the box."""
 
 
 @njit(cache=True, nogil=True, parallel=True)
@@ -317,60 +270,6 @@ def _grown(buf, boff, state):
     return out
 
 
-@njit(cache=True, nogil=True, fastmath=FASTMATH, error_model="numpy")
-def _density_window(b, w0, w1, xi, yi, zi, inv_h2):
-    """sum_j (1 - |x_i - x_j|^2 / h^2)_+^3 over window slots [w0, w1); rows of ``b``: x, y, z.
-    (The buffer is passed, not row views: views made by the caller for each particle are
-    reference-counted on every call, measured at 4 of the kernel's 10 ms at 100k.)"""
-    bx, by, bz = b[0], b[1], b[2]
-    zero = bx.dtype.type(0)
-    one = bx.dtype.type(1)
-    acc = zero
-    for j in range(np.uint64(w0), np.uint64(w1)):
-        x_ij = xi - bx[j]
-        y_ij = yi - by[j]
-        z_ij = zi - bz[j]
-        q = max(one - (x_ij * x_ij + y_ij * y_ij + z_ij * z_ij) * inv_h2, zero)
-        acc += q * q * q
-    return acc
-
-
-@njit(cache=True, nogil=True, parallel=True, fastmath=FASTMATH)
-def density_summation(pos, start, cell, g, c, rho, inv_rho):
-    """rho_i = sum_j m W_poly6(|x_i - x_j|, h), the particle's own term included
-    (Müller et al. 2003, eq. 3 with the poly6 kernel, eq. 20); also writes 1/rho_i."""
-    x = pos[0]
-    y = pos[1]
-    z = pos[2]
-    n = x.shape[0]
-    nx = g.nx
-    nxy = g.nx * g.ny
-    one = x.dtype.type(1)  # not `zero + 1`: an int literal promotes float32 to float64
-    far = x.dtype.type(1000) / np.sqrt(c.inv_h2)
-    n_blocks = N_BLOCKS
-    for blk in prange(n_blocks):
-        i = blk * n // n_blocks
-        i_hi = (blk + 1) * n // n_blocks
-        buf = np.empty((3, WINDOW_CAP), dtype=x.dtype)
-        boff = np.zeros(nx + 1, dtype=np.int64)
-        state = np.full(3, -1, dtype=np.int64)
-        while i < i_hi:
-            ci = cell[i]
-            i_end = min(np.int64(start[ci + 1]), i_hi)
-            while not _slide_window(
-                buf, boff, state, ci, nx, nxy, start, x[i] + far, x, y, z, x, y, z, x, x
-            ):
-                buf = _grown(buf, boff, state)
-            w0 = boff[ci % nx - 1]
-            w1 = w0 + (boff[ci % nx + 2] - w0 + WINDOW_PAD - 1) // WINDOW_PAD * WINDOW_PAD
-            for k in range(i, i_end):
-                s = _density_window(buf, w0, w1, x[k], y[k], z[k], c.inv_h2)
-                r = c.m_poly6 * s
-                rho[k] = r
-                inv_rho[k] = one / r
-            i = i_end
-
-
 @njit(cache=True, nogil=True, parallel=True, fastmath=FASTMATH)
 def pressure_ideal(rho, inv_rho, rest_density, k, clamp, p, p_rho2):
     """p = k (rho - rho0), the deck's ideal-gas equation of state; optionally clamped at 0.
@@ -402,183 +301,6 @@ def pressure_tait(rho, inv_rho, rest_density, B, clamp, p, p_rho2):
         p_rho2[i] = val * inv_rho[i] * inv_rho[i]
 
 
-@njit(cache=True, nogil=True, fastmath=FASTMATH, error_model="numpy")
-def _force_window(b, w0, w1, xi, yi, zi, vxi, vyi, vzi, pi, r_min2_m2, inv_h2):
-    """The pressure and viscosity sums of one particle over window slots [w0, w1); rows of
-    ``b``: x, y, z, vx, vy, vz, p/rho^2, 1/rho. Returns (sum sp x_ij, sum sv (v_j - v_i))."""
-    bx, by, bz, bvx, bvy, bvz, bp, bir = b[0], b[1], b[2], b[3], b[4], b[5], b[6], b[7]
-    zero = bx.dtype.type(0)
-    one = bx.dtype.type(1)
-    fpx = zero
-    fpy = zero
-    fpz = zero
-    fvx = zero
-    fvy = zero
-    fvz = zero
-    for j in range(np.uint64(w0), np.uint64(w1)):
-        x_ij = xi - bx[j]
-        y_ij = yi - by[j]
-        z_ij = zi - bz[j]
-        # r^2/h^2 + r_min2: the offset keeps the own term (x_ij = 0) finite; added inside the
-        # sum it fuses into an FMA, where a max() floor cost a vector op (measured 4 %)
-        s2 = (x_ij * x_ij + r_min2_m2 + y_ij * y_ij + z_ij * z_ij) * inv_h2
-        inv_s = one / np.sqrt(s2)  # float32: rsqrtps + one Newton step (fastmath 'arcp')
-        q = max(one - s2 * inv_s, zero)  # 1 - r/h, 0 outside the support
-        # pressure: -gradW_spiky_ij ~ (1 - r/h)^2 x_ij / (r/h)
-        sp = (pi + bp[j]) * q * q * inv_s
-        fpx += sp * x_ij
-        fpy += sp * y_ij
-        fpz += sp * z_ij
-        # viscosity: lapW_visc_ij ~ (1 - r/h)
-        sv = bir[j] * q
-        fvx += sv * (bvx[j] - vxi)
-        fvy += sv * (bvy[j] - vyi)
-        fvz += sv * (bvz[j] - vzi)
-    return fpx, fpy, fpz, fvx, fvy, fvz
-
-
-@njit(cache=True, nogil=True, parallel=True, fastmath=FASTMATH)
-def forces(pos, vel, inv_rho, p_rho2, start, cell, g, c, acc):
-    """Acceleration of each particle from pressure, viscosity and gravity:
-
-    a_i = -sum_j m (p_i/rho_i^2 + p_j/rho_j^2) gradW_spiky_ij        (Becker & Teschner 2007)
-          + mu/rho_i sum_j m (v_j - v_i)/rho_j lapW_visc_ij + g      (Müller et al. 2003)
-
-    Both sums are antisymmetric in (i, j) once multiplied by m_i, so pair forces cancel and
-    momentum is conserved. The pressure term is the symmetric p/rho^2 form rather than the
-    deck's m (p_i + p_j)/(2 rho_j): in a resting pool under gravity the latter was measured
-    to pump energy in (its velocity RMS grew from 0.1 to 0.6 m/s in 0.3 s, with or without
-    walls' help), the p/rho^2 form kept it bounded; it is also the form of the WCSPH paper
-    that the Tait equation comes from.
-    """
-    x = pos[0]
-    y = pos[1]
-    z = pos[2]
-    vx = vel[0]
-    vy = vel[1]
-    vz = vel[2]
-    n = x.shape[0]
-    nx = g.nx
-    nxy = g.nx * g.ny
-    far = x.dtype.type(1000) / np.sqrt(c.inv_h2)
-    r_min2_m2 = c.r_min2 / c.inv_h2  # the r^2/h^2 offset, in m^2
-    n_blocks = N_BLOCKS
-    for blk in prange(n_blocks):
-        i = blk * n // n_blocks
-        i_hi = (blk + 1) * n // n_blocks
-        buf = np.empty((8, WINDOW_CAP), dtype=x.dtype)
-        boff = np.zeros(nx + 1, dtype=np.int64)
-        state = np.full(3, -1, dtype=np.int64)
-        while i < i_hi:
-            ci = cell[i]
-            i_end = min(np.int64(start[ci + 1]), i_hi)
-            while not _slide_window(
-                buf,
-                boff,
-                state,
-                ci,
-                nx,
-                nxy,
-                start,
-                x[i] + far,
-                x,
-                y,
-                z,
-                vx,
-                vy,
-                vz,
-                p_rho2,
-                inv_rho,
-            ):
-                buf = _grown(buf, boff, state)
-            w0 = boff[ci % nx - 1]
-            w1 = w0 + (boff[ci % nx + 2] - w0 + WINDOW_PAD - 1) // WINDOW_PAD * WINDOW_PAD
-            for k in range(i, i_end):
-                fpx, fpy, fpz, fvx, fvy, fvz = _force_window(
-                    buf,
-                    w0,
-                    w1,
-                    x[k],
-                    pos[1, k],
-                    pos[2, k],
-                    vel[0, k],
-                    vel[1, k],
-                    vel[2, k],
-                    p_rho2[k],
-                    r_min2_m2,
-                    c.inv_h2,
-                )
-                kv = c.mu_m_visc * inv_rho[k]
-                acc[0, k] = c.m_spiky * fpx + kv * fvx + c.gx
-                acc[1, k] = c.m_spiky * fpy + kv * fvy + c.gy
-                acc[2, k] = c.m_spiky * fpz + kv * fvz + c.gz
-            i = i_end
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _wall_axis(xa, va, lo, hi, w):
-    """Penalty acceleration along one axis from its two walls (zero outside contact)."""
-    zero = w.reach - w.reach
-    a = zero
-    pen_lo = w.reach - (xa - lo)
-    if pen_lo > zero:
-        a += w.stiffness * pen_lo - w.damping * min(va, zero)
-    pen_hi = w.reach - (hi - xa)
-    if pen_hi > zero:
-        a += -w.stiffness * pen_hi - w.damping * max(va, zero)
-    return a
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _clamp_axis(pos, vel, a, i, lo, hi):
-    """Keep a particle inside [lo, hi] along one axis; a clamped particle loses the velocity
-    component that carried it out."""
-    xa = pos[a, i]
-    if xa < lo:
-        pos[a, i] = lo
-        if vel[a, i] < 0:
-            vel[a, i] = 0
-    elif xa > hi:
-        pos[a, i] = hi
-        if vel[a, i] > 0:
-            vel[a, i] = 0
-
-
-@njit(cache=True, nogil=True, parallel=True, fastmath=FASTMATH)
-def integrate(pos, vel, acc, dt, w, limit2):
-    """Symplectic Euler with the wall force: v += dt (a + a_wall); x += dt v; then clamp into
-    the box. Returns (largest |v|^2, number of particles with a non-finite or too-large
-    speed) for the blow-up detector."""
-    n = pos.shape[1]
-    vmax2 = dt - dt
-    bad = 0
-    lo_x = w.lo_x + w.margin
-    lo_y = w.lo_y + w.margin
-    lo_z = w.lo_z + w.margin
-    hi_x = w.hi_x - w.margin
-    hi_y = w.hi_y - w.margin
-    hi_z = w.hi_z - w.margin
-    for i in prange(n):
-        vx = vel[0, i] + dt * (acc[0, i] + _wall_axis(pos[0, i], vel[0, i], w.lo_x, w.hi_x, w))
-        vy = vel[1, i] + dt * (acc[1, i] + _wall_axis(pos[1, i], vel[1, i], w.lo_y, w.hi_y, w))
-        vz = vel[2, i] + dt * (acc[2, i] + _wall_axis(pos[2, i], vel[2, i], w.lo_z, w.hi_z, w))
-        vel[0, i] = vx
-        vel[1, i] = vy
-        vel[2, i] = vz
-        pos[0, i] += dt * vx
-        pos[1, i] += dt * vy
-        pos[2, i] += dt * vz
-        _clamp_axis(pos, vel, 0, i, lo_x, hi_x)
-        _clamp_axis(pos, vel, 1, i, lo_y, hi_y)
-        _clamp_axis(pos, vel, 2, i, lo_z, hi_z)
-        v2 = vx * vx + vy * vy + vz * vz
-        # written so that NaN counts as bad: every comparison with NaN is false
-        if not (v2 <= limit2):
-            bad += 1
-        vmax2 = max(vmax2, v2)
-    return vmax2, bad
-
-
 @njit(cache=True, nogil=True, parallel=True)
 def max_norm2(vec):
     """max_i |vec_i|^2 of a (3, N) array (NaN-free input assumed; NaN is caught elsewhere)."""
@@ -590,38 +312,15 @@ def max_norm2(vec):
 
 
 @njit(cache=True, nogil=True, parallel=True)
-def pointer_hit(pos, origin, direction, radius):
-    """Smallest ray parameter t >= 0 of a particle within ``radius`` of the ray (inf if none)."""
-    n = pos.shape[1]
-    r2 = radius * radius
-    best = np.inf
+def speed_check(vel, limit2):
+    """(largest |v|^2, number of particles whose speed is non-finite or above the limit)."""
+    n = vel.shape[1]
+    vmax2 = limit2 - limit2
+    bad = 0
     for i in prange(n):
-        wx = pos[0, i] - origin[0]
-        wy = pos[1, i] - origin[1]
-        wz = pos[2, i] - origin[2]
-        t = wx * direction[0] + wy * direction[1] + wz * direction[2]
-        d2 = wx * wx + wy * wy + wz * wz - t * t
-        if t >= 0.0 and d2 < r2:
-            best = min(best, t)
-    return best
-
-
-@njit(cache=True, nogil=True, parallel=True)
-def pointer_push(pos, vel, origin, direction, radius, t_lo, t_hi, velocity):
-    """Give every particle within ``radius`` of the ray, at ray parameter t in [t_lo, t_hi],
-    the forced velocity. Returns how many were pushed."""
-    n = pos.shape[1]
-    r2 = radius * radius
-    count = 0
-    for i in prange(n):
-        wx = pos[0, i] - origin[0]
-        wy = pos[1, i] - origin[1]
-        wz = pos[2, i] - origin[2]
-        t = wx * direction[0] + wy * direction[1] + wz * direction[2]
-        d2 = wx * wx + wy * wy + wz * wz - t * t
-        if t >= t_lo and t <= t_hi and d2 < r2:
-            vel[0, i] = velocity[0]
-            vel[1, i] = velocity[1]
-            vel[2, i] = velocity[2]
-            count += 1
-    return count
+        v2 = vel[0, i] * vel[0, i] + vel[1, i] * vel[1, i] + vel[2, i] * vel[2, i]
+        # written so that NaN counts as bad: every comparison with NaN is false
+        if not (v2 <= limit2):
+            bad += 1
+        vmax2 = max(vmax2, v2)
+    return vmax2, bad

@@ -1,9 +1,11 @@
-"""The Warp backend (NVIDIA Warp): the stages of both solvers on a CUDA GPU, or on Warp's
-``cpu`` device where there is none (single-threaded there: for tests, not for speed).
+"""The Warp backend (NVIDIA Warp): the shared services of :class:`~.base.Backend` on a CUDA
+GPU, or on Warp's ``cpu`` device where there is none (single-threaded there: for tests, not
+for speed); each method's kernels for it are in ``solver/<method>/warp.py``.
 
-**Same formulas as the Numba backend** (:mod:`.warp_kernels`, :mod:`.warp_pbf`: the
-kernels, walls, s_corr, XSPH, vorticity, the max_move cap, the contact clamp, the blow-up
-count), fed the same constant records the solvers build; float32 only.
+**Same formulas as the Numba backend** (:mod:`.warp_kernels` and the methods' ``warp.py``:
+the kernels, walls, s_corr, XSPH, vorticity, the max_move cap, the contact clamp, the
+blow-up count), fed the same constant records the solvers build (as Warp structs of the
+same fields, :func:`.warp_kernels.struct_of`); float32 only.
 
 **Neighbour search: the grid of :func:`hybridfluid.grid.make_grid`, particles sorted by
 cell on the device every substep** (a stable radix sort of cell keys, then each cell's start
@@ -55,8 +57,10 @@ import os
 import numpy as np
 
 from ..grid import GridSpec, make_grid
+from ..pointer import pointer_hit, pointer_push
 from ..state import ParticleState
-from . import BackendError, numba_walls
+from ..walls import wall_tables
+from . import BackendError
 
 __all__ = ["DEVICE_ENV", "WarpBackend", "default_device"]
 
@@ -84,7 +88,6 @@ def _import_warp():
 wp = _import_warp()
 
 from . import warp_kernels as wk  # noqa: E402  (needs warp imported and initialised)
-from . import warp_pbf as wpbf  # noqa: E402
 
 DEVICE_ENV = "HYBRIDFLUID_WARP_DEVICE"
 """Environment variable naming the Warp device to run on (``cuda:1``, ``cpu``, ...)."""
@@ -108,32 +111,12 @@ class _Buffers:
         self.ids = wp.zeros(n, dtype=wp.int32, device=device)
 
 
-class _PBFBuffers:
-    """The PBF step's work arrays (sorted order): x* and its Jacobi twin, x* in the source
-    order (to sort by), lambda and its sum over the passes, the XSPH output, the final
-    density, the vorticity."""
-
-    def __init__(self, n: int, device) -> None:
-        def z(dtype):
-            return wp.zeros(n, dtype=dtype, device=device)
-
-        self.xs = z(wp.vec3)
-        self.xs2 = z(wp.vec3)
-        self.xs_src = z(wp.vec3)
-        self.vel2 = z(wp.vec3)
-        self.lam = z(wp.float32)
-        self.lam_sum = z(wp.float32)
-        self.rho2 = z(wp.float32)
-        self.omega = z(wp.vec3)
-        self.omega_mag = z(wp.float32)
-
-
 class WarpBackend:
-    """The stages of WCSPH (``begin, bin, density, wall_density, pressure, forces,
-    wall_pressure, max_accel2, integrate, finish, abandon, max_speed2``) and of PBF
-    (``pbf_predict_bin, pbf_project, pbf_velocity, pbf_pressure, speed_check``) on a Warp
-    device, plus ``pointer_hit``/``pointer_push`` and the residency methods
-    (:meth:`adopt_state`, :meth:`download`, :meth:`host_changed`; see the module docstring).
+    """The :class:`~.base.ResidentBackend` services on a Warp device: the buffers, the
+    binning, the equations of state, the reductions, ``launch``/``reduce``/``cached``/
+    ``walls`` for the methods' stages, ``pointer_hit``/``pointer_push`` and the residency
+    methods (:meth:`adopt_state`, :meth:`download`, :meth:`host_changed`; see the module
+    docstring).
 
     ``device``: a Warp device name (``"cuda"``, ``"cuda:1"``, ``"cpu"``); default CUDA if
     present, else the CPU device. One instance serves one particle count.
@@ -165,14 +148,14 @@ class WarpBackend:
         self.p_rho2 = wp.zeros(n, dtype=wp.float32, device=d)
         self.acc = wp.zeros(n, dtype=wp.vec3, device=d)
         # radix sort pairs need room for 2 n
-        self._keys = wp.zeros(2 * n, dtype=wp.int32, device=d)
-        self._vals = wp.zeros(2 * n, dtype=wp.int32, device=d)
-        self._row_of = wp.zeros(n, dtype=wp.int32, device=d)
+        self.keys = wp.zeros(2 * n, dtype=wp.int32, device=d)
+        self.vals = wp.zeros(2 * n, dtype=wp.int32, device=d)
+        self.row_of = wp.zeros(n, dtype=wp.int32, device=d)
         self.cell = wp.zeros(n, dtype=wp.int32, device=d)
         self.start = wp.zeros(1, dtype=wp.int32, device=d)
         self.grid: GridSpec | None = None
-        self._grid_key: tuple | None = None
-        self._grid_struct = None
+        self.grid_key: tuple | None = None
+        self.grid_struct = None
         self._key_bits = 1
         self._red_f = wp.zeros(1, dtype=wp.float32, device=d)
         self._red_i = wp.zeros(1, dtype=wp.int32, device=d)
@@ -180,7 +163,6 @@ class WarpBackend:
         self._structs: dict = {}
         self._tables: dict = {}
         self.cur: _Buffers | None = None
-        self._pbf: _PBFBuffers | None = None
         # residency: at the start the host holds the state and the device nothing
         self._host_master = True
         self._host_stale = False
@@ -269,17 +251,20 @@ class WarpBackend:
 
     # --- helpers -------------------------------------------------------------------------------
 
-    def _launch(self, kernel, dim: int, inputs: list) -> None:
+    def launch(self, kernel, dim: int, inputs: list) -> None:
+        """Launch ``kernel`` over ``dim`` threads on the backend's device."""
         wp.launch(kernel, dim=dim, inputs=inputs, device=self.device)
 
-    def _reduce(self, kernel, inputs: list) -> None:
+    def reduce(self, kernel, inputs: list) -> None:
         """A tiled reduction over the n particles (one block per BLOCK_DIM of them)."""
         blocks = max(1, (self.n + self._block - 1) // self._block)
         wp.launch_tiled(
             kernel, dim=[blocks], inputs=inputs, block_dim=self._block, device=self.device
         )
 
-    def _cached(self, kind: str, key, build):
+    def cached(self, kind: str, key, build):
+        """The struct ``build()`` made for ``(kind, key)`` (a constant record, say), made
+        once: the structs follow the parameters, which change only live."""
         k = (kind, key)
         s = self._structs.get(k)
         if s is None:
@@ -288,14 +273,16 @@ class WarpBackend:
             s = self._structs[k] = build()
         return s
 
-    def _walls(self, lo: np.ndarray, hi: np.ndarray, h: float, spacing: float):
+    def walls(self, lo: np.ndarray, hi: np.ndarray, h: float, spacing: float):
+        """The :class:`.warp_kernels.Walls` struct of this box, h and spacing (the
+        tables of :func:`hybridfluid.walls.wall_tables` on the device)."""
         ratio = round(spacing / h, 6)
         key = (tuple(map(float, lo)), tuple(map(float, hi)), float(h), ratio)
 
         def build():
             tables = self._tables.get(ratio)
             if tables is None:
-                F, G = numba_walls.wall_tables(ratio)
+                F, G = wall_tables(ratio)
                 tables = self._tables[ratio] = (
                     wp.array(F, dtype=wp.float64, device=self.device),
                     wp.array(G, dtype=wp.float64, device=self.device),
@@ -307,44 +294,53 @@ class WarpBackend:
             w.F, w.G = tables
             return w
 
-        return self._cached("walls", key, build)
+        return self.cached("walls", key, build)
 
-    def _ensure_grid(self, h: float, lo: np.ndarray, hi: np.ndarray) -> None:
+    def ensure_grid(self, h: float, lo: np.ndarray, hi: np.ndarray) -> None:
         """The grid follows h and the box: rebuilt whenever either changed."""
         key = (float(h), *map(float, lo), *map(float, hi))
-        if key == self._grid_key:
+        if key == self.grid_key:
             return
         g = make_grid(lo, hi, h)
         self.grid = g
-        self._grid_key = key
+        self.grid_key = key
         s = wk.Grid()
         s.lo = wp.vec3d(g.lo_x, g.lo_y, g.lo_z)
         s.inv_cell = g.inv_cell
         s.nx, s.ny, s.nz = g.nx, g.ny, g.nz
-        self._grid_struct = s
+        self.grid_struct = s
         self._key_bits = max(1, (g.n_cells - 1).bit_length())
         if self.start.shape[0] != g.n_cells + 1:
             self.start = wp.zeros(g.n_cells + 1, dtype=wp.int32, device=self.device)
 
-    def _source_and_destination(self) -> tuple[_Buffers, _Buffers]:
+    def sort_source(self) -> tuple[_Buffers, _Buffers]:
         """The buffer set to sort from (the state loaded by :meth:`begin`, then the previous
         substep's) and the one to sort into."""
         src = self._a if self.cur is None else self.cur
         return src, (self._b if src is self._a else self._a)
 
-    def _sort(self, pos, ids) -> None:
+    def sort_by_cell(self, pos, ids) -> None:
         """Cell keys of ``pos`` (rows holding particles ``ids``), stable radix sort by key
         (each cell then in particle-id order), the cells' starts."""
-        g = self._grid_struct
+        g = self.grid_struct
         n = self.n
-        self._launch(wk.cell_keys, n, [pos, ids, g, self._keys, self._vals, self._row_of])
-        wp.utils.radix_sort_pairs(self._keys, self._vals, n, end_bit=self._key_bits)
-        self._launch(wk.cell_starts, self.start.shape[0], [self._keys, n, self.start])
+        self.launch(wk.cell_keys, n, [pos, ids, g, self.keys, self.vals, self.row_of])
+        wp.utils.radix_sort_pairs(self.keys, self.vals, n, end_bit=self._key_bits)
+        self.launch(wk.cell_starts, self.start.shape[0], [self.keys, n, self.start])
 
-    def _read_reduction(self) -> tuple[float, int]:
+    def reduce_two(self, kernel, inputs: list) -> tuple[float, int]:
+        """A tiled reduction of a float maximum and an int count (the top |v|^2 and the
+        blow-up count): ``kernel`` takes ``inputs`` then the two outputs."""
+        self._red_f.zero_()
+        self._red_i.zero_()
+        self.reduce(kernel, [*inputs, self._red_f, self._red_i])
         return float(self._red_f.numpy()[0]), int(self._red_i.numpy()[0])
 
-    # --- the WCSPH stages -----------------------------------------------------------------------
+    def set_current(self, buffers: _Buffers) -> None:
+        """``buffers`` hold the sorted particles from now on (after a method's own gather)."""
+        self.cur = buffers
+
+    # --- the shared stages ----------------------------------------------------------------------
 
     def begin(self, state: ParticleState) -> None:
         """Start a step: upload the host state if it is the master, load the device state
@@ -353,21 +349,21 @@ class WarpBackend:
             self._upload(state)
             self._host_master = False
         a = self._a
-        self._launch(wk.load_state, self.n, [self._pos_s, self._vel_s, a.pos, a.vel, a.ids])
+        self.launch(wk.load_state, self.n, [self._pos_s, self._vel_s, a.pos, a.vel, a.ids])
         self.cur = None
 
     def bin(self, h: float, lo: np.ndarray, hi: np.ndarray) -> None:
         """Sort the particles into cells of edge >= h and reorder every array by cell."""
-        self._ensure_grid(h, lo, hi)
-        src, dst = self._source_and_destination()
-        self._sort(src.pos, src.ids)
-        self._launch(
+        self.ensure_grid(h, lo, hi)
+        src, dst = self.sort_source()
+        self.sort_by_cell(src.pos, src.ids)
+        self.launch(
             wk.gather,
             self.n,
             [
-                self._keys,
-                self._vals,
-                self._row_of,
+                self.keys,
+                self.vals,
+                self.row_of,
                 src.pos,
                 src.vel,
                 dst.pos,
@@ -378,32 +374,10 @@ class WarpBackend:
         )
         self.cur = dst
 
-    def density(self, c) -> None:
-        """Density summation (and 1/rho) of the sorted particles."""
-
-        def build():
-            s = wk.DensityParams()
-            s.inv_h2, s.m_poly6 = c.inv_h2, c.m_poly6
-            return s
-
-        dp = self._cached("density", c, build)
-        self._launch(
-            wk.density_summation,
-            self.n,
-            [self.cur.pos, self.start, self.cell, self._grid_struct, dp, self.rho, self.inv_rho],
-        )
-
-    def wall_density(self, lo, hi, h: float, rest_density: float, spacing: float) -> None:
-        """Add the density of the regions beyond the walls (:mod:`.numba_walls`)."""
-        w = self._walls(lo, hi, h, spacing)
-        self._launch(
-            wk.wall_density, self.n, [self.cur.pos, w, float(rest_density), self.rho, self.inv_rho]
-        )
-
     def pressure(self, eos: str, rest_density: float, stiffness: float, clamp: bool) -> None:
         """Pressure by the named equation of state (k for 'ideal', B for 'tait')."""
         kernel = {"ideal": wk.pressure_ideal, "tait": wk.pressure_tait}[eos]
-        self._launch(
+        self.launch(
             kernel,
             self.n,
             [
@@ -417,98 +391,25 @@ class WarpBackend:
             ],
         )
 
-    def forces(self, c) -> None:
-        """Pressure, viscosity and gravity accelerations into ``acc``."""
-
-        def build():
-            s = wk.ForceParams()
-            s.inv_h2 = c.inv_h2
-            s.r_min2_m2 = np.float32(c.r_min2) / np.float32(c.inv_h2)
-            s.m_spiky = c.m_spiky
-            s.mu_m_visc = c.mu_m_visc
-            s.g = wp.vec3(c.gx, c.gy, c.gz)
-            return s
-
-        fp = self._cached("forces", c, build)
-        cur = self.cur
-        self._launch(
-            wk.forces,
-            self.n,
-            [
-                cur.pos,
-                cur.vel,
-                self.inv_rho,
-                self.p_rho2,
-                self.start,
-                self.cell,
-                self._grid_struct,
-                fp,
-                self.acc,
-            ],
-        )
-
-    def wall_pressure(self, lo, hi, h: float, rest_density: float, spacing: float) -> None:
-        """Add the walls' pressure force, mirrored from each particle's own pressure."""
-        w = self._walls(lo, hi, h, spacing)
-        self._launch(
-            wk.wall_pressure,
-            self.n,
-            [self.cur.pos, w, float(rest_density), self.p, self.inv_rho, self.acc],
-        )
-
     def max_speed2(self) -> float:
         """Largest |v|^2 of the current particles."""
         vel = (self._a if self.cur is None else self.cur).vel
         self._red_f.zero_()
-        self._reduce(wk.max_norm2, [vel, self.n, self._red_f])
+        self.reduce(wk.max_norm2, [vel, self.n, self._red_f])
         return float(self._red_f.numpy()[0])
 
     def max_accel2(self) -> float:
         """Largest |a|^2 from the last force stage."""
         self._red_f.zero_()
-        self._reduce(wk.max_norm2, [self.acc, self.n, self._red_f])
+        self.reduce(wk.max_norm2, [self.acc, self.n, self._red_f])
         return float(self._red_f.numpy()[0])
-
-    def integrate(self, dt: float, w, limit: float) -> tuple[float, int]:
-        """Advance by dt with the wall force; returns (largest |v|^2, count of particles
-        non-finite or faster than ``limit``)."""
-
-        def build():
-            s = wk.PenaltyParams()
-            s.lo = wp.vec3(w.lo_x, w.lo_y, w.lo_z)
-            s.hi = wp.vec3(w.hi_x, w.hi_y, w.hi_z)
-            s.reach, s.stiffness, s.damping = w.reach, w.stiffness, w.damping
-            m = np.float32(w.margin)
-            s.clamp_lo = wp.vec3(w.lo_x + m, w.lo_y + m, w.lo_z + m)
-            s.clamp_hi = wp.vec3(w.hi_x - m, w.hi_y - m, w.hi_z - m)
-            return s
-
-        pp = self._cached("penalty", w, build)
-        self._red_f.zero_()
-        self._red_i.zero_()
-        cur = self.cur
-        self._reduce(
-            wk.integrate,
-            [
-                cur.pos,
-                cur.vel,
-                self.acc,
-                self.f(dt),
-                pp,
-                self.f(limit * limit),
-                self.n,
-                self._red_f,
-                self._red_i,
-            ],
-        )
-        return self._read_reduction()
 
     def finish(self) -> None:
         """Write the sorted arrays back into the device state, in particle order (the host
         copy is refreshed when read: :meth:`download`)."""
         cur = self.cur
         if cur is not None:
-            self._launch(
+            self.launch(
                 wk.scatter_back,
                 self.n,
                 [
@@ -531,197 +432,19 @@ class WarpBackend:
         good values."""
         self.cur = None
 
-    # --- Position Based Fluids ----------------------------------------------------------------
-
-    def _pbf_params(self, c):
-        def build():
-            s = wpbf.PBFParams()
-            for name in (
-                "inv_h2",
-                "m_poly6",
-                "k_grad",
-                "m_grad",
-                "rho0",
-                "inv_rho0",
-                "eps",
-                "s_corr_k",
-                "max_move",
-                "inv_w_dq",
-            ):
-                setattr(s, name, getattr(c, name))
-            s.r_min2_m2 = np.float32(c.r_min2) / np.float32(c.inv_h2)
-            s.n_bit0 = int(c.n_bit0 > 0)
-            s.n_bit1 = int(c.n_bit1 > 0)
-            s.n_bit2 = int(c.n_bit2 > 0)
-            s.n_bit3 = int(c.n_bit3 > 0)
-            s.g = wp.vec3(c.gx, c.gy, c.gz)
-            s.lo = wp.vec3(c.lo_x, c.lo_y, c.lo_z)
-            s.hi = wp.vec3(c.hi_x, c.hi_y, c.hi_z)
-            return s
-
-        return self._cached("pbf", c, build)
-
-    def pbf_predict_bin(self, dt: float, c, h: float, lo, hi) -> None:
-        """Predict x* = x + dt (v + dt g), bin by x*, reorder (start positions to
-        ``cur.pos``, x* to the projection's buffer)."""
-        if self._pbf is None:
-            self._pbf = _PBFBuffers(self.n, self.device)
-        w = self._pbf
-        pc = self._pbf_params(c)
-        self._ensure_grid(h, lo, hi)
-        src, dst = self._source_and_destination()
-        self._launch(wpbf.pbf_predict, self.n, [src.pos, src.vel, self.f(dt), pc, w.xs_src])
-        self._sort(w.xs_src, src.ids)
-        self._launch(
-            wpbf.gather_pbf,
-            self.n,
-            [
-                self._keys,
-                self._vals,
-                self._row_of,
-                src.pos,
-                w.xs_src,
-                pc,
-                dst.pos,
-                dst.ids,
-                w.xs,
-                self.cell,
-            ],
-        )
-        self.cur = dst
-
-    def pbf_project(self, c, iterations: int, dt: float, lo, hi, h: float, spacing: float) -> None:
-        """``iterations`` Jacobi projections of the density constraint on x*; the last also
-        writes v = (x* - x) / dt into ``cur.vel``."""
-        w = self._pbf
-        pc = self._pbf_params(c)
-        walls = self._walls(lo, hi, h, spacing)
-        g = self._grid_struct
-        inv_dt = self.f(1.0 / dt)
-        for it in range(iterations):
-            self._launch(
-                wpbf.pbf_lambda,
-                self.n,
-                [
-                    w.xs,
-                    self.start,
-                    self.cell,
-                    g,
-                    pc,
-                    walls,
-                    int(it == 0),
-                    self.rho,
-                    self.inv_rho,
-                    w.lam,
-                    w.lam_sum,
-                ],
-            )
-            self._launch(
-                wpbf.pbf_delta,
-                self.n,
-                [
-                    w.xs,
-                    w.lam,
-                    self.start,
-                    self.cell,
-                    g,
-                    pc,
-                    walls,
-                    inv_dt,
-                    int(it == iterations - 1),
-                    w.xs2,
-                    self.cur.pos,
-                    self.cur.vel,
-                ],
-            )
-            w.xs, w.xs2 = w.xs2, w.xs
-
-    def pbf_velocity(
-        self,
-        c,
-        xsph_c: float,
-        vorticity_epsilon: float,
-        dt: float,
-        lo,
-        hi,
-        h: float,
-        spacing: float,
-    ) -> None:
-        """XSPH and (if epsilon > 0) vorticity confinement on the new velocities; the
-        density at the final positions; then x = x*."""
-        w = self._pbf
-        pc = self._pbf_params(c)
-        walls = self._walls(lo, hi, h, spacing)
-        g = self._grid_struct
-        vort = vorticity_epsilon > 0.0
-        k_x = self.f(xsph_c) * np.float32(0.5) * np.float32(c.m_poly6)
-        cur = self.cur
-        self._launch(
-            wpbf.pbf_xsph,
-            self.n,
-            [
-                w.xs,
-                cur.vel,
-                self.inv_rho,
-                self.start,
-                self.cell,
-                g,
-                pc,
-                k_x,
-                walls,
-                int(vort),
-                w.vel2,
-                w.rho2,
-                w.omega,
-                w.omega_mag,
-            ],
-        )
-        if vort:
-            self._launch(
-                wpbf.pbf_vorticity,
-                self.n,
-                [
-                    w.xs,
-                    w.omega,
-                    w.omega_mag,
-                    self.inv_rho,
-                    self.start,
-                    self.cell,
-                    g,
-                    pc,
-                    self.f(dt * vorticity_epsilon),
-                    w.vel2,
-                ],
-            )
-        cur.vel, w.vel2 = w.vel2, cur.vel
-        cur.pos, w.xs = w.xs, cur.pos
-        self.rho, w.rho2 = w.rho2, self.rho
-
-    def pbf_pressure(self, rest_density: float, dt: float) -> None:
-        """p_i = -rho0 sum_passes lambda_i / dt^2 (see the Numba backend)."""
-        k = self.f(-rest_density / (dt * dt))
-        self._launch(wpbf.scale, self.n, [self._pbf.lam_sum, k, self.p])
-
     def speed_check(self, limit: float) -> tuple[float, int]:
         """(largest |v|^2, count of particles non-finite or faster than ``limit``)."""
-        self._red_f.zero_()
-        self._red_i.zero_()
-        self._reduce(
-            wk.speed_check, [self.cur.vel, self.f(limit * limit), self.n, self._red_f, self._red_i]
-        )
-        return self._read_reduction()
+        return self.reduce_two(wk.speed_check, [self.cur.vel, self.f(limit * limit), self.n])
 
     # --- pointer forcing (between steps, on the copy that is current) -------------------------
 
     def pointer_hit(self, state: ParticleState, origin, direction, radius: float) -> float:
         """Ray parameter of the nearest particle within radius of the ray (inf if none)."""
         if self._host_master:  # the host copy is the current one: no transfer
-            from . import numba_kernels
-
-            return float(numba_kernels.pointer_hit(state.pos, origin, direction, self.f(radius)))
+            return float(pointer_hit(state.pos, origin, direction, self.f(radius)))
         r = self.f(radius)
         self._hit.fill_(math.inf)
-        self._launch(
+        self.launch(
             wk.pointer_hit,
             self.n,
             [
@@ -739,10 +462,8 @@ class WarpBackend:
     ) -> int:
         """Set the velocity of the particles near the ray segment; returns their count."""
         if self._host_master:
-            from . import numba_kernels
-
             return int(
-                numba_kernels.pointer_push(
+                pointer_push(
                     state.pos,
                     state.vel,
                     origin,
@@ -755,7 +476,7 @@ class WarpBackend:
             )
         r = self.f(radius)
         self._red_i.zero_()
-        self._launch(
+        self.launch(
             wk.pointer_push,
             self.n,
             [

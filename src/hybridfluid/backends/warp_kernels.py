@@ -1,5 +1,7 @@
-"""The Warp backend's kernels for binning and WCSPH: the formulas of
-:mod:`.numba_kernels` and :mod:`.numba_walls`, one thread per particle.
+"""The Warp backend's shared kernels: binning, the walls as fluid, the equations of state,
+the reductions, the pointer; and :func:`struct_of`, the Warp struct of a method's constant
+record. The formulas of :mod:`.numba_kernels` and :mod:`.numba_walls`, one thread per
+particle; each method's own kernels are in its folder (``solver/<method>/warp.py``).
 
 The same arithmetic as the Numba kernels, in the same precision: float32 for the neighbour
 sums, float64 where the Numba loops compute in float64 (the grid's cell index, the Tait
@@ -31,6 +33,28 @@ BLOCK_DIM = 256
 vec6d = wp.types.vector(length=6, dtype=wp.float64)
 
 
+def struct_of(record: type, module: str):
+    """The Warp struct of a constant record (a NamedTuple of floats, such as
+    :class:`hybridfluid.solver.wcsph.consts.ForceConsts`): the same fields, float32, so that
+    the record is declared once and both backends read it (:func:`fill`). Call it at the
+    top level of ``module`` (``__name__``), the module whose kernels take it: Warp builds the
+    struct with that module's kernels."""
+    fields = {field: wp.float32 for field in record._fields}
+    doc = f"{record.__module__}.{record.__name__} on the device (float32)."
+    cls = type(record.__name__, (), {"__annotations__": fields, "__doc__": doc})
+    cls.__module__ = module
+    cls.__qualname__ = record.__name__
+    return wp.struct(cls)
+
+
+def fill(struct, record):
+    """A ``struct`` (a class from :func:`struct_of`) holding ``record``'s values."""
+    s = struct()
+    for field, value in zip(record._fields, record, strict=True):
+        setattr(s, field, value)
+    return s
+
+
 @wp.struct
 class Grid:
     """The padded cell grid of :func:`hybridfluid.grid.make_grid`."""
@@ -40,40 +64,6 @@ class Grid:
     nx: wp.int32
     ny: wp.int32
     nz: wp.int32
-
-
-@wp.struct
-class DensityParams:
-    """:class:`.numba_kernels.DensityConsts` on the device."""
-
-    inv_h2: wp.float32
-    m_poly6: wp.float32
-
-
-@wp.struct
-class ForceParams:
-    """:class:`.numba_kernels.ForceConsts` on the device; ``r_min2_m2`` = r_min2 / inv_h2
-    (the r^2/h^2 offset in m^2, as the Numba loop computes it)."""
-
-    inv_h2: wp.float32
-    r_min2_m2: wp.float32
-    m_spiky: wp.float32
-    mu_m_visc: wp.float32
-    g: wp.vec3
-
-
-@wp.struct
-class PenaltyParams:
-    """:class:`.numba_kernels.WallConsts` on the device; ``clamp_lo``/``clamp_hi`` = the box
-    less ``margin``, rounded in float32 as the Numba loop rounds it."""
-
-    lo: wp.vec3
-    hi: wp.vec3
-    reach: wp.float32
-    stiffness: wp.float32
-    damping: wp.float32
-    clamp_lo: wp.vec3
-    clamp_hi: wp.vec3
 
 
 @wp.struct
@@ -316,38 +306,7 @@ def wall_pressure(
         acc[i] = a
 
 
-# --- WCSPH -----------------------------------------------------------------------------------
-
-
-@wp.kernel
-def density_summation(
-    pos: wp.array(dtype=wp.vec3),
-    start: wp.array(dtype=wp.int32),
-    cell: wp.array(dtype=wp.int32),
-    g: Grid,
-    c: DensityParams,
-    rho: wp.array(dtype=wp.float32),
-    inv_rho: wp.array(dtype=wp.float32),
-):
-    """rho_i = sum_j m W_poly6(|x_i - x_j|, h), own term included (Müller et al. 2003);
-    also 1/rho_i."""
-    i = wp.tid()
-    xi = pos[i]
-    ci = cell[i]
-    nxy = g.nx * g.ny
-    acc = wp.float32(0.0)
-    for dz in range(-1, 2):
-        for dy in range(-1, 2):
-            row = ci + dz * nxy + dy * g.nx
-            for j in range(start[row - 1], start[row + 2]):
-                x_ij = xi - pos[j]
-                s2 = wp.dot(x_ij, x_ij) * c.inv_h2
-                if s2 < 1.0:
-                    q = 1.0 - s2
-                    acc += q * q * q
-    r = c.m_poly6 * acc
-    rho[i] = r
-    inv_rho[i] = 1.0 / r
+# --- equations of state ------------------------------------------------------------------
 
 
 @wp.kernel
@@ -392,111 +351,6 @@ def pressure_tait(
     ir = wp.float64(inv_rho[i])
     p[i] = wp.float32(val)
     p_rho2[i] = wp.float32(val * ir * ir)
-
-
-@wp.kernel
-def forces(
-    pos: wp.array(dtype=wp.vec3),
-    vel: wp.array(dtype=wp.vec3),
-    inv_rho: wp.array(dtype=wp.float32),
-    p_rho2: wp.array(dtype=wp.float32),
-    start: wp.array(dtype=wp.int32),
-    cell: wp.array(dtype=wp.int32),
-    g: Grid,
-    c: ForceParams,
-    acc: wp.array(dtype=wp.vec3),
-):
-    """a_i = -sum_j m (p_i/rho_i^2 + p_j/rho_j^2) gradW_spiky_ij (Becker & Teschner 2007)
-    + mu/rho_i sum_j m (v_j - v_i)/rho_j lapW_visc_ij + g (Müller et al. 2003); see
-    :func:`.numba_kernels.forces`."""
-    i = wp.tid()
-    xi = pos[i]
-    vi = vel[i]
-    pi = p_rho2[i]
-    ci = cell[i]
-    nxy = g.nx * g.ny
-    fp = wp.vec3(0.0)
-    fv = wp.vec3(0.0)
-    for dz in range(-1, 2):
-        for dy in range(-1, 2):
-            row = ci + dz * nxy + dy * g.nx
-            for j in range(start[row - 1], start[row + 2]):
-                x_ij = xi - pos[j]
-                # r^2/h^2 + r_min2: the offset keeps the own term (x_ij = 0) finite
-                s2 = (wp.dot(x_ij, x_ij) + c.r_min2_m2) * c.inv_h2
-                if s2 < 1.0:
-                    inv_s = 1.0 / wp.sqrt(s2)
-                    q = wp.max(1.0 - s2 * inv_s, 0.0)  # 1 - r/h
-                    fp += ((pi + p_rho2[j]) * q * q * inv_s) * x_ij
-                    fv += (inv_rho[j] * q) * (vel[j] - vi)
-    kv = c.mu_m_visc * inv_rho[i]
-    acc[i] = c.m_spiky * fp + kv * fv + c.g
-
-
-@wp.func
-def wall_axis(xa: float, va: float, lo: float, hi: float, w: PenaltyParams) -> float:
-    """Penalty acceleration along one axis from its two walls (zero outside contact)."""
-    a = wp.float32(0.0)
-    pen_lo = w.reach - (xa - lo)
-    if pen_lo > 0.0:
-        a += w.stiffness * pen_lo - w.damping * wp.min(va, 0.0)
-    pen_hi = w.reach - (hi - xa)
-    if pen_hi > 0.0:
-        a += -w.stiffness * pen_hi - w.damping * wp.max(va, 0.0)
-    return a
-
-
-@wp.kernel
-def integrate(
-    pos: wp.array(dtype=wp.vec3),
-    vel: wp.array(dtype=wp.vec3),
-    acc: wp.array(dtype=wp.vec3),
-    dt: wp.float32,
-    w: PenaltyParams,
-    limit2: wp.float32,
-    n: wp.int32,
-    vmax2: wp.array(dtype=wp.float32),
-    bad: wp.array(dtype=wp.int32),
-):
-    """Symplectic Euler with the wall penalty: v += dt (a + a_wall); x += dt v; clamp into
-    the box (a clamped particle loses the velocity component that carried it out). Reduces
-    the largest |v|^2 into ``vmax2`` and counts the non-finite or too fast into ``bad``
-    (tiled: launch with :func:`launch_reduction`)."""
-    blk, lane = wp.tid()
-    i = blk * wp.block_dim() + lane
-    v2 = wp.float32(0.0)
-    b = wp.int32(0)
-    if i < n:
-        x = pos[i]
-        v = vel[i]
-        a = acc[i]
-        v = wp.vec3(
-            v[0] + dt * (a[0] + wall_axis(x[0], v[0], w.lo[0], w.hi[0], w)),
-            v[1] + dt * (a[1] + wall_axis(x[1], v[1], w.lo[1], w.hi[1], w)),
-            v[2] + dt * (a[2] + wall_axis(x[2], v[2], w.lo[2], w.hi[2], w)),
-        )
-        v2 = v[0] * v[0] + v[1] * v[1] + v[2] * v[2]
-        x = x + dt * v
-        for ax in range(3):
-            if x[ax] < w.clamp_lo[ax]:
-                x[ax] = w.clamp_lo[ax]
-                if v[ax] < 0.0:
-                    v[ax] = 0.0
-            elif x[ax] > w.clamp_hi[ax]:
-                x[ax] = w.clamp_hi[ax]
-                if v[ax] > 0.0:
-                    v[ax] = 0.0
-        pos[i] = x
-        vel[i] = v
-        # written so that NaN counts as bad: every comparison with NaN is false
-        if not (v2 <= limit2):
-            b = 1
-    m = wp.tile_max(wp.tile(v2))
-    s = wp.tile_sum(wp.tile(b))
-    if lane == 0:
-        wp.atomic_max(vmax2, 0, m[0])
-        if s[0] > 0:
-            wp.atomic_add(bad, 0, s[0])
 
 
 @wp.kernel

@@ -27,6 +27,8 @@ import numpy as np
 
 from hybridfluid.io.atomic import atomic_path, is_tmp_name
 from hybridfluid.io.vtk import write_pvd, write_vtu
+from hybridfluid.params import PARAM_SPECS
+from hybridfluid.solver import SOLVERS
 
 __all__ = [
     "FRAMES_DIR",
@@ -464,15 +466,20 @@ def prepare_run_dir(
 
 def scene_spacing(scene: dict, source: str) -> float:
     """The initial particle spacing of a run, m, from its parsed ``scene.toml`` (``source``
-    names the file in messages): ``[derived] particle_spacing``, else ``smoothing_length`` / 2
-    from ``[derived]`` or, where the scene set it, ``[params]`` (h is derived as twice the
-    spacing). ``ValueError`` when none is there or one is not a length > 0."""
+    names the file in messages): ``[derived] particle_spacing``, else ``smoothing_length``
+    from ``[derived]`` or, where the scene set it, ``[params]``, over the solver's
+    :attr:`~hybridfluid.solver.base.Solver.h_over_spacing` (2 for WCSPH and PBF, 3 for the
+    accurate solver). ``ValueError`` when none is there or one is not a length > 0."""
     derived = scene.get("derived", {})
     params = scene.get("params", {})
+    solver = params.get("solver", PARAM_SPECS["solver"].default)
+    if solver not in SOLVERS:
+        raise ValueError(f"{source}: [params] solver = {solver!r} is not a known solver")
+    per_spacing = SOLVERS[solver].h_over_spacing
     candidates = [
         ("[derived] particle_spacing", derived.get("particle_spacing"), 1.0),
-        ("[derived] smoothing_length", derived.get("smoothing_length"), 2.0),
-        ("[params] smoothing_length", params.get("smoothing_length"), 2.0),
+        ("[derived] smoothing_length", derived.get("smoothing_length"), per_spacing),
+        ("[params] smoothing_length", params.get("smoothing_length"), per_spacing),
     ]
     for where, value, divisor in candidates:
         if value is None:

@@ -1,7 +1,8 @@
-"""What a scene assumes of its solver, in one place: the smoothing length a scene gets and
+"""What a scene asks of its solver, in one place: the smoothing length a scene gets and
 the range it must lie in, the kernel the particle mass is summed with, the neighbour grids
 and boundary particles the memory estimate counts, and the geometry (obstacles, periodic
-axes) that needs the accurate solver.
+axes) only some solvers run. Each answer comes from the solver's class
+(:class:`hybridfluid.solver.base.Solver`), none from its name.
 """
 
 from __future__ import annotations
@@ -10,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from ..grid import make_grid
+from ..solver import SOLVERS, solver_class
 from .model import Scene, SceneError
 
 H_OVER_SPACING = (1.2, 5.0)
@@ -21,9 +22,9 @@ live change (:func:`h_over_spacing_problem`)."""
 
 
 def smoothing_length_per_spacing(solver: str) -> float:
-    """The smoothing length a scene gets where it sets none, in particle spacings: 3 for the
-    accurate solver, 2 for the others."""
-    return 3.0 if solver == "accurate" else 2.0
+    """The smoothing length a scene gets where it sets none, in particle spacings (the
+    solver's ``h_over_spacing``: 3 for the accurate solver, 2 for WCSPH and PBF)."""
+    return solver_class(solver).h_over_spacing
 
 
 def h_over_spacing_problem(h: float, s: float, margin: float = 1.0) -> str | None:
@@ -47,7 +48,8 @@ def _check_h_over_spacing(where: str, h: float, s: float, margin: float = 1.0) -
 
 
 def _check_geometry(scene: Scene, params: dict[str, Any]) -> None:
-    """Obstacles and periodic axes need the accurate solver's boundary particles."""
+    """Obstacles and periodic axes need a solver that runs them (``geometry``: the accurate
+    solver, with its boundary particles)."""
     wants = []
     if scene.obstacles:
         wants.append("obstacles")
@@ -56,12 +58,13 @@ def _check_geometry(scene: Scene, params: dict[str, Any]) -> None:
     if not wants:
         return
     what = " and ".join(wants)
-    if params["solver"] != "accurate":
+    if not solver_class(params["solver"]).geometry:
+        able = " or ".join(repr(name) for name, cls in SOLVERS.items() if cls.geometry)
         raise SceneError(
-            f"scene {scene.name!r} has {what}: they need solver = 'accurate' (boundary "
+            f"scene {scene.name!r} has {what}: they need solver = {able} (boundary "
             f"particles), not {params['solver']!r}"
         )
-    if scene.obstacles and params["boundary"] != "particles":
+    if scene.obstacles and not uses_boundary_particles(params):
         raise SceneError(
             f"scene {scene.name!r} has obstacles: they need boundary = 'particles', not "
             f"{params['boundary']!r}"
@@ -71,19 +74,17 @@ def _check_geometry(scene: Scene, params: dict[str, Any]) -> None:
 def density_kernel(solver: str) -> str:
     """The kernel a solver sums density with, as :func:`~hybridfluid.kernels.lattice_kernel_sum`
     names it: 'wendland' for the accurate solver, 'poly6' (the deck's) for the others."""
-    return "wendland" if solver == "accurate" else "poly6"
+    return solver_class(solver).density_kernel
 
 
 def uses_boundary_particles(params: dict[str, Any]) -> bool:
-    """Whether a scene with these parameter values has boundary particles: solver
-    'accurate' with boundary 'particles'."""
-    return params["solver"] == "accurate" and params["boundary"] == "particles"
+    """Whether a scene with these parameter values has boundary particles (solver
+    'accurate' with boundary 'particles')."""
+    return solver_class(params["solver"]).boundary_particles(params)
 
 
 def grid_cells(solver: str, lo: np.ndarray, hi: np.ndarray, h: float) -> int:
     """The cells of the neighbour grids a solver builds over the box ``lo``..``hi``: for the
     accurate solver cells h/2 wide reaching h beyond the walls, for fluid and boundary
     particles each; for the others one grid of cells h wide."""
-    if solver == "accurate":
-        return 2 * make_grid(lo - h, hi + h, 0.5 * h).n_cells
-    return make_grid(lo, hi, h).n_cells
+    return solver_class(solver).grid_cells(lo, hi, h)

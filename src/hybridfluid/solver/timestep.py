@@ -13,6 +13,7 @@ __all__ = [
     "PBFLimits",
     "StepLimits",
     "SubstepResult",
+    "explicit_likely_cause",
     "landing_step",
     "limits_from",
     "pbf_step_limits",
@@ -137,3 +138,41 @@ class SubstepResult:
     limits: StepLimits | PBFLimits
     vmax: float
     bad: int
+
+
+def explicit_likely_cause(
+    params: FluidParams, dt: float, limits: StepLimits, recent: list[str]
+) -> str:
+    """What most likely made an explicit (WCSPH-type) step unstable: the limit the step
+    passed (acoustic, viscous, wall), the ``recent`` parameter change (in words), a high
+    cfl_number; else the stiffness or the step in general."""
+    reasons = []
+    cfl = params.cfl_number
+    c = sound_speed(params)
+    stiff_name = "sound_speed" if params.eos == "tait" else "gas_constant"
+    ratios = {
+        "acoustic": dt / (limits.acoustic / cfl),
+        "viscous": dt / (limits.viscous / cfl),
+        "wall": dt / (limits.wall / cfl),
+    }
+    worst = max(ratios, key=ratios.get)
+    if ratios[worst] > 1.0:
+        advice = {
+            "acoustic": f"time step too large for the fluid's stiffness (c = {c:.3g} m/s): "
+            f"lower time_step or {stiff_name}",
+            "viscous": "viscosity too high for the time step: lower viscosity or time_step",
+            "wall": "wall_stiffness too high for the time step: lower wall_stiffness or time_step",
+        }[worst]
+        mode = "" if params.time_stepping == "cfl" else ", or use time_stepping = 'cfl'"
+        reasons.append(
+            f"{advice}{mode} (dt = {dt:.3g} s is {ratios[worst]:.1f} x the {worst} limit)"
+        )
+    reasons.extend(recent)
+    if cfl > 0.6:
+        reasons.append(f"cfl_number = {cfl:g} is high: try 0.4 or less")
+    if not reasons:
+        reasons.append(
+            f"{stiff_name} too high or time step too large for this flow: lower cfl_number "
+            f"(now {cfl:g}) or time_step"
+        )
+    return "; ".join(reasons)

@@ -34,44 +34,39 @@ integrate``:
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 
-from ..backends import numba_accurate as na
-from ..grid import make_grid
-from ..kernels import viscosity_laplacian_coefficient, wendland_coefficient
-from ..params import FluidParams, ParamError
-from .timestep import StepLimits, SubstepResult, limits_from, sound_speed, wall_stiffness
+from ...grid import make_grid
+from ...kernels import viscosity_laplacian_coefficient, wendland_coefficient
+from ...params import FluidParams, ParamError
+from ..base import Geometry, SolverDefaults, stages
+from ..timestep import (
+    StepLimits,
+    SubstepResult,
+    explicit_likely_cause,
+    limits_from,
+    sound_speed,
+    wall_stiffness,
+)
+from .consts import (
+    REACH,
+    VISC_ARTIFICIAL,
+    VISC_LAMINAR,
+    VISC_LAPLACIAN,
+    AccurateConsts,
+    Domain,
+    Integration,
+)
 
-__all__ = ["Accurate", "Geometry", "accurate_step_limits"]
+__all__ = ["Accurate", "accurate_step_limits"]
 
 _VISC = {
-    "artificial": na.VISC_ARTIFICIAL,
-    "laminar": na.VISC_LAMINAR,
-    "laplacian": na.VISC_LAPLACIAN,
+    "artificial": VISC_ARTIFICIAL,
+    "laminar": VISC_LAMINAR,
+    "laplacian": VISC_LAPLACIAN,
 }
-
-
-class Geometry:
-    """What a solver may need of the scene beyond the parameters (the accurate solver reads
-    it; the others have only the box's walls): boundary particles (M, 3), obstacles (from
-    the scene) and periodic axes."""
-
-    def __init__(
-        self,
-        boundary: np.ndarray,
-        obstacles=(),
-        periodic=(False, False, False),
-        domain: tuple | None = None,
-    ):
-        self.domain = domain
-        """(lo, hi) of the box, to check the periodic axes' length at the start."""
-        self.boundary = np.asarray(boundary, dtype=np.float64).reshape(-1, 3)
-        boxes = [list(o.lo) + list(o.hi) for o in obstacles if o.shape == "box"]
-        spheres = [list(o.center) + [o.radius] for o in obstacles if o.shape == "sphere"]
-        self.boxes = np.array(boxes, dtype=np.float64).reshape(-1, 6)
-        self.spheres = np.array(spheres, dtype=np.float64).reshape(-1, 4)
-        self.periodic = np.array(periodic, dtype=np.bool_)
 
 
 def accurate_step_limits(params: FluidParams, vmax: float, amax: float) -> StepLimits:
@@ -89,25 +84,38 @@ def accurate_step_limits(params: FluidParams, vmax: float, amax: float) -> StepL
     return limits_from(params, acoustic, force, viscous, wall)
 
 
-class Accurate:
+class Accurate(SolverDefaults):
     """The accurate WCSPH solver over the numba backend."""
 
     name = "accurate"
+    backends = ("numba",)
+    density_kernel = "wendland"
+    h_over_spacing = 3.0
+    geometry = True
 
     def __init__(self, backend, params: FluidParams | None = None, geometry=None) -> None:
-        if not hasattr(backend, "accurate_density"):
-            raise ParamError(
-                f"solver 'accurate' runs on the numba backend, not {backend.name!r}: use "
-                f"--backend numba"
-            )
-        self.backend = backend
         self.geometry = geometry or Geometry(np.zeros((0, 3)))
+        self.stages = stages(Accurate, backend, self.geometry.boundary)
+        self.backend = backend
         self.guarded = 0
         """Particle-steps in which the wall clamp or an obstacle guard put a particle back
         (the boundary particles' pressure did not hold it), since the start."""
-        backend.set_boundary(self.geometry.boundary)
+        self._domain_key: tuple | None = None
+        self._domain: Domain | None = None
         if params is not None:
             self.check_params(params)
+
+    @classmethod
+    def boundary_particles(cls, params: dict[str, Any]) -> bool:
+        """Boundary particles beyond the walls and in the obstacles: with boundary =
+        'particles'."""
+        return params["boundary"] == "particles"
+
+    @classmethod
+    def grid_cells(cls, lo: np.ndarray, hi: np.ndarray, h: float) -> int:
+        """Cells h/2 wide reaching h beyond the walls, for fluid and boundary particles
+        each."""
+        return 2 * make_grid(lo - h, hi + h, 0.5 * h).n_cells
 
     def check_params(self, params: FluidParams) -> None:
         """Refuse (ParamError) a smoothing length the periodic axes cannot hold: at the
@@ -117,13 +125,49 @@ class Accurate:
         lo, hi = (np.asarray(v, dtype=np.float64) for v in self.geometry.domain)
         h = params.smoothing_length
         g_lo, g_hi = self._grid_box(lo, hi, h)
-        _check_periodic(make_grid(g_lo, g_hi, h / na.REACH), self.geometry.periodic, hi - lo, h)
+        _check_periodic(make_grid(g_lo, g_hi, h / REACH), self.geometry.periodic, hi - lo, h)
+
+    def likely_cause(self, params: FluidParams, dt: float, limits, recent: list[str]) -> str:
+        """The limit the step passed, or the recent change (see
+        :func:`~hybridfluid.solver.timestep.explicit_likely_cause`)."""
+        return explicit_likely_cause(params, dt, limits, recent)
 
     def _grid_box(self, lo: np.ndarray, hi: np.ndarray, h: float):
         """The box the neighbour grid covers: h beyond each wall that is not periodic, so
         the boundary particles there lie in their own cells."""
         pad = h * (~self.geometry.periodic)
         return np.asarray(lo, dtype=np.float64) - pad, np.asarray(hi, dtype=np.float64) + pad
+
+    def _domain_of(self, lo: np.ndarray, hi: np.ndarray) -> Domain:
+        key = (tuple(lo), tuple(hi))
+        if key != self._domain_key:
+            geo = self.geometry
+            lo = np.asarray(lo, dtype=np.float64)
+            hi = np.asarray(hi, dtype=np.float64)
+            self._domain = Domain(lo, hi, hi - lo, geo.periodic, geo.boxes, geo.spheres)
+            self._domain_key = key
+        return self._domain
+
+    def _constants(self, params: FluidParams) -> AccurateConsts:
+        h = params.smoothing_length
+        c_w = wendland_coefficient(h)
+        tait = params.eos == "tait"
+        rho0 = params.rest_density
+        return AccurateConsts(
+            h=float(h),
+            inv_h=1.0 / float(h),
+            h_m=0.5 * float(h),
+            m_w=float(params.particle_mass * c_w),
+            model=int(_VISC[params.viscosity_model]),
+            alpha_c=float(params.artificial_alpha * sound_speed(params)),
+            mu=float(params.viscosity),
+            lap_c=float(viscosity_laplacian_coefficient(h) * h / c_w),
+            rho0=float(rho0),
+            eos_tait=bool(tait),
+            stiffness=float(rho0 * params.sound_speed**2 / 7.0 if tait else params.gas_constant),
+            clamp=bool(params.clamp_pressure),
+            grav=np.array(params.gravity, dtype=np.float64),
+        )
 
     def substep(
         self,
@@ -136,54 +180,29 @@ class Accurate:
         spacing: float,
     ) -> SubstepResult:
         """One substep (``spacing``: the solvers' common signature; unused here)."""
-        b = self.backend
-        geo = self.geometry
+        b, st = self.backend, self.stages
         h = params.smoothing_length
-        m = params.particle_mass
-        rho0 = params.rest_density
-        per = geo.periodic
-        size = np.asarray(hi, dtype=np.float64) - np.asarray(lo, dtype=np.float64)
-        grav = np.array(params.gravity, dtype=np.float64)
+        dom = self._domain_of(lo, hi)
+        c = self._constants(params)
         g_lo, g_hi = self._grid_box(lo, hi, h)
-        b.bin(h / na.REACH, g_lo, g_hi)
-        _check_periodic(b.grid, per, size, h)
-        c_w = wendland_coefficient(h)
-        b.accurate_density(h, m * c_w, per, size)
-        tait = params.eos == "tait"
-        stiffness = rho0 * params.sound_speed**2 / 7.0 if tait else params.gas_constant
-        b.pressure(params.eos, rho0, stiffness, params.clamp_pressure)
-        b.accurate_boundary(h, grav, tait, rho0, stiffness, params.clamp_pressure, per, size)
-        c0 = sound_speed(params)
-        b.accurate_forces(
-            h,
-            m * c_w,
-            _VISC[params.viscosity_model],
-            params.artificial_alpha * c0,
-            params.viscosity,
-            viscosity_laplacian_coefficient(h) * h / c_w,
-            grav,
-            rho0,
-            per,
-            size,
-        )
+        b.bin(h / REACH, g_lo, g_hi)
+        _check_periodic(b.grid, dom.per, dom.size, h)
+        st.density(dom, c)
+        b.pressure(params.eos, c.rho0, c.stiffness, params.clamp_pressure)
+        st.boundary(dom, c)
+        st.forces(dom, c)
         limits = accurate_step_limits(params, vmax, math.sqrt(b.max_accel2()))
         dt = min(limits.dt, max_dt)
-        walls = params.boundary == "walls"
-        k_wall = wall_stiffness(params) if walls else 0.0
+        k_wall = wall_stiffness(params) if params.boundary == "walls" else 0.0
         reach = 0.25 * h
-        vmax2, bad, guarded = b.accurate_integrate(
-            dt,
-            np.asarray(lo, dtype=np.float64),
-            np.asarray(hi, dtype=np.float64),
-            per,
-            reach,
-            k_wall,
-            2.0 * params.wall_damping * math.sqrt(k_wall),
-            geo.boxes,
-            geo.spheres,
-            1e-4 * reach,
-            params.max_speed,
+        w = Integration(
+            reach=float(reach),
+            k_wall=float(k_wall),
+            damp=float(2.0 * params.wall_damping * math.sqrt(k_wall)),
+            margin=float(1e-4 * reach),
+            limit2=float(params.max_speed * params.max_speed),
         )
+        vmax2, bad, guarded = st.integrate(dt, dom, w)
         self.guarded += guarded
         return SubstepResult(dt=dt, limits=limits, vmax=math.sqrt(vmax2), bad=bad)
 
@@ -207,11 +226,11 @@ def _check_periodic(grid, per: np.ndarray, size: np.ndarray, h: float) -> None:
     """A periodic axis needs 2 REACH + 1 interior cells (of h / REACH): else the scanned
     cells would repeat one (a particle would meet a neighbour twice)."""
     dims = (grid.nx, grid.ny, grid.nz)
-    cells = 2 * na.REACH + 1
+    cells = 2 * REACH + 1
     for a in range(3):
         if per[a] and dims[a] - 2 < cells:
             axis = "xyz"[a]
-            least = cells / na.REACH
+            least = cells / REACH
             raise ParamError(
                 f"the periodic axis {axis} is {size[a]:.4g} m long: it must be at least "
                 f"{least:g} smoothing lengths ({least * h:.4g} m); lengthen the domain, or "

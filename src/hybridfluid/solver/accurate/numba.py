@@ -2,11 +2,11 @@
 Adami, Hu & Adams 2012, three viscosity models, periodic axes, obstacle guards.
 
 Plain cell loops over the backend's sorted cells (not the sliding windows of
-:mod:`.numba_kernels`, which are built for the deck's 2-spacing support and no wrap-around):
-this solver is for validation runs, where a larger support (3 spacings, ~110 neighbours),
-boundary particles and periodic axes matter more than the last factor of speed. The grid's
-cells are h/2 wide (:data:`REACH`) and it reaches h beyond every wall that is not periodic,
-so the boundary particles sit in their own cells.
+:mod:`hybridfluid.backends.numba_kernels`, which are built for the deck's 2-spacing support
+and no wrap-around): this solver is for validation runs, where a larger support (3
+spacings, ~110 neighbours), boundary particles and periodic axes matter more than the last
+factor of speed. The grid's cells are h/2 wide (:data:`~.consts.REACH`) and it reaches h
+beyond every wall that is not periodic, so the boundary particles sit in their own cells.
 
 Periodic axes: the grid's interior cells tile the box exactly (``make_grid``), so the cells
 left of the first interior cell are the last ones, seen shifted by -L (and those right of
@@ -16,31 +16,16 @@ for the scanned cells to be distinct (checked by the solver).
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 from numba import njit, prange
 
-from .numba_kernels import FASTMATH
+from ...backends.numba_kernels import FASTMATH
+from ...grid import GridSpec, counting_sort
+from .consts import REACH, VISC_ARTIFICIAL, VISC_LAMINAR, AccurateConsts, Domain, Integration
 
-__all__ = [
-    "boundary_state",
-    "density",
-    "forces",
-    "integrate",
-    "VISC_ARTIFICIAL",
-    "VISC_LAMINAR",
-    "VISC_LAPLACIAN",
-    "REACH",
-]
-
-VISC_ARTIFICIAL = 0
-VISC_LAMINAR = 1
-VISC_LAPLACIAN = 2
-
-
-REACH = 2
-"""Cells scanned on each side: the grid's cells are h / REACH wide, so the (2 REACH + 1)^3
-cells around a particle hold its support with fewer candidates than 27 cells of h (the
-scanned volume 15.6 h^3 instead of 27 h^3 for a support of 4.2 h^3)."""
+__all__ = ["Stages", "boundary_state", "density", "forces", "integrate"]
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -105,10 +90,13 @@ def _wendland_sum(acc, pts, j0, j1, x, y, z, sx, sy, sz, inv_h2):
 
 
 @njit(cache=True, nogil=True, parallel=True, fastmath=FASTMATH)
-def density(pos, start, cell, bpos, bstart, g, per, size, h, m_w, rho, inv_rho):
-    """rho_i = m sum_j W_wendland(|x_ij|, h) over fluid and boundary neighbours (the own term
-    included; boundary particles have the fluid's mass); also 1/rho_i. ``m_w`` = m x
-    21/(2 pi h^3)."""
+def density(pos, start, cell, g, bnd, dom, c, rho, inv_rho):
+    """rho_i = m sum_j W_wendland(|x_ij|, h) over fluid and boundary neighbours ``bnd``
+    (:class:`BoundaryParticles`; the own term included; boundary particles have the fluid's
+    mass); also 1/rho_i."""
+    bpos, bstart = bnd.pos, bnd.start
+    per, size = dom.per, dom.size
+    h, m_w = c.h, c.m_w
     n = pos.shape[1]
     nx, ny, nz = g.nx, g.ny, g.nz
     inv_h2 = 1.0 / (h * h)
@@ -139,10 +127,7 @@ def density(pos, start, cell, bpos, bstart, g, per, size, h, m_w, rho, inv_rho):
 
 
 @njit(cache=True, nogil=True, parallel=True, fastmath=FASTMATH)
-def boundary_state(
-    bpos, bcell, pos, vel, rho, p, start, g, per, size, h, grav, eos_tait, rho0, stiffness,
-    clamp, bp, bp_rho2, bvel,
-):  # fmt: skip
+def boundary_state(bnd, pos, vel, rho, p, start, g, dom, c):
     """Each boundary particle's pressure and velocity from the fluid around it (Adami et al.
     2012, eq. 27 and 23, static walls):
 
@@ -150,7 +135,12 @@ def boundary_state(
         v_b = -(sum_f v_f W_bf) / sum_f W_bf      (no slip: the wall's velocity, 0, mirrored)
 
     and its density by the inverse equation of state, kept as p_b / rho_b^2 for the
-    pressure force. A boundary particle with no fluid near it gets p = 0, v = 0."""
+    pressure force (into ``bnd.p``, ``bnd.p_rho2``, ``bnd.vel``). A boundary particle with no
+    fluid near it gets p = 0, v = 0."""
+    bpos, bcell, bp, bp_rho2, bvel = bnd.pos, bnd.cell, bnd.p, bnd.p_rho2, bnd.vel
+    per, size = dom.per, dom.size
+    h, grav, eos_tait, rho0 = c.h, c.grav, c.eos_tait, c.rho0
+    stiffness, clamp = c.stiffness, c.clamp
     n = bpos.shape[1]
     nx, ny, nz = g.nx, g.ny, g.nz
     inv_h2 = 1.0 / (h * h)
@@ -219,11 +209,11 @@ def boundary_state(
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _pair(
-    rx, ry, rz, vx, vy, vz, pri, prj, ir_i, ir_j, inv_h, h_m, model, alpha_c, mu, lap_c
-):  # fmt: skip
+def _pair(rx, ry, rz, vx, vy, vz, pri, prj, ir_i, ir_j, c):
     """The acceleration of particle i by neighbour j over m (pressure + viscosity):
-    r = x_i - x_j, v = v_i - v_j, pri/prj = p/rho^2, ir = 1/rho."""
+    r = x_i - x_j, v = v_i - v_j, pri/prj = p/rho^2, ir = 1/rho; ``c`` the
+    :class:`~.consts.AccurateConsts`."""
+    inv_h, h_m, model, alpha_c, mu, lap_c = c.inv_h, c.h_m, c.model, c.alpha_c, c.mu, c.lap_c
     r2 = rx * rx + ry * ry + rz * rz
     # most candidates of the 27 cells lie outside the support (~85 %): no sqrt for them
     if r2 * inv_h * inv_h >= 1.0 or r2 == 0.0:
@@ -251,20 +241,16 @@ def _pair(
 
 
 @njit(cache=True, nogil=True, parallel=True, fastmath=FASTMATH)
-def forces(
-    pos, vel, inv_rho, p_rho2, start, cell, bpos, bvel, bp_rho2, rho0, bstart, g, per,
-    size, h, m_c, model, alpha_c, mu, lap_c, grav, acc,
-):  # fmt: skip
+def forces(pos, vel, inv_rho, p_rho2, start, cell, g, bnd, dom, c, acc):
     """a_i = -sum_j m (p_i/rho_i^2 + p_j/rho_j^2) gradW_ij + viscosity + g over fluid and
     boundary neighbours (a boundary particle: its extrapolated p/rho^2 and mirrored velocity,
-    1/rho0 for its density in the viscous terms). ``m_c`` = m x 21/(2 pi h^3); ``alpha_c``
-    = alpha c0; ``lap_c`` = 45/(pi h^5) / (21/(2 pi h^3)) (the deck's viscosity Laplacian
-    in units of the Wendland coefficient)."""
+    1/rho0 for its density in the viscous terms)."""
+    bpos, bvel, bp_rho2, bstart = bnd.pos, bnd.vel, bnd.p_rho2, bnd.start
+    per, size = dom.per, dom.size
+    m_c, grav = c.m_w, c.grav
     n = pos.shape[1]
     nx, ny, nz = g.nx, g.ny, g.nz
-    inv_h = 1.0 / h
-    h_m = 0.5 * h
-    ir_b = 1.0 / rho0
+    ir_b = 1.0 / c.rho0
     for i in prange(n):
         xi, yi, zi = pos[0, i], pos[1, i], pos[2, i]
         vxi, vyi, vzi = vel[0, i], vel[1, i], vel[2, i]
@@ -299,12 +285,7 @@ def forces(
                             p_rho2[j],
                             iri,
                             inv_rho[j],
-                            inv_h,
-                            h_m,
-                            model,
-                            alpha_c,
-                            mu,
-                            lap_c,
+                            c,
                         )
                         ax += fx
                         ay += fy
@@ -321,12 +302,7 @@ def forces(
                             bp_rho2[j],
                             iri,
                             ir_b,
-                            inv_h,
-                            h_m,
-                            model,
-                            alpha_c,
-                            mu,
-                            lap_c,
+                            c,
                         )
                         ax += fx
                         ay += fy
@@ -442,14 +418,15 @@ def _guard_obstacles(pos, vel, i, boxes, spheres, lo, hi, per, margin):
 
 
 @njit(cache=True, nogil=True, parallel=True)
-def integrate(
-    pos, vel, acc, dt, lo, hi, per, reach, k_wall, damp, boxes, spheres, margin, limit2
-):  # fmt: skip
+def integrate(pos, vel, acc, dt, dom, w):
     """Symplectic Euler (v += dt a, x += dt v) with the deck's wall penalty (k_wall > 0 only
     for boundary = 'walls'); then periodic axes wrap, the other axes clamp into the box, and
     obstacles put back what entered them. Returns (largest |v|^2, count of particles
     non-finite or faster than sqrt(limit2), count of particles the wall clamp or an obstacle
-    guard put back)."""
+    guard put back). ``dom``: the :class:`~.consts.Domain`; ``w``: the
+    :class:`~.consts.Integration` constants."""
+    lo, hi, per, boxes, spheres = dom.lo, dom.hi, dom.per, dom.boxes, dom.spheres
+    reach, k_wall, damp, margin, limit2 = w.reach, w.k_wall, w.damp, w.margin, w.limit2
     n = pos.shape[1]
     vmax2 = 0.0
     bad = 0
@@ -489,3 +466,86 @@ def integrate(
             bad += 1
         vmax2 = max(vmax2, v2)
     return vmax2, bad, guarded
+
+
+class BoundaryView(NamedTuple):
+    """The boundary particles sorted on the current grid, as the kernels take them."""
+
+    pos: np.ndarray
+    cell: np.ndarray
+    start: np.ndarray
+    p: np.ndarray
+    p_rho2: np.ndarray
+    vel: np.ndarray
+
+
+class _BoundaryParticles:
+    """Static boundary particles: positions sorted by cell (per grid), their cell starts,
+    and the pressure and velocity the fluid gives them each substep."""
+
+    def __init__(self, positions: np.ndarray, dtype: np.dtype) -> None:
+        self.src = np.ascontiguousarray(positions.T)  # (3, M)
+        m = self.src.shape[1]
+        self.pos = self.src.copy()
+        self.cell = np.zeros(m, dtype=np.int64)
+        self.start = np.zeros(1, dtype=np.uint32)
+        self.p = np.zeros(m, dtype=dtype)
+        self.p_rho2 = np.zeros(m, dtype=dtype)
+        self.vel = np.zeros((3, m), dtype=dtype)
+        self.grid_key: tuple | None = None
+
+    def sort(self, grid: GridSpec) -> None:
+        m = self.src.shape[1]
+        self.start = np.zeros(grid.n_cells + 1, dtype=np.uint32)
+        perm = np.zeros(m, dtype=np.int64)
+        scratch = [np.zeros(m, dtype=np.int64) for _ in range(2)]
+        fill = np.zeros(grid.n_cells, dtype=np.uint32)
+        ids = np.arange(m, dtype=np.int64)
+        counting_sort(
+            self.src, ids, grid, self.start, perm, self.cell, scratch[0], fill, scratch[1]
+        )
+        self.pos = np.ascontiguousarray(self.src[:, perm])
+
+    def view(self) -> BoundaryView:
+        return BoundaryView(self.pos, self.cell, self.start, self.p, self.p_rho2, self.vel)
+
+
+class Stages:
+    """The accurate solver's stages over a Numba backend's sorted buffers, with the static
+    boundary particles (sorted again whenever the backend's grid changes)."""
+
+    def __init__(self, backend, boundary: np.ndarray) -> None:
+        self.b = backend
+        self._bnd = _BoundaryParticles(np.asarray(boundary, dtype=backend.dtype), backend.dtype)
+
+    def _boundary(self) -> BoundaryView:
+        bnd, b = self._bnd, self.b
+        if bnd.grid_key != b.grid_key:
+            bnd.sort(b.grid)
+            bnd.grid_key = b.grid_key
+        return bnd.view()
+
+    def density(self, dom: Domain, c: AccurateConsts) -> None:
+        """Wendland density of the sorted fluid over fluid and boundary neighbours."""
+        b = self.b
+        bnd = self._boundary()
+        density(b.cur.pos, b.start, b.cell, b.grid, bnd, dom, c, b.rho, b.inv_rho)
+
+    def boundary(self, dom: Domain, c: AccurateConsts) -> None:
+        """The boundary particles' pressure (p/rho^2) and no-slip velocity from the fluid."""
+        b = self.b
+        boundary_state(self._boundary(), b.cur.pos, b.cur.vel, b.rho, b.p, b.start, b.grid, dom, c)
+
+    def forces(self, dom: Domain, c: AccurateConsts) -> None:
+        """Pressure, viscosity and gravity accelerations into the backend's ``acc``."""
+        b = self.b
+        bnd = self._boundary()
+        cur = b.cur
+        forces(cur.pos, cur.vel, b.inv_rho, b.p_rho2, b.start, b.cell, b.grid, bnd, dom, c, b.acc)
+
+    def integrate(self, dt: float, dom: Domain, w: Integration) -> tuple[float, int, int]:
+        """Advance by dt (see :func:`integrate`); returns (largest |v|^2, count of bad
+        particles, count of particles the clamp or a guard put back)."""
+        b = self.b
+        vmax2, bad, guarded = integrate(b.cur.pos, b.cur.vel, b.acc, float(dt), dom, w)
+        return float(vmax2), int(bad), int(guarded)

@@ -1,7 +1,7 @@
 """The CPU kernels of Position Based Fluids (Macklin & Müller 2013, "Position Based Fluids",
 ACM TOG 32(4)): prediction, the density-constraint projection, and the velocity update.
 
-One substep (driven by :class:`hybridfluid.solver.pbf.PBF` through the backend):
+One substep (driven by :class:`hybridfluid.solver.pbf.PBF` through :class:`Stages`):
 
     v* = v + dt g;  x* = x + dt v*                                   (:func:`pbf_predict`)
     bin x* once: counting sort + reorder                 (:func:`gather_pbf`, then reused)
@@ -50,69 +50,28 @@ window order: bit-identical results run to run and for any thread count.
 
 from __future__ import annotations
 
-from typing import NamedTuple
-
 import numpy as np
 from numba import njit, prange
 
-from .numba_kernels import FASTMATH, N_BLOCKS, WINDOW_CAP, WINDOW_PAD, _grown, _slide_window
-from .numba_walls import wall_fraction_gradient
+from ...backends.numba_kernels import (
+    FASTMATH,
+    N_BLOCKS,
+    WINDOW_CAP,
+    WINDOW_PAD,
+    _grown,
+    _slide_window,
+)
+from ...backends.numba_walls import wall_fraction_gradient, wall_record
 
 __all__ = [
-    "PBFConsts",
+    "Stages",
     "gather_pbf",
     "pbf_delta",
     "pbf_lambda",
     "pbf_predict",
     "pbf_vorticity",
     "pbf_xsph",
-    "speed_check",
 ]
-
-
-class PBFConsts(NamedTuple):
-    """Constants of the PBF kernels, in the state's float type. With s = r/h,
-    m W_poly6 = m_poly6 (1 - s^2)^3 and m/rho0 gradW_spiky_ij = -k_grad (1 - s)^2 x_ij / s."""
-
-    inv_h2: float
-    r_min2: float
-    """Added to r^2/h^2 so that a particle's own term divides by no zero (its x_ij is 0)."""
-    m_poly6: float
-    """particle mass x 315/(64 pi h^3), kg/m^3."""
-    k_grad: float
-    """m/rho0 x 45/(pi h^5), 1/m^2 (x_ij / s carries the remaining metre)."""
-    m_grad: float
-    """particle mass x 45/(pi h^5): gradients weighted by m/rho_j (vorticity)."""
-    rho0: float
-    inv_rho0: float
-    eps: float
-    """Relaxation of lambda, 1/m^2: pbf_relaxation x sum_k |grad_k C|^2 of a full lattice
-    neighbourhood."""
-    s_corr_k: float
-    """scorr_k / (sum_k |grad_k C|^2 of a full neighbourhood + eps), m^2: s_corr in units of
-    the lambda of a unit constraint error."""
-    max_move: float
-    """The most a projection pass may move a particle, m (MAX_MOVE x h)."""
-    inv_w_dq: float
-    """1 / (1 - scorr_dq^2)^3: W_poly6(r) / W_poly6(dq h) = (1 - s^2)^3 inv_w_dq."""
-    n_bit0: float
-    """The bits of scorr_n (1 or 0): (W/W_dq)^n = prod_{b set} (W/W_dq)^(2^b), by squarings
-    and selects on the bits, which keeps the loop a vector loop (there is no SVML here for a
-    vector pow). It is still 40 % of the delta_p pass: 3.15 ms at 20k particles, 2.08 ms
-    without s_corr, 3.49 ms with the bits as 0/1 factors (1 thread)."""
-    n_bit1: float
-    n_bit2: float
-    n_bit3: float
-    gx: float
-    gy: float
-    gz: float
-    lo_x: float
-    lo_y: float
-    lo_z: float
-    hi_x: float
-    hi_y: float
-    hi_z: float
-    """The box shrunk by the particles' radius, half a spacing: the wall contact."""
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -188,7 +147,7 @@ def _lambda_window(b, w0, w1, xi, yi, zi, r_min2_m2, inv_h2):
 
 
 @njit(cache=True, nogil=True, parallel=True, fastmath=FASTMATH)
-def pbf_lambda(xs, start, cell, g, c, lo, hi, inv_h, F, G, rho, inv_rho, lam, lam_sum, first):
+def pbf_lambda(xs, start, cell, g, c, walls, rho, inv_rho, lam, lam_sum, first):
     """rho_i = sum_j m W_poly6 + rho_wall, C_i = max(rho_i/rho0 - 1, 0) and
     lambda_i = -C_i / (|grad_i C_i|^2 + sum_j |grad_j C_i|^2 + eps) (Macklin & Müller 2013,
     eqs. 1, 9, 11), with grad_i C_i = m/rho0 sum_j gradW_ij + grad rho_wall / rho0 and
@@ -225,7 +184,7 @@ def pbf_lambda(xs, start, cell, g, c, lo, hi, inv_h, F, G, rho, inv_rho, lam, la
                 sw, gx, gy, gz, g2 = _lambda_window(
                     buf, w0, w1, x[k], y[k], z[k], r_min2_m2, c.inv_h2
                 )
-                w, wgx, wgy, wgz = wall_fraction_gradient(xs, k, lo, hi, inv_h, F, G)
+                w, wgx, wgy, wgz = wall_fraction_gradient(xs, k, walls)
                 r = c.m_poly6 * sw + c.rho0 * w
                 con = max(r * c.inv_rho0 - one, zero)
                 # grad_i C_i: the neighbours' part (gradW_ij = -k_grad t x_ij) and the walls'
@@ -272,7 +231,7 @@ def _delta_window(b, w0, w1, xi, yi, zi, li, r_min2_m2, inv_h2, s_corr_k, inv_w_
 
 
 @njit(cache=True, nogil=True, parallel=True, fastmath=FASTMATH)
-def pbf_delta(xs, lam, start, cell, g, c, lo, hi, inv_h, F, G, xs_out, pos_old, vel, inv_dt, last):
+def pbf_delta(xs, lam, start, cell, g, c, walls, xs_out, pos_old, vel, inv_dt, last):
     """delta_p_i = m/rho0 sum_j (lambda_i + lambda_j + s_corr_ij) gradW_spiky_ij
     + lambda_i grad rho_wall / rho0 (Macklin & Müller 2013, eqs. 12-14), its length capped
     at ``max_move``; writes x*_i + delta_p_i, clamped into the box, to ``xs_out`` (Jacobi:
@@ -320,7 +279,7 @@ def pbf_delta(xs, lam, start, cell, g, c, lo, hi, inv_h, F, G, xs_out, pos_old, 
                     c.inv_w_dq,
                     nb,
                 )
-                _, wgx, wgy, wgz = wall_fraction_gradient(xs, k, lo, hi, inv_h, F, G)
+                _, wgx, wgy, wgz = wall_fraction_gradient(xs, k, walls)
                 dx = lk * wgx - c.k_grad * px
                 dy = lk * wgy - c.k_grad * py
                 dz = lk * wgz - c.k_grad * pz
@@ -423,11 +382,7 @@ def pbf_xsph(
     g,
     c,
     xsph_c,
-    lo,
-    hi,
-    inv_h,
-    F,
-    G,
+    walls,
     vort,
     vel_out,
     rho_out,
@@ -511,7 +466,7 @@ def pbf_xsph(
                 vel_out[0, k] = vx[k] + k_x * fx
                 vel_out[1, k] = vy[k] + k_x * fy
                 vel_out[2, k] = vz[k] + k_x * fz
-                w, _, _, _ = wall_fraction_gradient(xs, k, lo, hi, inv_h, F, G)
+                w, _, _, _ = wall_fraction_gradient(xs, k, walls)
                 rho_out[k] = c.m_poly6 * sw + c.rho0 * w
             i = i_end
 
@@ -604,16 +559,143 @@ def pbf_vorticity(xs, omega, omega_mag, inv_rho, start, cell, g, c, dt_eps, vel)
             i = i_end
 
 
-@njit(cache=True, nogil=True, parallel=True)
-def speed_check(vel, limit2):
-    """(largest |v|^2, number of particles whose speed is non-finite or above the limit)."""
-    n = vel.shape[1]
-    vmax2 = limit2 - limit2
-    bad = 0
-    for i in prange(n):
-        v2 = vel[0, i] * vel[0, i] + vel[1, i] * vel[1, i] + vel[2, i] * vel[2, i]
-        # written so that NaN counts as bad: every comparison with NaN is false
-        if not (v2 <= limit2):
-            bad += 1
-        vmax2 = max(vmax2, v2)
-    return vmax2, bad
+class _Buffers:
+    """The work arrays of the PBF step (sorted order): x* and its Jacobi twin, x* in the
+    source order (to sort by), lambda and its sum over the passes, the XSPH output, the
+    final density, the vorticity."""
+
+    def __init__(self, n: int, dtype: np.dtype) -> None:
+        self.xs = np.zeros((3, n), dtype=dtype)
+        self.xs2 = np.zeros((3, n), dtype=dtype)
+        self.xs_src = np.zeros((3, n), dtype=dtype)
+        self.vel2 = np.zeros((3, n), dtype=dtype)
+        self.lam = np.zeros(n, dtype=dtype)
+        self.lam_sum = np.zeros(n, dtype=dtype)
+        self.rho2 = np.zeros(n, dtype=dtype)
+        self.omega = np.zeros((3, n), dtype=dtype)
+        self.omega_mag = np.zeros(n, dtype=dtype)
+
+
+class Stages:
+    """PBF's stages over a :class:`~hybridfluid.backends.numba_backend.NumbaBackend`'s
+    sorted buffers, with the PBF step's own work arrays."""
+
+    def __init__(self, backend) -> None:
+        self.b = backend
+        self.w = _Buffers(backend.n, backend.dtype)
+
+    def predict_bin(self, dt: float, c, h: float, lo: np.ndarray, hi: np.ndarray) -> None:
+        """Predict x* = x + dt (v + dt g) and bin the particles by x* (counting sort, then
+        reorder): the start-of-step positions go to ``cur.pos``, x* to the projection's
+        buffer. The neighbourhood found here serves every projection pass of the step."""
+        b = self.b
+        w = self.w
+        b.ensure_grid(h, lo, hi)
+        src, dst = b.sort_source()
+        pbf_predict(src.pos, src.vel, b.f(dt), c, w.xs_src)
+        b.sort_by_cell(w.xs_src, src.ids)
+        gather_pbf(b.perm, src.pos, src.ids, w.xs_src, c, dst.pos, dst.ids, w.xs)
+        b.set_current(dst)
+
+    def project(
+        self,
+        c,
+        iterations: int,
+        dt: float,
+        lo: np.ndarray,
+        hi: np.ndarray,
+        h: float,
+        spacing: float,
+    ) -> None:
+        """``iterations`` Jacobi projections of the density constraint on x*; the last also
+        writes v = (x* - x) / dt into ``cur.vel``."""
+        b = self.b
+        w = self.w
+        walls = wall_record(lo, hi, h, spacing)
+        for it in range(iterations):
+            pbf_lambda(
+                w.xs,
+                b.start,
+                b.cell,
+                b.grid,
+                c,
+                walls,
+                b.rho,
+                b.inv_rho,
+                w.lam,
+                w.lam_sum,
+                it == 0,
+            )
+            pbf_delta(
+                w.xs,
+                w.lam,
+                b.start,
+                b.cell,
+                b.grid,
+                c,
+                walls,
+                w.xs2,
+                b.cur.pos,
+                b.cur.vel,
+                b.f(1.0 / dt),
+                it == iterations - 1,
+            )
+            w.xs, w.xs2 = w.xs2, w.xs
+
+    def velocity(
+        self,
+        c,
+        xsph_c: float,
+        vorticity_epsilon: float,
+        dt: float,
+        lo: np.ndarray,
+        hi: np.ndarray,
+        h: float,
+        spacing: float,
+    ) -> None:
+        """XSPH viscosity and (if epsilon > 0) vorticity confinement on the new velocities;
+        the density at the final positions; then x = x*."""
+        b = self.b
+        w = self.w
+        walls = wall_record(lo, hi, h, spacing)
+        vort = vorticity_epsilon > 0.0
+        pbf_xsph(
+            w.xs,
+            b.cur.vel,
+            b.inv_rho,
+            b.start,
+            b.cell,
+            b.grid,
+            c,
+            b.f(xsph_c),
+            walls,
+            vort,
+            w.vel2,
+            w.rho2,
+            w.omega,
+            w.omega_mag,
+        )
+        if vort:
+            pbf_vorticity(
+                w.xs,
+                w.omega,
+                w.omega_mag,
+                b.inv_rho,
+                b.start,
+                b.cell,
+                b.grid,
+                c,
+                b.f(dt * vorticity_epsilon),
+                w.vel2,
+            )
+        cur = b.cur
+        cur.vel, w.vel2 = w.vel2, cur.vel
+        cur.pos, w.xs = w.xs, cur.pos
+        b.rho, w.rho2 = w.rho2, b.rho
+
+    def pressure(self, rest_density: float, dt: float) -> None:
+        """p_i = -rho0 sum_passes lambda_i / dt^2: the pressure whose force
+        -dt^2 grad p / rho would move the particle as the projections did (matching
+        delta_p = m/rho0 sum_j (lambda_i + lambda_j) gradW with the WCSPH pressure force)."""
+        b = self.b
+        np.multiply(self.w.lam_sum, b.f(-rest_density / (dt * dt)), out=b.p)

@@ -1,6 +1,5 @@
-"""Weakly-compressible SPH with the forces of Müller et al. 2003: the deck's model, done
-right. One substep is ``bin -> density -> wall density -> pressure -> forces -> wall
-pressure -> time_step -> integrate``."""
+"""The WCSPH solver: the sequence of one substep, its constants, its step limits and its
+blow-up advice (the method: :mod:`hybridfluid.solver.wcsph`)."""
 
 from __future__ import annotations
 
@@ -8,15 +7,26 @@ import math
 
 import numpy as np
 
-from ..backends import numba_kernels as k
-from ..kernels import poly6_coefficient, spiky_gradient_coefficient, viscosity_laplacian_coefficient
-from ..params import FluidParams
-from .timestep import SubstepResult, sound_speed, step_limits, wall_stiffness
+from ...kernels import (
+    poly6_coefficient,
+    spiky_gradient_coefficient,
+    viscosity_laplacian_coefficient,
+)
+from ...params import FluidParams
+from ..base import SolverDefaults, stages
+from ..timestep import (
+    SubstepResult,
+    explicit_likely_cause,
+    sound_speed,
+    step_limits,
+    wall_stiffness,
+)
+from . import consts as k
 
 __all__ = ["SubstepResult", "WCSPH"]
 
 
-class WCSPH:
+class WCSPH(SolverDefaults):
     """The weakly-compressible solver over one backend."""
 
     name = "wcsph"
@@ -25,6 +35,7 @@ class WCSPH:
         # params, geometry: the solvers' common signature; WCSPH needs neither (its walls
         # are the box's; scenes with obstacles or periodic axes are refused before it)
         self.backend = backend
+        self.stages = stages(WCSPH, backend)
         self._consts_key: tuple | None = None
         self._consts: tuple | None = None
 
@@ -82,19 +93,24 @@ class WCSPH:
         """One substep; ``vmax`` is the top speed before it, ``max_dt`` caps its step (to land
         on an output time), ``spacing`` is the initial particle spacing (the walls are summed
         as a lattice of it)."""
-        b = self.backend
+        b, st = self.backend, self.stages
         dens, force, walls, stiffness = self._constants(params, lo, hi)
         b.bin(params.smoothing_length, lo, hi)
         h, rho0 = params.smoothing_length, params.rest_density
-        b.density(dens)
-        b.wall_density(lo, hi, h, rho0, spacing)
+        st.density(dens)
+        st.wall_density(lo, hi, h, rho0, spacing)
         b.pressure(params.eos, rho0, stiffness, params.clamp_pressure)
-        b.forces(force)
-        b.wall_pressure(lo, hi, h, rho0, spacing)
+        st.forces(force)
+        st.wall_pressure(lo, hi, h, rho0, spacing)
         limits = step_limits(params, vmax, math.sqrt(b.max_accel2()))
         dt = min(limits.dt, max_dt)
-        vmax2, bad = b.integrate(dt, walls, params.max_speed)
+        vmax2, bad = st.integrate(dt, walls, params.max_speed)
         return SubstepResult(dt=dt, limits=limits, vmax=math.sqrt(vmax2), bad=bad)
+
+    def likely_cause(self, params: FluidParams, dt: float, limits, recent: list[str]) -> str:
+        """The limit the step passed, or the recent change (see
+        :func:`~hybridfluid.solver.timestep.explicit_likely_cause`)."""
+        return explicit_likely_cause(params, dt, limits, recent)
 
     @staticmethod
     def describe(params: FluidParams) -> str:

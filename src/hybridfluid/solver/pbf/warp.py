@@ -1,5 +1,5 @@
 """The Warp backend's kernels of Position Based Fluids (Macklin & Müller 2013): the formulas
-of :mod:`.numba_pbf`, one thread per particle, in the same precision (float32 neighbour
+of :mod:`.numba`, one thread per particle, in the same precision (float32 neighbour
 sums; float64 where the Numba loops mix in the walls' float64 terms).
 
 x* is binned once per substep and every projection pass scans the same cells (their
@@ -9,36 +9,30 @@ Numba kernels do. Jacobi throughout: each pass reads one array and writes anothe
 
 from __future__ import annotations
 
+import numpy as np
 import warp as wp
 
-from .warp_kernels import Grid, Walls, wall_fraction_gradient
+from ...backends.warp_kernels import Grid, Walls, fill, struct_of, wall_fraction_gradient
+from .consts import PBFConsts
+
+__all__ = ["Stages"]
 
 wp.set_module_options({"enable_backward": False})
 
 
-@wp.struct
-class PBFParams:
-    """:class:`.numba_pbf.PBFConsts` on the device (``r_min2_m2`` = r_min2 / inv_h2; the
-    scorr_n bits as ints; ``lo``/``hi`` the contact box)."""
+PBFStruct = struct_of(PBFConsts, __name__)
 
-    inv_h2: wp.float32
-    r_min2_m2: wp.float32
-    m_poly6: wp.float32
-    k_grad: wp.float32
-    m_grad: wp.float32
-    rho0: wp.float32
-    inv_rho0: wp.float32
-    eps: wp.float32
-    s_corr_k: wp.float32
-    max_move: wp.float32
-    inv_w_dq: wp.float32
-    n_bit0: wp.int32
-    n_bit1: wp.int32
-    n_bit2: wp.int32
-    n_bit3: wp.int32
-    g: wp.vec3
-    lo: wp.vec3
-    hi: wp.vec3
+
+@wp.func
+def contact_lo(c: PBFStruct) -> wp.vec3:
+    """The low corner of the contact box (the box shrunk by half a spacing)."""
+    return wp.vec3(c.lo_x, c.lo_y, c.lo_z)
+
+
+@wp.func
+def contact_hi(c: PBFStruct) -> wp.vec3:
+    """The high corner of the contact box."""
+    return wp.vec3(c.hi_x, c.hi_y, c.hi_z)
 
 
 @wp.func
@@ -60,13 +54,13 @@ def pbf_predict(
     pos: wp.array(dtype=wp.vec3),
     vel: wp.array(dtype=wp.vec3),
     dt: wp.float32,
-    c: PBFParams,
+    c: PBFStruct,
     xs: wp.array(dtype=wp.vec3),
 ):
     """x*_i = x_i + dt (v_i + dt g), clamped into the contact box."""
     i = wp.tid()
-    dg = dt * c.g
-    xs[i] = clamp3(pos[i] + dt * (vel[i] + dg), c.lo, c.hi)
+    dg = dt * wp.vec3(c.gx, c.gy, c.gz)
+    xs[i] = clamp3(pos[i] + dt * (vel[i] + dg), contact_lo(c), contact_hi(c))
 
 
 @wp.kernel
@@ -76,18 +70,18 @@ def gather_pbf(
     row_of: wp.array(dtype=wp.int32),
     src_pos: wp.array(dtype=wp.vec3),
     src_xs: wp.array(dtype=wp.vec3),
-    c: PBFParams,
+    c: PBFStruct,
     dst_pos: wp.array(dtype=wp.vec3),
     dst_ids: wp.array(dtype=wp.int32),
     dst_xs: wp.array(dtype=wp.vec3),
     cell: wp.array(dtype=wp.int32),
 ):
     """dst[s] = src[row of slot s] for the start positions (clamped into the contact box,
-    :func:`.numba_pbf.gather_pbf`), x* and the ids; also the slot's cell."""
+    :func:`.numba.gather_pbf`), x* and the ids; also the slot's cell."""
     s = wp.tid()
     i = vals[s]
     k = row_of[i]
-    dst_pos[s] = clamp3(src_pos[k], c.lo, c.hi)
+    dst_pos[s] = clamp3(src_pos[k], contact_lo(c), contact_hi(c))
     dst_xs[s] = src_xs[k]
     dst_ids[s] = i
     cell[s] = keys[s]
@@ -99,7 +93,7 @@ def pbf_lambda(
     start: wp.array(dtype=wp.int32),
     cell: wp.array(dtype=wp.int32),
     g: Grid,
-    c: PBFParams,
+    c: PBFStruct,
     w: Walls,
     first: wp.int32,
     rho: wp.array(dtype=wp.float32),
@@ -109,9 +103,10 @@ def pbf_lambda(
 ):
     """rho_i (poly6 + walls), C_i = max(rho_i/rho0 - 1, 0),
     lambda_i = -C_i / (|grad_i C_i|^2 + sum_j |grad_j C_i|^2 + eps) (Macklin & Müller 2013,
-    eqs. 1, 9, 11; :func:`.numba_pbf.pbf_lambda`); lam_sum = lambda on the ``first`` pass,
+    eqs. 1, 9, 11; :func:`.numba.pbf_lambda`); lam_sum = lambda on the ``first`` pass,
     += lambda after."""
     i = wp.tid()
+    r_min2_m2 = c.r_min2 / c.inv_h2  # the r^2/h^2 offset in m^2
     xi = xs[i]
     ci = cell[i]
     nxy = g.nx * g.ny
@@ -124,7 +119,7 @@ def pbf_lambda(
             for j in range(start[row - 1], start[row + 2]):
                 x_ij = xi - xs[j]
                 rr = wp.dot(x_ij, x_ij)
-                s2 = (rr + c.r_min2_m2) * c.inv_h2
+                s2 = (rr + r_min2_m2) * c.inv_h2
                 if s2 < 1.0:
                     inv_s = 1.0 / wp.sqrt(s2)
                     q = wp.max(1.0 - s2 * inv_s, 0.0)  # 1 - r/h
@@ -159,7 +154,7 @@ def pbf_delta(
     start: wp.array(dtype=wp.int32),
     cell: wp.array(dtype=wp.int32),
     g: Grid,
-    c: PBFParams,
+    c: PBFStruct,
     w: Walls,
     inv_dt: wp.float32,
     last: wp.int32,
@@ -168,10 +163,11 @@ def pbf_delta(
     vel: wp.array(dtype=wp.vec3),
 ):
     """delta_p_i = m/rho0 sum_j (lambda_i + lambda_j + s_corr_ij) gradW_spiky_ij
-    + lambda_i grad rho_wall / rho0 (eqs. 12-14; :func:`.numba_pbf.pbf_delta`), capped at
+    + lambda_i grad rho_wall / rho0 (eqs. 12-14; :func:`.numba.pbf_delta`), capped at
     ``max_move``; x*_i + delta_p_i, clamped into the box, to ``xs_out``; on the ``last``
     pass also v_i = (x*_i - x_i) / dt."""
     i = wp.tid()
+    r_min2_m2 = c.r_min2 / c.inv_h2  # the r^2/h^2 offset in m^2
     xi = xs[i]
     li = lam[i]
     ci = cell[i]
@@ -182,7 +178,7 @@ def pbf_delta(
             row = ci + dz * nxy + dy * g.nx
             for j in range(start[row - 1], start[row + 2]):
                 x_ij = xi - xs[j]
-                s2 = (wp.dot(x_ij, x_ij) + c.r_min2_m2) * c.inv_h2
+                s2 = (wp.dot(x_ij, x_ij) + r_min2_m2) * c.inv_h2
                 if s2 < 1.0:
                     inv_s = 1.0 / wp.sqrt(s2)
                     q = wp.max(1.0 - s2 * inv_s, 0.0)
@@ -192,13 +188,13 @@ def pbf_delta(
                     a2 = a1 * a1
                     a4 = a2 * a2
                     an = wp.float32(1.0)
-                    if c.n_bit0 != 0:
+                    if c.n_bit0 > 0.0:
                         an = an * a1
-                    if c.n_bit1 != 0:
+                    if c.n_bit1 > 0.0:
                         an = an * a2
-                    if c.n_bit2 != 0:
+                    if c.n_bit2 > 0.0:
                         an = an * a4
-                    if c.n_bit3 != 0:
+                    if c.n_bit3 > 0.0:
                         an = an * (a4 * a4)
                     ps += ((li + lam[j] - c.s_corr_k * an) * q * q * inv_s) * x_ij
     wg = wall_fraction_gradient(xi, w)
@@ -214,9 +210,9 @@ def pbf_delta(
         dx = dx * shrink
         dy_ = dy_ * shrink
         dz_ = dz_ * shrink
-    nx = clamp64(wp.float64(xi[0]) + dx, c.lo[0], c.hi[0])
-    ny = clamp64(wp.float64(xi[1]) + dy_, c.lo[1], c.hi[1])
-    nz = clamp64(wp.float64(xi[2]) + dz_, c.lo[2], c.hi[2])
+    nx = clamp64(wp.float64(xi[0]) + dx, c.lo_x, c.hi_x)
+    ny = clamp64(wp.float64(xi[1]) + dy_, c.lo_y, c.hi_y)
+    nz = clamp64(wp.float64(xi[2]) + dz_, c.lo_z, c.hi_z)
     xs_out[i] = wp.vec3(wp.float32(nx), wp.float32(ny), wp.float32(nz))
     if last != 0:
         x0 = pos_old[i]
@@ -236,7 +232,7 @@ def pbf_xsph(
     start: wp.array(dtype=wp.int32),
     cell: wp.array(dtype=wp.int32),
     g: Grid,
-    c: PBFParams,
+    c: PBFStruct,
     k_x: wp.float32,
     w: Walls,
     vort: wp.int32,
@@ -248,8 +244,9 @@ def pbf_xsph(
     """XSPH v_i += c sum_j m (1/rho_i + 1/rho_j)/2 (v_j - v_i) W_poly6_ij (eq. 17 with the
     symmetric mean of 1/rho) into ``vel_out`` (``k_x`` = c m_poly6 / 2); the density at the
     final positions into ``rho_out``; with ``vort``, omega_i = sum_j m/rho_j (v_j - v_i) x
-    gradW_spiky_ji (eq. 15) and |omega_i| (:func:`.numba_pbf.pbf_xsph`)."""
+    gradW_spiky_ji (eq. 15) and |omega_i| (:func:`.numba.pbf_xsph`)."""
     i = wp.tid()
+    r_min2_m2 = c.r_min2 / c.inv_h2  # the r^2/h^2 offset in m^2
     xi = xs[i]
     vi = vel[i]
     iri = inv_rho[i]
@@ -266,7 +263,7 @@ def pbf_xsph(
                 rr = wp.dot(x_ij, x_ij)
                 if vort != 0:
                     # the vorticity's loop pads r^2 as the gradient does (the Numba twin)
-                    s2 = (rr + c.r_min2_m2) * c.inv_h2
+                    s2 = (rr + r_min2_m2) * c.inv_h2
                     if s2 < 1.0:
                         qp = 1.0 - s2
                         wij = qp * qp * qp
@@ -301,13 +298,14 @@ def pbf_vorticity(
     start: wp.array(dtype=wp.int32),
     cell: wp.array(dtype=wp.int32),
     g: Grid,
-    c: PBFParams,
+    c: PBFStruct,
     dt_eps: wp.float32,
     vel: wp.array(dtype=wp.vec3),
 ):
     """Vorticity confinement (eq. 16; Fedkiw et al. 2001): v_i += dt epsilon (N_i x omega_i),
-    N = eta/|eta|, eta = grad |omega| (:func:`.numba_pbf.pbf_vorticity`)."""
+    N = eta/|eta|, eta = grad |omega| (:func:`.numba.pbf_vorticity`)."""
     i = wp.tid()
+    r_min2_m2 = c.r_min2 / c.inv_h2  # the r^2/h^2 offset in m^2
     xi = xs[i]
     oi = omega_mag[i]
     ci = cell[i]
@@ -318,7 +316,7 @@ def pbf_vorticity(
             row = ci + dz * nxy + dy * g.nx
             for j in range(start[row - 1], start[row + 2]):
                 x_ij = xi - xs[j]
-                s2 = (wp.dot(x_ij, x_ij) + c.r_min2_m2) * c.inv_h2
+                s2 = (wp.dot(x_ij, x_ij) + r_min2_m2) * c.inv_h2
                 if s2 < 1.0:
                     inv_s = 1.0 / wp.sqrt(s2)
                     q = wp.max(1.0 - s2 * inv_s, 0.0)
@@ -335,3 +333,175 @@ def scale(src: wp.array(dtype=wp.float32), k: wp.float32, dst: wp.array(dtype=wp
     """dst = k src (the PBF pressure from the summed lambdas)."""
     i = wp.tid()
     dst[i] = src[i] * k
+
+
+class _Buffers:
+    """The PBF step's work arrays (sorted order): x* and its Jacobi twin, x* in the source
+    order (to sort by), lambda and its sum over the passes, the XSPH output, the final
+    density, the vorticity."""
+
+    def __init__(self, n: int, device) -> None:
+        def z(dtype):
+            return wp.zeros(n, dtype=dtype, device=device)
+
+        self.xs = z(wp.vec3)
+        self.xs2 = z(wp.vec3)
+        self.xs_src = z(wp.vec3)
+        self.vel2 = z(wp.vec3)
+        self.lam = z(wp.float32)
+        self.lam_sum = z(wp.float32)
+        self.rho2 = z(wp.float32)
+        self.omega = z(wp.vec3)
+        self.omega_mag = z(wp.float32)
+
+
+class Stages:
+    """PBF's stages over a :class:`~hybridfluid.backends.warp_backend.WarpBackend`'s sorted
+    buffers, with the PBF step's own work arrays."""
+
+    def __init__(self, backend) -> None:
+        self.b = backend
+        self.w = _Buffers(backend.n, backend.device)
+
+    def predict_bin(self, dt: float, c, h: float, lo, hi) -> None:
+        """Predict x* = x + dt (v + dt g), bin by x*, reorder (start positions to
+        ``cur.pos``, x* to the projection's buffer)."""
+        b = self.b
+        w = self.w
+        pc = b.cached("pbf", c, lambda: fill(PBFStruct, c))
+        b.ensure_grid(h, lo, hi)
+        src, dst = b.sort_source()
+        b.launch(pbf_predict, b.n, [src.pos, src.vel, b.f(dt), pc, w.xs_src])
+        b.sort_by_cell(w.xs_src, src.ids)
+        b.launch(
+            gather_pbf,
+            b.n,
+            [
+                b.keys,
+                b.vals,
+                b.row_of,
+                src.pos,
+                w.xs_src,
+                pc,
+                dst.pos,
+                dst.ids,
+                w.xs,
+                b.cell,
+            ],
+        )
+        b.set_current(dst)
+
+    def project(self, c, iterations: int, dt: float, lo, hi, h: float, spacing: float) -> None:
+        """``iterations`` Jacobi projections of the density constraint on x*; the last also
+        writes v = (x* - x) / dt into ``cur.vel``."""
+        b = self.b
+        w = self.w
+        pc = b.cached("pbf", c, lambda: fill(PBFStruct, c))
+        walls = b.walls(lo, hi, h, spacing)
+        g = b.grid_struct
+        inv_dt = b.f(1.0 / dt)
+        for it in range(iterations):
+            b.launch(
+                pbf_lambda,
+                b.n,
+                [
+                    w.xs,
+                    b.start,
+                    b.cell,
+                    g,
+                    pc,
+                    walls,
+                    int(it == 0),
+                    b.rho,
+                    b.inv_rho,
+                    w.lam,
+                    w.lam_sum,
+                ],
+            )
+            b.launch(
+                pbf_delta,
+                b.n,
+                [
+                    w.xs,
+                    w.lam,
+                    b.start,
+                    b.cell,
+                    g,
+                    pc,
+                    walls,
+                    inv_dt,
+                    int(it == iterations - 1),
+                    w.xs2,
+                    b.cur.pos,
+                    b.cur.vel,
+                ],
+            )
+            w.xs, w.xs2 = w.xs2, w.xs
+
+    def velocity(
+        self,
+        c,
+        xsph_c: float,
+        vorticity_epsilon: float,
+        dt: float,
+        lo,
+        hi,
+        h: float,
+        spacing: float,
+    ) -> None:
+        """XSPH and (if epsilon > 0) vorticity confinement on the new velocities; the
+        density at the final positions; then x = x*."""
+        b = self.b
+        w = self.w
+        pc = b.cached("pbf", c, lambda: fill(PBFStruct, c))
+        walls = b.walls(lo, hi, h, spacing)
+        g = b.grid_struct
+        vort = vorticity_epsilon > 0.0
+        k_x = b.f(xsph_c) * np.float32(0.5) * np.float32(c.m_poly6)
+        cur = b.cur
+        b.launch(
+            pbf_xsph,
+            b.n,
+            [
+                w.xs,
+                cur.vel,
+                b.inv_rho,
+                b.start,
+                b.cell,
+                g,
+                pc,
+                k_x,
+                walls,
+                int(vort),
+                w.vel2,
+                w.rho2,
+                w.omega,
+                w.omega_mag,
+            ],
+        )
+        if vort:
+            b.launch(
+                pbf_vorticity,
+                b.n,
+                [
+                    w.xs,
+                    w.omega,
+                    w.omega_mag,
+                    b.inv_rho,
+                    b.start,
+                    b.cell,
+                    g,
+                    pc,
+                    b.f(dt * vorticity_epsilon),
+                    w.vel2,
+                ],
+            )
+        cur.vel, w.vel2 = w.vel2, cur.vel
+        cur.pos, w.xs = w.xs, cur.pos
+        b.rho, w.rho2 = w.rho2, b.rho
+
+    def pressure(self, rest_density: float, dt: float) -> None:
+        """p_i = -rho0 sum_passes lambda_i / dt^2 (see the Numba backend)."""
+        b = self.b
+        k = b.f(-rest_density / (dt * dt))
+        b.launch(scale, b.n, [self.w.lam_sum, k, b.p])

@@ -1,9 +1,6 @@
-"""Position Based Fluids (Macklin & Müller 2013, "Position Based Fluids", ACM TOG 32(4)):
-incompressibility as a density constraint C_i = rho_i/rho0 - 1 projected on the predicted
-positions, so the step is not limited by a sound speed. One substep is
-``predict -> bin x* -> pbf_iterations x (lambda -> delta_p) -> velocity (XSPH, vorticity)``;
-the kernels and their formulas are in :mod:`hybridfluid.backends.numba_pbf`.
-"""
+"""The PBF solver: the sequence of one substep (predict, bin, the Jacobi projections, the
+velocity update), its constants, its step limits, refusals and blow-up advice (the method:
+:mod:`hybridfluid.solver.pbf`)."""
 
 from __future__ import annotations
 
@@ -12,12 +9,21 @@ import math
 
 import numpy as np
 
-from ..backends import numba_pbf
-from ..kernels import lattice_gradient_sum2, poly6_coefficient, spiky_gradient_coefficient
-from ..params import FluidParams
-from .timestep import SubstepResult, landing_step, pbf_step_limits
+from ...kernels import lattice_gradient_sum2, poly6_coefficient, spiky_gradient_coefficient
+from ...params import FluidParams, ParamError
+from ..base import SolverDefaults, stages
+from ..timestep import SubstepResult, landing_step, pbf_step_limits
+from .consts import PBFConsts
 
-__all__ = ["MAX_MOVE", "MAX_RELAXATION", "NULL_STEP", "PBF", "full_neighbourhood_gradient2"]
+__all__ = [
+    "MAX_MACH",
+    "MAX_MOVE",
+    "MAX_RELAXATION",
+    "MAX_SCORR_AT_SPACING",
+    "NULL_STEP",
+    "PBF",
+    "full_neighbourhood_gradient2",
+]
 
 MAX_MOVE = 0.5
 """The most one projection pass may move a particle, in h. Normal flow needs less than a
@@ -26,6 +32,18 @@ in the dam break); in a strongly compressed, one-sided clump (|g| = 124 m/s^2 sl
 fluid into a corner, relaxation 0.008) the Jacobi sum of the neighbours' corrections moved
 particles by up to 9 h a pass and the step ended at 130 m/s."""
 
+
+MAX_MACH = 1.0
+"""PBF's largest Mach number: a Jacobi projection carries a correction about one
+neighbourhood (h) per pass, so the fluid behaves as if its sound speed were
+pbf_iterations h / dt. A flow near that speed compresses without bound: measured in the
+dam break at 1/120 s (h = 0.031 m, free fall across the box ~6 m/s), 1 projection
+(Mach 1.6) ran away, 2 (0.8) and more held (see :meth:`PBF.check_scene`)."""
+MAX_SCORR_AT_SPACING = 0.05
+"""PBF's artificial pressure s_corr at one particle spacing, as the constraint error whose
+lambda it equals: above this it is a repulsion between all nearest neighbours rather than
+a short-range guard (the defaults: 0.005; scorr_k 0.5, scorr_dq 0.45, scorr_n 5 gave 0.19
+and particles at 115 m/s in a dam break)."""
 
 NULL_STEP = 1e-15
 """s: a step shorter than this changes nothing (at the highest max_speed, 1e6 m/s, a
@@ -47,7 +65,7 @@ def full_neighbourhood_gradient2(params: FluidParams, spacing: float) -> float:
     return m_over_rho0**2 * _lattice_gradient_sum2(float(spacing), params.smoothing_length)
 
 
-class PBF:
+class PBF(SolverDefaults):
     """The Position Based Fluids solver over one backend."""
 
     name = "pbf"
@@ -56,16 +74,17 @@ class PBF:
         # geometry: the solvers' common signature; PBF's walls are the box's (scenes with
         # obstacles or periodic axes are refused before it)
         self.backend = backend
+        self.stages = stages(PBF, backend)
         self.reference_dt = params.time_step
         """The time step the relaxation is a compliance of (the scene's time_step): a
         shorter step, shortened by the CFL cap, a landing or a lower time_step set live,
         corrects with eps (reference_dt / dt)^2."""
         self._consts_key: tuple | None = None
-        self._consts: numba_pbf.PBFConsts | None = None
+        self._consts: PBFConsts | None = None
 
     def _constants(
         self, params: FluidParams, lo: np.ndarray, hi: np.ndarray, spacing: float
-    ) -> numba_pbf.PBFConsts:
+    ) -> PBFConsts:
         key = (params, tuple(lo), tuple(hi), spacing)
         if key == self._consts_key:
             return self._consts
@@ -82,7 +101,7 @@ class PBF:
         # of a pool sank onto the plane, reading 1.03 rho0.)
         margin = 0.5 * spacing
         gx, gy, gz = params.gravity
-        self._consts = numba_pbf.PBFConsts(
+        self._consts = PBFConsts(
             inv_h2=f(1.0 / (h * h)),
             r_min2=f(1e-12),
             m_poly6=f(m * poly6_coefficient(h) * h**6),
@@ -125,7 +144,7 @@ class PBF:
         """One substep; ``vmax`` is the top speed before it, ``max_dt`` the time left until
         a requested time (split into equal steps: :func:`~.timestep.landing_step`),
         ``spacing`` the initial particle spacing (walls and the relaxation's scale)."""
-        b = self.backend
+        b, st = self.backend, self.stages
         limits = pbf_step_limits(params, vmax)
         dt = landing_step(limits.dt, max_dt)
         if dt < NULL_STEP:
@@ -136,16 +155,14 @@ class PBF:
         if dt < self.reference_dt:
             c = self._shortened(c, params, dt, spacing)
         h = params.smoothing_length
-        b.pbf_predict_bin(dt, c, h, lo, hi)
-        b.pbf_project(c, params.pbf_iterations, dt, lo, hi, h, spacing)
-        b.pbf_velocity(c, params.xsph_c, params.vorticity_epsilon, dt, lo, hi, h, spacing)
-        b.pbf_pressure(params.rest_density, dt)
+        st.predict_bin(dt, c, h, lo, hi)
+        st.project(c, params.pbf_iterations, dt, lo, hi, h, spacing)
+        st.velocity(c, params.xsph_c, params.vorticity_epsilon, dt, lo, hi, h, spacing)
+        st.pressure(params.rest_density, dt)
         vmax2, bad = b.speed_check(params.max_speed)
         return SubstepResult(dt=dt, limits=limits, vmax=math.sqrt(vmax2), bad=bad)
 
-    def _shortened(
-        self, c: numba_pbf.PBFConsts, params: FluidParams, dt: float, spacing: float
-    ) -> numba_pbf.PBFConsts:
+    def _shortened(self, c: PBFConsts, params: FluidParams, dt: float, spacing: float) -> PBFConsts:
         """The constants of a step shorter than the reference (shortened by the CFL cap, by a
         landing, or by a lower time_step set live): the relaxation raised so that the step's
         K passes remove g = g0 (dt / reference_dt)^2 of the constraint error, g0 = 1 -
@@ -171,6 +188,49 @@ class PBF:
         s0 = full_neighbourhood_gradient2(params, spacing)
         f = self.backend.f
         return c._replace(eps=f(rel * s0), s_corr_k=f(params.scorr_k / (s0 * (1.0 + rel))))
+
+    @classmethod
+    def check_scene(cls, params: FluidParams, spacing: float, v_fall: float) -> None:
+        """Refuse an s_corr that repels all neighbours (:data:`MAX_SCORR_AT_SPACING`) and
+        projections too few for the fall across the box (:data:`MAX_MACH`)."""
+        h = params.smoothing_length
+        w_dq = (1.0 - params.scorr_dq**2) ** 3
+        w_s = max(1.0 - (spacing / h) ** 2, 0.0) ** 3
+        s_corr = params.scorr_k * (w_s / w_dq) ** params.scorr_n
+        if s_corr > MAX_SCORR_AT_SPACING:
+            raise ParamError(
+                f"scorr_k = {params.scorr_k:g}, scorr_n = {params.scorr_n}, scorr_dq = "
+                f"{params.scorr_dq:g}: the artificial pressure s_corr at one particle spacing "
+                f"is the lambda of a {100 * s_corr:.3g} % constraint error (at most "
+                f"{100 * MAX_SCORR_AT_SPACING:g} %): a repulsion between all neighbours, "
+                f"not a guard against clumping; lower scorr_k or scorr_dq, or raise scorr_n"
+            )
+        limits = pbf_step_limits(params, 0.0)
+        c_eff = params.pbf_iterations * h / limits.dt
+        mach = v_fall / c_eff
+        if mach > MAX_MACH:
+            need = math.ceil(v_fall * limits.dt / (MAX_MACH * h))
+            dt_max = MAX_MACH * params.pbf_iterations * h / v_fall
+            raise ParamError(
+                f"pbf_iterations = {params.pbf_iterations} at time_step = "
+                f"{params.time_step:.3g} s (dt = {limits.dt:.3g} s) cannot hold this fluid: the "
+                f"projections carry corrections at {c_eff:.3g} m/s (pbf_iterations x h / dt), "
+                f"the free fall across the box reaches {v_fall:.3g} m/s (Mach {mach:.2f} > "
+                f"{MAX_MACH:g}); use pbf_iterations >= {need} or time_step <= "
+                f"{dt_max:.3g} s"
+            )
+
+    def likely_cause(self, params: FluidParams, dt: float, limits, recent: list[str]) -> str:
+        """The projection has no sound speed to outrun: a recent parameter change, or a
+        particle pushed past max_speed."""
+        reasons = list(recent)
+        reasons.append(
+            f"a particle was moved faster than max_speed = {params.max_speed:.3g} m/s in one "
+            f"step (dt = {dt:.3g} s): lower time_step or cfl_number (now "
+            f"{params.cfl_number:g}), raise pbf_relaxation (now {params.pbf_relaxation:g}) or "
+            f"max_speed"
+        )
+        return "; ".join(reasons)
 
     @staticmethod
     def describe(params: FluidParams) -> str:
