@@ -38,24 +38,9 @@ from collections import defaultdict
 TARGET = 3e8
 """particle-steps/s at 1M particles (WCSPH) on one H100."""
 
-STAGES = (
-    "begin",
-    "bin",
-    "density",
-    "wall_density",
-    "pressure",
-    "forces",
-    "wall_pressure",
-    "max_accel2",
-    "integrate",
-    "max_speed2",
-    "finish",
-    "pbf_predict_bin",
-    "pbf_project",
-    "pbf_velocity",
-    "pbf_pressure",
-    "speed_check",
-)
+BACKEND_STAGES = ("begin", "bin", "pressure", "max_accel2", "max_speed2", "speed_check", "finish")
+"""The backend's shared stages; each method's own (density, forces, project, ...) are the
+public methods of its ``Stages`` (``sim._solver.stages``), timed too."""
 
 
 def _time_steps(sim, wp, device, seconds: float, chunk: int) -> tuple[int, float]:
@@ -73,15 +58,17 @@ def _time_steps(sim, wp, device, seconds: float, chunk: int) -> tuple[int, float
 
 
 def _stage_times(sim, wp, device, steps: int) -> dict[str, float]:
-    """Milliseconds per substep of each backend stage, synchronising around each."""
-    b = sim._backend
+    """Milliseconds per substep of each stage (the backend's shared ones and the method's
+    own), synchronising around each."""
+    stages = sim._solver.stages
+    own = [n for n in dir(stages) if not n.startswith("_") and callable(getattr(stages, n))]
+    targets = [(sim._backend, n) for n in BACKEND_STAGES] + [(stages, n) for n in own]
     acc: dict[str, float] = defaultdict(float)
-    originals = {}
-    for name in STAGES:
-        fn = getattr(b, name)
-        originals[name] = fn
+    for obj, name in targets:
+        fn = getattr(obj, name)
+        key = name if obj is sim._backend else f"{sim.params.solver}.{name}"
 
-        def timed(*args, _fn=fn, _name=name, **kwargs):
+        def timed(*args, _fn=fn, _name=key, **kwargs):
             wp.synchronize_device(device)
             t = time.perf_counter()
             out = _fn(*args, **kwargs)
@@ -89,12 +76,12 @@ def _stage_times(sim, wp, device, steps: int) -> dict[str, float]:
             acc[_name] += time.perf_counter() - t
             return out
 
-        setattr(b, name, timed)
+        setattr(obj, name, timed)  # an instance attribute over the method
     try:
         sim.step(steps)
     finally:
-        for name, fn in originals.items():
-            setattr(b, name, fn)
+        for obj, name in targets:
+            delattr(obj, name)
     return {k: 1e3 * v / steps for k, v in acc.items() if v > 0}
 
 
