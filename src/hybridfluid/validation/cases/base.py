@@ -166,6 +166,16 @@ class Case:
             quick=quick,
         )
 
+    def _start(
+        self, resolution: int, overrides: dict[str, Any] | None, quick: bool, backend: str
+    ) -> tuple[Scene, CaseResult, Any, dict[str, Any]]:
+        """How a case of one simulation begins: its scene at ``resolution``, the empty
+        result, the simulation and the settings the report lists."""
+        scene = self.scene(resolution, overrides)
+        result = self._result(scene, resolution, quick)
+        sim = _simulation(scene, backend)
+        return scene, result, sim, _settings(sim, resolution, result.characteristic_length, backend)
+
 
 def _simulation(scene: Scene, backend: str) -> Any:
     from ...simulation import Simulation

@@ -11,16 +11,7 @@ import numpy as np
 from ...scenes import Scene
 from ..model import Metric, Panel, Plot, Series, Shape
 from ..reference import dam_break_time, read_reference
-from .base import (
-    QUICK_FRACTION,
-    Case,
-    _blow_up_types,
-    _finish_settings,
-    _max_abs_error,
-    _settings,
-    _simulation,
-    _Stepper,
-)
+from .base import QUICK_FRACTION, Case, _blow_up_types, _finish_settings, _max_abs_error, _Stepper
 
 GATE_DELAY_MAX = 0.010
 """s: the largest start delay fitted for the experiment's gate (see :func:`gate_delay`)."""
@@ -102,10 +93,7 @@ class DamBreakCase(Case):
         )
 
     def run(self, resolution, *, quick=False, backend="numba", tick=None, overrides=None):
-        scene = self.scene(resolution, overrides)
-        result = self._result(scene, resolution, quick)
-        sim = _simulation(scene, backend)
-        settings = _settings(sim, resolution, result.characteristic_length, backend)
+        scene, result, sim, settings = self._start(resolution, overrides, quick, backend)
         a = self.characteristic_length(scene)
         g = float(np.linalg.norm(sim.params.gravity))
         lo = np.array(scene.domain_lo)

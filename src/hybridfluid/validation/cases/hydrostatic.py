@@ -8,15 +8,7 @@ import numpy as np
 
 from ...scenes import Scene
 from ..model import Metric, Panel, Plot, Series
-from .base import (
-    QUICK_FRACTION,
-    Case,
-    _blow_up_types,
-    _finish_settings,
-    _settings,
-    _simulation,
-    _Stepper,
-)
+from .base import QUICK_FRACTION, Case, _blow_up_types, _finish_settings, _Stepper
 
 
 class HydrostaticCase(Case):
@@ -53,10 +45,7 @@ class HydrostaticCase(Case):
         )
 
     def run(self, resolution, *, quick=False, backend="numba", tick=None, overrides=None):
-        scene = self.scene(resolution, overrides)
-        result = self._result(scene, resolution, quick)
-        sim = _simulation(scene, backend)
-        settings = _settings(sim, resolution, result.characteristic_length, backend)
+        scene, result, sim, settings = self._start(resolution, overrides, quick, backend)
         p = sim.params
         g = float(np.linalg.norm(p.gravity))
         lo, hi = np.array(scene.domain_lo), np.array(scene.domain_hi)

@@ -8,15 +8,7 @@ import numpy as np
 
 from ...scenes import Scene
 from ..model import Metric, Panel, Plot, Series, Shape
-from .base import (
-    QUICK_FRACTION,
-    Case,
-    _blow_up_types,
-    _finish_settings,
-    _settings,
-    _simulation,
-    _Stepper,
-)
+from .base import QUICK_FRACTION, Case, _blow_up_types, _finish_settings, _Stepper
 
 
 class ObstacleCase(Case):
@@ -52,10 +44,7 @@ class ObstacleCase(Case):
         return "3D dam break onto a box and a sphere: no leaks, density <= 1 %, energy"
 
     def run(self, resolution, *, quick=False, backend="numba", tick=None, overrides=None):
-        scene = self.scene(resolution, overrides)
-        result = self._result(scene, resolution, quick)
-        sim = _simulation(scene, backend)
-        settings = _settings(sim, resolution, result.characteristic_length, backend)
+        scene, result, sim, settings = self._start(resolution, overrides, quick, backend)
         p = sim.params
         gvec = np.array(p.gravity, dtype=np.float64)
         m = p.particle_mass
