@@ -17,7 +17,7 @@ from .backends import make_backend
 from .kernels import lattice_kernel_sum
 from .params import PARAM_SPECS, FluidParams, ParamError, unknown_key_message
 from .scenes import Scene, h_over_spacing_problem, load_scene, resolve
-from .solver import Geometry, PBFLimits, StepLimits, solver_class
+from .solver import Geometry, PBFLimits, StepLimits, Substep, solver_class
 from .state import ParticleState
 
 __all__ = ["BlowUpError", "Simulation"]
@@ -351,9 +351,8 @@ class Simulation:
             try:
                 while done < n_steps and time < until:
                     # the last substep lands on `until` exactly
-                    res = self._solver.substep(
-                        params, lo, hi, vmax=vmax, max_dt=until - time, spacing=self.spacing
-                    )
+                    at = Substep(lo, hi, vmax, until - time, self.spacing)
+                    res = self._solver.substep(params, at)
                     if res.bad:
                         # drop the whole call's work: the state stays at its start, the last
                         # state known to be good, and time and step count with it

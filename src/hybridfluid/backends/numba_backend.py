@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..grid import GridSpec, make_grid
-from ..pointer import pointer_hit, pointer_push
+from ..pointer import hit_on_host, push_on_host
 from ..state import ParticleState
 from . import numba_kernels as k
 
@@ -179,21 +179,10 @@ class NumbaBackend:
 
     def pointer_hit(self, state: ParticleState, origin, direction, radius: float) -> float:
         """Ray parameter of the nearest particle within radius of the ray (inf if none)."""
-        return float(pointer_hit(state.pos, origin, direction, self.f(radius)))
+        return hit_on_host(state, origin, direction, radius, self.f)
 
     def pointer_push(
         self, state: ParticleState, origin, direction, radius, t_lo, t_hi, velocity
     ) -> int:
         """Set the velocity of the particles near the ray segment; returns their count."""
-        return int(
-            pointer_push(
-                state.pos,
-                state.vel,
-                origin,
-                direction,
-                self.f(radius),
-                self.f(t_lo),
-                self.f(t_hi),
-                velocity,
-            )
-        )
+        return push_on_host(state, origin, direction, radius, t_lo, t_hi, velocity, self.f)

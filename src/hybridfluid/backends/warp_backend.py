@@ -57,7 +57,7 @@ import os
 import numpy as np
 
 from ..grid import GridSpec, make_grid
-from ..pointer import pointer_hit, pointer_push
+from ..pointer import hit_on_host, push_on_host
 from ..state import ParticleState
 from ..walls import wall_tables
 from . import BackendError
@@ -441,7 +441,7 @@ class WarpBackend:
     def pointer_hit(self, state: ParticleState, origin, direction, radius: float) -> float:
         """Ray parameter of the nearest particle within radius of the ray (inf if none)."""
         if self._host_master:  # the host copy is the current one: no transfer
-            return float(pointer_hit(state.pos, origin, direction, self.f(radius)))
+            return hit_on_host(state, origin, direction, radius, self.f)
         r = self.f(radius)
         self._hit.fill_(math.inf)
         self.launch(
@@ -462,18 +462,7 @@ class WarpBackend:
     ) -> int:
         """Set the velocity of the particles near the ray segment; returns their count."""
         if self._host_master:
-            return int(
-                pointer_push(
-                    state.pos,
-                    state.vel,
-                    origin,
-                    direction,
-                    self.f(radius),
-                    self.f(t_lo),
-                    self.f(t_hi),
-                    np.asarray(velocity, dtype=np.float64),
-                )
-            )
+            return push_on_host(state, origin, direction, radius, t_lo, t_hi, velocity, self.f)
         r = self.f(radius)
         self._red_i.zero_()
         self.launch(

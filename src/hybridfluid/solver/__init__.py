@@ -14,7 +14,14 @@ from ..params import add_choice
 from .accurate import Accurate, accurate_step_limits
 from .base import Geometry, Solver, SolverDefaults
 from .pbf import PBF
-from .timestep import PBFLimits, StepLimits, SubstepResult, pbf_step_limits, step_limits
+from .timestep import (
+    PBFLimits,
+    StepLimits,
+    Substep,
+    SubstepResult,
+    pbf_step_limits,
+    step_limits,
+)
 from .wcsph import WCSPH
 
 __all__ = [
@@ -26,6 +33,7 @@ __all__ = [
     "Solver",
     "SolverDefaults",
     "StepLimits",
+    "Substep",
     "SubstepResult",
     "WCSPH",
     "accurate_step_limits",

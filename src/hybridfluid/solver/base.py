@@ -20,7 +20,7 @@ import numpy as np
 
 from ..grid import make_grid
 from ..params import FluidParams, ParamError
-from .timestep import PBFLimits, StepLimits, SubstepResult
+from .timestep import PBFLimits, StepLimits, Substep, SubstepResult
 
 __all__ = ["Geometry", "Solver", "stages"]
 
@@ -66,19 +66,9 @@ class Solver(Protocol):
     """Particle-steps in which a guard put a particle back since the start (None: the
     solver has no such count)."""
 
-    def substep(
-        self,
-        params: FluidParams,
-        lo: np.ndarray,
-        hi: np.ndarray,
-        *,
-        vmax: float,
-        max_dt: float,
-        spacing: float,
-    ) -> SubstepResult:
-        """One substep between the backend's begin and finish: ``vmax`` is the top speed
-        before it, ``max_dt`` caps its step (the time left until a requested time),
-        ``spacing`` is the initial particle spacing."""
+    def substep(self, params: FluidParams, at: Substep) -> SubstepResult:
+        """One substep between the backend's begin and finish (``at``: the box, the top
+        speed before it, the most it may step, the initial spacing)."""
 
     def check_params(self, params: FluidParams) -> None:
         """Refuse (ParamError) parameters this instance cannot run, before a live change

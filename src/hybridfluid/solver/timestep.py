@@ -7,11 +7,14 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
+
 from ..params import FluidParams
 
 __all__ = [
     "PBFLimits",
     "StepLimits",
+    "Substep",
     "SubstepResult",
     "explicit_likely_cause",
     "landing_step",
@@ -127,6 +130,20 @@ def landing_step(dt: float, max_dt: float) -> float:
     if not math.isfinite(max_dt) or max_dt <= dt:
         return min(dt, max_dt)
     return max_dt / max(1, math.ceil(max_dt / dt - 1e-9))
+
+
+@dataclass(frozen=True)
+class Substep:
+    """What a solver's substep is given besides the parameters: the box (``lo``, ``hi``,
+    (3,) m), the top speed before it (``vmax``, m/s), the most it may step (``max_dt``, s:
+    the time left until a requested time) and the initial particle spacing (``spacing``,
+    m: the walls are summed as a lattice of it)."""
+
+    lo: np.ndarray
+    hi: np.ndarray
+    vmax: float
+    max_dt: float
+    spacing: float
 
 
 @dataclass(frozen=True)

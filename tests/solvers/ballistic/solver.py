@@ -7,7 +7,7 @@ import math
 
 from hybridfluid.params import FluidParams
 from hybridfluid.solver.base import SolverDefaults, stages
-from hybridfluid.solver.timestep import PBFLimits, SubstepResult, landing_step
+from hybridfluid.solver.timestep import PBFLimits, Substep, SubstepResult, landing_step
 
 from .consts import BallisticConsts
 
@@ -25,9 +25,10 @@ class Ballistic(SolverDefaults):
         self.backend = backend
         self.stages = stages(Ballistic, backend)
 
-    def substep(self, params, lo, hi, *, vmax, max_dt, spacing) -> SubstepResult:
+    def substep(self, params: FluidParams, at: Substep) -> SubstepResult:
         f = self.backend.f
-        dt = landing_step(params.time_step, max_dt)
+        lo, hi = at.lo, at.hi
+        dt = landing_step(params.time_step, at.max_dt)
         c = BallisticConsts(
             *(f(g) for g in params.gravity),
             *(f(v) for v in lo),

@@ -44,6 +44,7 @@ from ...params import FluidParams, ParamError
 from ..base import Geometry, SolverDefaults, stages
 from ..timestep import (
     StepLimits,
+    Substep,
     SubstepResult,
     explicit_likely_cause,
     limits_from,
@@ -169,17 +170,9 @@ class Accurate(SolverDefaults):
             grav=np.array(params.gravity, dtype=np.float64),
         )
 
-    def substep(
-        self,
-        params: FluidParams,
-        lo: np.ndarray,
-        hi: np.ndarray,
-        *,
-        vmax: float,
-        max_dt: float,
-        spacing: float,
-    ) -> SubstepResult:
-        """One substep (``spacing``: the solvers' common signature; unused here)."""
+    def substep(self, params: FluidParams, at: Substep) -> SubstepResult:
+        """One substep (bin, density, pressure, boundary, forces, the step, integrate)."""
+        lo, hi, vmax, max_dt = at.lo, at.hi, at.vmax, at.max_dt
         b, st = self.backend, self.stages
         h = params.smoothing_length
         dom = self._domain_of(lo, hi)

@@ -12,7 +12,7 @@ import numpy as np
 from ...kernels import lattice_gradient_sum2, poly6_coefficient, spiky_gradient_coefficient
 from ...params import FluidParams, ParamError
 from ..base import SolverDefaults, stages
-from ..timestep import SubstepResult, landing_step, pbf_step_limits
+from ..timestep import Substep, SubstepResult, landing_step, pbf_step_limits
 from .consts import PBFConsts
 
 __all__ = [
@@ -131,19 +131,11 @@ class PBF(SolverDefaults):
         self._consts_key = key
         return self._consts
 
-    def substep(
-        self,
-        params: FluidParams,
-        lo: np.ndarray,
-        hi: np.ndarray,
-        *,
-        vmax: float,
-        max_dt: float,
-        spacing: float,
-    ) -> SubstepResult:
+    def substep(self, params: FluidParams, at: Substep) -> SubstepResult:
         """One substep; ``vmax`` is the top speed before it, ``max_dt`` the time left until
         a requested time (split into equal steps: :func:`~.timestep.landing_step`),
         ``spacing`` the initial particle spacing (walls and the relaxation's scale)."""
+        lo, hi, spacing, vmax, max_dt = at.lo, at.hi, at.spacing, at.vmax, at.max_dt
         b, st = self.backend, self.stages
         limits = pbf_step_limits(params, vmax)
         dt = landing_step(limits.dt, max_dt)

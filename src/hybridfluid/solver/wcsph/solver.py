@@ -15,6 +15,7 @@ from ...kernels import (
 from ...params import FluidParams
 from ..base import SolverDefaults, stages
 from ..timestep import (
+    Substep,
     SubstepResult,
     explicit_likely_cause,
     sound_speed,
@@ -80,19 +81,9 @@ class WCSPH(SolverDefaults):
         self._consts_key = key
         return self._consts
 
-    def substep(
-        self,
-        params: FluidParams,
-        lo: np.ndarray,
-        hi: np.ndarray,
-        *,
-        vmax: float,
-        max_dt: float,
-        spacing: float,
-    ) -> SubstepResult:
-        """One substep; ``vmax`` is the top speed before it, ``max_dt`` caps its step (to land
-        on an output time), ``spacing`` is the initial particle spacing (the walls are summed
-        as a lattice of it)."""
+    def substep(self, params: FluidParams, at: Substep) -> SubstepResult:
+        """One substep (bin, density, walls, pressure, forces, the step, integrate)."""
+        lo, hi, spacing, vmax, max_dt = at.lo, at.hi, at.spacing, at.vmax, at.max_dt
         b, st = self.backend, self.stages
         dens, force, walls, stiffness = self._constants(params, lo, hi)
         b.bin(params.smoothing_length, lo, hi)
