@@ -10,6 +10,22 @@ backend (the formulas are in :mod:`.numba`'s docstring).
 
 from __future__ import annotations
 
-from .solver import PBF
+from .solver import (
+    MAX_MACH,
+    MAX_MOVE,
+    MAX_RELAXATION,
+    MAX_SCORR_AT_SPACING,
+    NULL_STEP,
+    PBF,
+    full_neighbourhood_gradient2,
+)
 
-__all__ = ["PBF"]
+__all__ = [
+    "MAX_MACH",
+    "MAX_MOVE",
+    "MAX_RELAXATION",
+    "MAX_SCORR_AT_SPACING",
+    "NULL_STEP",
+    "PBF",
+    "full_neighbourhood_gradient2",
+]
