@@ -1,0 +1,25 @@
+"""FLIP/APIC on a MAC grid (issue 14), **in progress and not registered as a solver**: what
+is here are its particle-grid transfers, tested on their own.
+
+The method: particles carry the fluid (velocity and, for APIC, an affine matrix: Jiang,
+Schroeder, Selle, Teran & Stomakhin 2015, "The affine particle-in-cell method", ACM TOG
+34(4)); a staggered MAC grid solves it (Harlow & Welch 1965; FLIP/PIC blending: Zhu &
+Bridson 2005, "Animating sand as a fluid", ACM TOG 24(3)). Built so far:
+
+- ``mac.py``: the MAC grid over the box (cells of a given size, faces per axis, padding);
+- ``numba.py``: the counting sort of particles by MAC cell, the APIC particle-to-grid
+  transfer as a *gather* (each face node sums the particles of the cells its quadratic
+  B-spline support reaches, in a fixed order: deterministic and the same for any thread
+  count, no atomics) and the grid-to-particle transfer (velocity and APIC's affine
+  vectors).
+
+Still to build (issue 14): cell marking, gravity, the pressure projection with a ghost-
+fluid free surface and its preconditioned solver, extrapolation, advection, volume
+correction, the solver class and its registration, the Warp kernels, the validation cases.
+"""
+
+from __future__ import annotations
+
+from .mac import PAD, MacGrid, mac_grid
+
+__all__ = ["PAD", "MacGrid", "mac_grid"]

@@ -1,0 +1,180 @@
+"""The FLIP/APIC transfers on the Numba backend: particles sorted by MAC cell, the
+particle-to-grid transfer as a gather, the grid-to-particle transfer.
+
+Quadratic B-splines (Jiang et al. 2015, sec. 5; Steffen et al. 2008): at a coordinate s in
+node units, the three nodes ``base = floor(s - 1/2)``, ``base + 1``, ``base + 2`` get
+``(3/2 - f)^2 / 2``, ``3/4 - (f - 1)^2``, ``(f - 1/2)^2 / 2`` with ``f = s - base``: they sum
+to one and reproduce linear functions, so sum_i w_ip (x_i - x_p) = 0 and APIC's
+D_p = h^2 / 4 per axis.
+
+**Particle to grid, APIC**, per component a (faces normal to a):
+m_i = sum_p w_ip m, u_i = sum_p w_ip m (v_pa + c_pa . (x_i - x_p)) / m_i. Written as a
+*gather*: every face node loops over the particles of the cells its support reaches (4 x 3
+x 3 cells for a node of its own axis' faces), in cell order and, within a cell, in particle
+order. No two threads write one node and each node's sum has one order: the result is the
+same bit for bit for any thread count, and no atomics are needed (the issue's other
+choice, a scatter, needs them or a serial loop; not measured yet).
+
+**Grid to particle**: v_pa = sum_i w_ip u_i and c_pa = D^-1 sum_i w_ip u_i (x_i - x_p),
+D^-1 = diag(4 / h_b^2) (APIC's affine vector of component a: the row a of C_p).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, prange
+
+from .mac import PAD, MacGrid
+
+__all__ = ["g2p", "p2g", "sort_by_cell"]
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _weights(s):
+    """(base node, w0, w1, w2): the quadratic B-spline at coordinate ``s`` (node units)."""
+    base = int(np.floor(s - 0.5))
+    f = s - base
+    a = 1.5 - f
+    b = f - 1.0
+    c = f - 0.5
+    return base, 0.5 * a * a, 0.75 - b * b, 0.5 * c * c
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _weight_at(s, node):
+    """The B-spline weight of ``node`` at coordinate ``s`` (0 outside its support)."""
+    base, w0, w1, w2 = _weights(s)
+    d = node - base
+    if d == 0:
+        return w0
+    if d == 1:
+        return w1
+    if d == 2:
+        return w2
+    return 0.0 * w0
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _cell(x, lo, h, n):
+    return min(max(int(np.floor((x - lo) / h)), 0), n - 1)
+
+
+@njit(cache=True, nogil=True)
+def sort_by_cell(pos, g, order, start):
+    """Counting sort of the particles (``pos`` (3, N)) by MAC cell, x fastest: ``order[k]``
+    is the particle in slot k (each cell in particle order), ``start[c]:start[c + 1]`` the
+    slots of cell c (``start`` has n_cells + 1 entries). Positions outside the box count in
+    the nearest cell."""
+    n = pos.shape[1]
+    cell = np.empty(n, dtype=np.int64)
+    start[:] = 0
+    for p in range(n):
+        cx = _cell(pos[0, p], g.lo_x, g.hx, g.nx)
+        cy = _cell(pos[1, p], g.lo_y, g.hy, g.ny)
+        cz = _cell(pos[2, p], g.lo_z, g.hz, g.nz)
+        c = (cz * g.ny + cy) * g.nx + cx
+        cell[p] = c
+        start[c + 1] += 1
+    for c in range(start.shape[0] - 1):
+        start[c + 1] += start[c]
+    fill = start[:-1].copy()
+    for p in range(n):
+        c = cell[p]
+        order[fill[c]] = p
+        fill[c] += 1
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _cells_reached(node, off, n):
+    """The cells whose particles can reach face node ``node`` (grid index) along an axis
+    where the nodes sit ``off`` cells from the faces (0 on its own axis, 1/2 on the others):
+    coordinates s in [node - 3/2, node + 3/2), clamped to the grid (first > last: none)."""
+    c_lo = max(int(np.floor(node - 1.5 + off)), 0)
+    c_hi = min(int(np.floor(node + 1.5 + off)), n - 1)
+    return c_lo, c_hi
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def p2g(axis, pos, vel, aff, mass, start, g: MacGrid, u, m):
+    """APIC particle-to-grid of component ``axis`` into ``u`` and ``m`` (the stored face
+    arrays, :meth:`MacGrid.face_shape`): ``pos`` (3, N) sorted by cell (:func:`sort_by_cell`,
+    ``start`` its cell starts), ``vel`` (N) the component, ``aff`` (3, N) its affine vector
+    (zeros: PIC), ``mass`` one particle's mass. Nodes no particle reaches get m = 0, u = 0."""
+    ox = 0.0 if axis == 0 else 0.5
+    oy = 0.0 if axis == 1 else 0.5
+    oz = 0.0 if axis == 2 else 0.5
+    sx, sy, sz = u.shape
+    for q in prange(sx * sy * sz):
+        i = q // (sy * sz)
+        r = q - i * (sy * sz)
+        j = r // sz
+        k = r - j * sz
+        gi, gj, gk = i - PAD, j - PAD, k - PAD
+        x_i = g.lo_x + (gi + ox) * g.hx
+        y_i = g.lo_y + (gj + oy) * g.hy
+        z_i = g.lo_z + (gk + oz) * g.hz
+        x_lo, x_hi = _cells_reached(gi, ox, g.nx)
+        y_lo, y_hi = _cells_reached(gj, oy, g.ny)
+        z_lo, z_hi = _cells_reached(gk, oz, g.nz)
+        acc_m = 0.0
+        acc_p = 0.0
+        if x_lo <= x_hi:
+            for cz in range(z_lo, z_hi + 1):
+                for cy in range(y_lo, y_hi + 1):
+                    row = (cz * g.ny + cy) * g.nx
+                    for p in range(start[row + x_lo], start[row + x_hi + 1]):
+                        dx = x_i - pos[0, p]
+                        dy = y_i - pos[1, p]
+                        dz = z_i - pos[2, p]
+                        w = (
+                            _weight_at((pos[0, p] - g.lo_x) / g.hx - ox, gi)
+                            * _weight_at((pos[1, p] - g.lo_y) / g.hy - oy, gj)
+                            * _weight_at((pos[2, p] - g.lo_z) / g.hz - oz, gk)
+                        )
+                        if w != 0.0:
+                            wm = w * mass
+                            acc_m += wm
+                            lin = aff[0, p] * dx + aff[1, p] * dy + aff[2, p] * dz
+                            acc_p += wm * (vel[p] + lin)
+        m[i, j, k] = acc_m
+        u[i, j, k] = acc_p / acc_m if acc_m > 0.0 else 0.0
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def g2p(axis, pos, u, g: MacGrid, vel, aff):
+    """Grid-to-particle of component ``axis`` from the stored face array ``u``: ``vel`` (N)
+    the interpolated component, ``aff`` (3, N) APIC's affine vector D^-1 sum w u (x_i - x_p)."""
+    ox = 0.0 if axis == 0 else 0.5
+    oy = 0.0 if axis == 1 else 0.5
+    oz = 0.0 if axis == 2 else 0.5
+    dx2 = 4.0 / (g.hx * g.hx)
+    dy2 = 4.0 / (g.hy * g.hy)
+    dz2 = 4.0 / (g.hz * g.hz)
+    for p in prange(pos.shape[1]):
+        px, py, pz = pos[0, p], pos[1, p], pos[2, p]
+        bx, wx0, wx1, wx2 = _weights((px - g.lo_x) / g.hx - ox)
+        by, wy0, wy1, wy2 = _weights((py - g.lo_y) / g.hy - oy)
+        bz, wz0, wz1, wz2 = _weights((pz - g.lo_z) / g.hz - oz)
+        wx = (wx0, wx1, wx2)
+        wy = (wy0, wy1, wy2)
+        wz = (wz0, wz1, wz2)
+        v = 0.0
+        cx = 0.0
+        cy = 0.0
+        cz = 0.0
+        for c in range(3):
+            z_i = g.lo_z + (bz + c + oz) * g.hz
+            for b in range(3):
+                y_i = g.lo_y + (by + b + oy) * g.hy
+                wyz = wy[b] * wz[c]
+                for a in range(3):
+                    x_i = g.lo_x + (bx + a + ox) * g.hx
+                    wu = wx[a] * wyz * u[bx + a + PAD, by + b + PAD, bz + c + PAD]
+                    v += wu
+                    cx += wu * (x_i - px)
+                    cy += wu * (y_i - py)
+                    cz += wu * (z_i - pz)
+        vel[p] = v
+        aff[0, p] = cx * dx2
+        aff[1, p] = cy * dy2
+        aff[2, p] = cz * dz2
