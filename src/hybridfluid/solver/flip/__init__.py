@@ -11,11 +11,15 @@ Bridson 2005, "Animating sand as a fluid", ACM TOG 24(3)). Built so far:
   transfer as a *gather* (each face node sums the particles of the cells its quadratic
   B-spline support reaches, in a fixed order: deterministic and the same for any thread
   count, no atomics) and the grid-to-particle transfer (velocity and APIC's affine
-  vectors).
+  vectors);
+- ``projection.py``: cell marking, the divergence, the pressure Poisson system (free
+  surface on the air cells, walls as solid faces) solved by MIC(0)-PCG (Bridson 2015), with
+  a report of iterations, residual and convergence, and the velocity update.
 
-Still to build (issue 14): cell marking, gravity, the pressure projection with a ghost-
-fluid free surface and its preconditioned solver, extrapolation, advection, volume
-correction, the solver class and its registration, the Warp kernels, the validation cases.
+Still to build (issue 14): the ghost-fluid free surface, the other pressure solvers to
+measure against MIC(0) (multigrid-PCG, a library), obstacles as solid cells, gravity,
+extrapolation, advection, volume correction, the solver class and its registration, the
+Warp kernels, the validation cases.
 """
 
 from __future__ import annotations

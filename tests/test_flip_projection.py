@@ -1,0 +1,159 @@
+"""The FLIP/APIC pressure projection (issue 14, in progress): the MIC(0)-PCG solve against
+a direct sparse solve of the same system, the divergence left below the tolerance, and a
+resting pool under gravity held by a hydrostatic pressure."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from hybridfluid.solver.flip import PAD, mac_grid
+from hybridfluid.solver.flip.projection import (
+    AIR,
+    FLUID,
+    SOLID,
+    divergence,
+    mark_cells,
+    project,
+)
+
+
+def _random_velocities(g, rng):
+    return [rng.normal(0.0, 1.0, g.face_shape(a)) for a in range(3)]
+
+
+def _blob(g):
+    """Fluid in a sphere in the box's lower half, plus a slab on the floor; air elsewhere."""
+    idx = np.stack(np.meshgrid(np.arange(g.nx), np.arange(g.ny), np.arange(g.nz), indexing="ij"))
+    c = (idx + 0.5) / np.array([g.nx, g.ny, g.nz])[:, None, None, None]
+    sphere = ((c[0] - 0.5) ** 2 + (c[1] - 0.45) ** 2 + (c[2] - 0.5) ** 2) < 0.3**2
+    return np.where(sphere | (c[1] < 0.2), FLUID, AIR).astype(np.int8)
+
+
+def _matrix(cells, g):
+    """The module's system, assembled independently as a SciPy sparse matrix."""
+    fluid = np.argwhere(cells == FLUID)
+    index = {tuple(c): n for n, c in enumerate(fluid)}
+    rows, cols, vals = [], [], []
+    inv = (1 / g.hx**2, 1 / g.hy**2, 1 / g.hz**2)
+    dims = (g.nx, g.ny, g.nz)
+    for n, c in enumerate(fluid):
+        diag = 0.0
+        for a in range(3):
+            for step in (-1, 1):
+                nb = list(c)
+                nb[a] += step
+                if not 0 <= nb[a] < dims[a] or cells[tuple(nb)] == SOLID:
+                    continue
+                diag += inv[a]
+                if cells[tuple(nb)] == FLUID:
+                    rows.append(n)
+                    cols.append(index[tuple(nb)])
+                    vals.append(-inv[a])
+        rows.append(n)
+        cols.append(n)
+        vals.append(diag)
+    return sp.csr_matrix((vals, (rows, cols)), shape=(len(fluid),) * 2), fluid
+
+
+def test_mark_cells_marks_the_cells_holding_particles():
+    g = mac_grid([0, 0, 0], [1, 1, 1], 0.25)
+    pos = np.array([[0.1, 0.6], [0.1, 0.9], [0.1, 0.3]])
+    cells = np.zeros((g.nx, g.ny, g.nz), dtype=np.int8)
+    mark_cells(pos, g, cells)
+    assert cells[0, 0, 0] == FLUID and cells[2, 3, 1] == FLUID and cells.sum() == 2 * FLUID
+
+
+def test_the_solve_matches_a_direct_sparse_solve_and_leaves_no_divergence(rng):
+    g = mac_grid([0.0, 0.0, 0.0], [0.5, 0.4, 0.3], 0.025)
+    cells = _blob(g)
+    u, v, w = _random_velocities(g, rng)
+    # the walls' faces carry no flow before the right-hand side is taken
+    u[PAD, :, :] = u[PAD + g.nx, :, :] = 0.0
+    v[:, PAD, :] = v[:, PAD + g.ny, :] = 0.0
+    w[:, :, PAD] = w[:, :, PAD + g.nz] = 0.0
+    div0 = np.zeros((g.nx, g.ny, g.nz))
+    divergence(u, v, w, g, div0)
+    q, report = project(cells, g, u, v, w, tol=1e-9, max_iter=500)
+    assert report.converged and report.residual <= 1e-9
+    assert 0 < report.iterations < 150, report  # MIC(0): far fewer than the 3,840 cells
+    a, fluid = _matrix(cells, g)
+    q_ref = spla.spsolve(a.tocsc(), -div0[tuple(fluid.T)])
+    np.testing.assert_allclose(q[tuple(fluid.T)], q_ref, rtol=1e-6, atol=1e-9 * np.abs(q_ref).max())
+    div = np.zeros_like(div0)
+    divergence(u, v, w, g, div)
+    assert np.abs(div[cells == FLUID]).max() <= 1e-9
+    assert np.abs(div0[cells == FLUID]).max() > 10.0  # there was divergence to remove
+
+
+def test_a_resting_pool_under_gravity_is_held_by_a_hydrostatic_pressure():
+    # water 0.2 m deep in a 0.4 m tank: after gravity's dt g on every face the projection
+    # must bring the fluid back to rest with q = dt p / rho = dt g (depth below the free
+    # surface, which lies on the first air cell's centre)
+    g = mac_grid([0.0, 0.0, 0.0], [0.3, 0.4, 0.2], 0.02)
+    cells = np.full((g.nx, g.ny, g.nz), AIR, dtype=np.int8)
+    depth_cells = 10
+    cells[:, :depth_cells, :] = FLUID
+    dt, grav = 1e-2, 9.81
+    u = np.zeros(g.face_shape(0))
+    w = np.zeros(g.face_shape(2))
+    v = np.full(g.face_shape(1), -dt * grav)
+    q, report = project(cells, g, u, v, w, tol=1e-10, max_iter=500)
+    assert report.converged
+    P = PAD
+    v_fluid = v[P : P + g.nx, P + 1 : P + depth_cells, P : P + g.nz]  # faces inside the pool
+    assert np.abs(v_fluid).max() < 1e-8
+    y = (np.arange(depth_cells) + 0.5) * g.hy
+    surface = (depth_cells + 0.5) * g.hy
+    expected = dt * grav * (surface - y)
+    np.testing.assert_allclose(q[0, :depth_cells, 0], expected, rtol=1e-7)
+
+
+def test_a_solve_that_runs_out_of_iterations_says_so(rng):
+    g = mac_grid([0.0, 0.0, 0.0], [0.5, 0.4, 0.3], 0.025)
+    cells = _blob(g)
+    u, v, w = _random_velocities(g, rng)
+    _, report = project(cells, g, u, v, w, tol=1e-12, max_iter=3)
+    assert not report.converged and report.iterations == 3 and report.residual > 1e-12
+
+
+@pytest.mark.parametrize("cell", [0.05, 0.025])
+def test_mic0_keeps_the_iterations_low_as_the_grid_refines(rng, cell):
+    # a report, and a bound: CG without a preconditioner needs O(n) iterations for this
+    # Poisson problem; MIC(0) O(n^(1/3)) in practice
+    g = mac_grid([0.0, 0.0, 0.0], [0.5, 0.4, 0.3], cell)
+    cells = _blob(g)
+    u, v, w = _random_velocities(g, rng)
+    _, report = project(cells, g, u, v, w, tol=1e-8, max_iter=1000)
+    fluid = int((cells == FLUID).sum())
+    print(f"cell {cell}: {fluid} fluid cells, {report.iterations} iterations")
+    assert report.converged and report.iterations < 4 * fluid ** (1 / 3) + 20
+
+
+def _factor(precon, cells, g):
+    """L = F E^-1 + E (Bridson 2015, 5.3) as a dense matrix over the fluid cells, in the
+    factor's x-fastest order: F the strict lower triangle of A, E = diag(1 / precon)."""
+    a, fluid = _matrix(cells, g)
+    order = np.lexsort((fluid[:, 0], fluid[:, 1], fluid[:, 2]))  # k, then j, then i
+    a = a.toarray()[np.ix_(order, order)]
+    e = 1.0 / precon[tuple(fluid[order].T)]
+    lower = np.tril(a, -1)
+    return lower / e[None, :] + np.diag(e), a
+
+
+def test_the_incomplete_cholesky_factor_matches_the_matrix_on_its_pattern():
+    # tau = 0 is IC(0): L L^T equals A wherever A is nonzero; tau = 1 (full MIC) keeps A's
+    # row sums instead (sigma 0: no safeguard)
+    from hybridfluid.solver.flip.projection import mic0_factor
+
+    g = mac_grid([0.0, 0.0, 0.0], [0.3, 0.25, 0.2], 0.05)
+    cells = _blob(g)
+    lo, a = _factor(mic0_factor(cells, g, tau=0.0, sigma=0.0), cells, g)
+    m = lo @ lo.T
+    pattern = a != 0
+    np.testing.assert_allclose(m[pattern], a[pattern], rtol=1e-12)
+    assert np.abs(m[~pattern]).max() > 0  # the dropped fill-in is really dropped
+    lo, a = _factor(mic0_factor(cells, g, tau=1.0, sigma=0.0), cells, g)
+    np.testing.assert_allclose((lo @ lo.T).sum(axis=1), a.sum(axis=1), rtol=1e-10, atol=1e-8)
