@@ -14,11 +14,14 @@ Bridson 2005, "Animating sand as a fluid", ACM TOG 24(3)). Built so far:
   vectors);
 - ``projection.py``: cell marking, the divergence, the pressure Poisson system (free
   surface on the air cells, walls as solid faces) solved by MIC(0)-PCG (Bridson 2015), with
-  a report of iterations, residual and convergence, and the velocity update.
+  a report of iterations, residual and convergence, and the velocity update;
+- ``advection.py``: velocity extrapolation into air (Jacobi sweeps), the ghost nodes
+  around the box, trilinear sampling of the faces and the midpoint-rule (RK2) advection
+  with a clamp into the box.
 
 Still to build (issue 14): the ghost-fluid free surface, the other pressure solvers to
-measure against MIC(0) (multigrid-PCG, a library), obstacles as solid cells, gravity,
-extrapolation, advection, volume correction, the solver class and its registration, the
+measure against MIC(0) (multigrid-PCG, a library), obstacles as solid cells, gravity and
+the CFL limit in cells, the volume correction, the solver class and its registration, the
 Warp kernels, the validation cases.
 """
 

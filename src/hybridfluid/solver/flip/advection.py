@@ -1,0 +1,175 @@
+"""The FLIP/APIC solver's grid velocity away from the fluid and the particles' motion
+through it (issue 14, in progress): velocity extrapolation into air, the ghost nodes
+around the box, trilinear sampling of the MAC faces, and RK2 advection.
+
+- **Extrapolation** (Bridson 2015, 4.5): a face is *known* after the projection when a
+  fluid cell touches it; each sweep gives every unknown face with known neighbours (the six
+  along the grid axes) their mean and marks it known, ``layers`` times. Sweeps are Jacobi
+  (read one copy, write another): the result does not depend on the visiting order.
+- **Ghost nodes**: the :data:`~.mac.PAD` layers outside the box copy the nearest face
+  inside (a zero gradient: free slip for the tangential components); the normal component
+  on the walls stays 0.
+- **Advection**: the explicit midpoint rule through the trilinear interpolation of the
+  faces, x* = x + dt/2 u(x), x' = x + dt u(x*), then a clamp into the box (a sliver inside
+  its walls). Exact for a uniform field, second order in dt.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, prange
+
+from .mac import PAD, MacGrid
+from .projection import FLUID
+
+__all__ = ["advect", "extrapolate", "fill_ghosts", "known_faces", "sample"]
+
+CLAMP_MARGIN = 1e-6
+"""The clamp keeps particles this fraction of a cell inside the walls."""
+
+
+@njit(cache=True, nogil=True)
+def known_faces(cells, axis, known):
+    """``known`` (the stored face shape of ``axis``): 1 where a fluid cell touches the
+    face, else 0."""
+    known[:] = 0
+    nx, ny, nz = cells.shape
+    for i in range(nx):
+        for j in range(ny):
+            for k in range(nz):
+                if cells[i, j, k] != FLUID:
+                    continue
+                known[PAD + i, PAD + j, PAD + k] = 1
+                if axis == 0:
+                    known[PAD + i + 1, PAD + j, PAD + k] = 1
+                elif axis == 1:
+                    known[PAD + i, PAD + j + 1, PAD + k] = 1
+                else:
+                    known[PAD + i, PAD + j, PAD + k + 1] = 1
+
+
+@njit(cache=True, nogil=True)
+def extrapolate(u, known, layers):
+    """Extend ``u`` from its known faces into the unknown ones, ``layers`` sweeps (in place;
+    ``known`` is updated)."""
+    sx, sy, sz = u.shape
+    for _ in range(layers):
+        new_u = u.copy()
+        new_k = known.copy()
+        for i in range(sx):
+            for j in range(sy):
+                for k in range(sz):
+                    if known[i, j, k]:
+                        continue
+                    s = 0.0
+                    c = 0
+                    for di, dj, dk in (
+                        (-1, 0, 0),
+                        (1, 0, 0),
+                        (0, -1, 0),
+                        (0, 1, 0),
+                        (0, 0, -1),
+                        (0, 0, 1),
+                    ):
+                        a, b, d = i + di, j + dj, k + dk
+                        if 0 <= a < sx and 0 <= b < sy and 0 <= d < sz and known[a, b, d]:
+                            s += u[a, b, d]
+                            c += 1
+                    if c > 0:
+                        new_u[i, j, k] = s / c
+                        new_k[i, j, k] = 1
+        u[:] = new_u
+        known[:] = new_k
+
+
+@njit(cache=True, nogil=True)
+def fill_ghosts(u, axis, g: MacGrid):
+    """The ghost layers copy the nearest face inside the box; the walls' normal faces
+    (component ``axis`` on its own axis' first and last face) are set to 0."""
+    n = (g.nx, g.ny, g.nz)
+    sx, sy, sz = u.shape
+    inner_hi = (
+        PAD + n[0] + (1 if axis == 0 else 0) - 1,
+        PAD + n[1] + (1 if axis == 1 else 0) - 1,
+        PAD + n[2] + (1 if axis == 2 else 0) - 1,
+    )
+    for i in range(sx):
+        ci = min(max(i, PAD), inner_hi[0])
+        for j in range(sy):
+            cj = min(max(j, PAD), inner_hi[1])
+            for k in range(sz):
+                ck = min(max(k, PAD), inner_hi[2])
+                if ci != i or cj != j or ck != k:
+                    u[i, j, k] = u[ci, cj, ck]
+    if axis == 0:
+        u[PAD, :, :] = 0.0
+        u[PAD + g.nx, :, :] = 0.0
+    elif axis == 1:
+        u[:, PAD, :] = 0.0
+        u[:, PAD + g.ny, :] = 0.0
+    else:
+        u[:, :, PAD] = 0.0
+        u[:, :, PAD + g.nz] = 0.0
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _trilinear(u, axis, x, y, z, g):
+    ox = 0.0 if axis == 0 else 0.5
+    oy = 0.0 if axis == 1 else 0.5
+    oz = 0.0 if axis == 2 else 0.5
+    sx = (x - g.lo_x) / g.hx - ox
+    sy = (y - g.lo_y) / g.hy - oy
+    sz = (z - g.lo_z) / g.hz - oz
+    i = int(np.floor(sx))
+    j = int(np.floor(sy))
+    k = int(np.floor(sz))
+    fx, fy, fz = sx - i, sy - j, sz - k
+    i += PAD
+    j += PAD
+    k += PAD
+    c00 = u[i, j, k] * (1.0 - fx) + u[i + 1, j, k] * fx
+    c10 = u[i, j + 1, k] * (1.0 - fx) + u[i + 1, j + 1, k] * fx
+    c01 = u[i, j, k + 1] * (1.0 - fx) + u[i + 1, j, k + 1] * fx
+    c11 = u[i, j + 1, k + 1] * (1.0 - fx) + u[i + 1, j + 1, k + 1] * fx
+    c0 = c00 * (1.0 - fy) + c10 * fy
+    c1 = c01 * (1.0 - fy) + c11 * fy
+    return c0 * (1.0 - fz) + c1 * fz
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _velocity(u, v, w, x, y, z, g):
+    return _trilinear(u, 0, x, y, z, g), _trilinear(v, 1, x, y, z, g), _trilinear(w, 2, x, y, z, g)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _inside(x, lo, n, h):
+    m = CLAMP_MARGIN * h
+    return min(max(x, lo + m), lo + n * h - m)
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def sample(pos, u, v, w, g: MacGrid, out):
+    """``out`` (3, N): the trilinear face velocity at ``pos`` (3, N), clamped into the box."""
+    for p in prange(pos.shape[1]):
+        x = _inside(pos[0, p], g.lo_x, g.nx, g.hx)
+        y = _inside(pos[1, p], g.lo_y, g.ny, g.hy)
+        z = _inside(pos[2, p], g.lo_z, g.nz, g.hz)
+        out[0, p], out[1, p], out[2, p] = _velocity(u, v, w, x, y, z, g)
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def advect(pos, u, v, w, g: MacGrid, dt):
+    """Move ``pos`` (3, N) through the faces' velocity by the midpoint rule, in place, and
+    clamp it into the box."""
+    for p in prange(pos.shape[1]):
+        x = _inside(pos[0, p], g.lo_x, g.nx, g.hx)
+        y = _inside(pos[1, p], g.lo_y, g.ny, g.hy)
+        z = _inside(pos[2, p], g.lo_z, g.nz, g.hz)
+        a, b, c = _velocity(u, v, w, x, y, z, g)
+        xm = _inside(x + 0.5 * dt * a, g.lo_x, g.nx, g.hx)
+        ym = _inside(y + 0.5 * dt * b, g.lo_y, g.ny, g.hy)
+        zm = _inside(z + 0.5 * dt * c, g.lo_z, g.nz, g.hz)
+        a, b, c = _velocity(u, v, w, xm, ym, zm, g)
+        pos[0, p] = _inside(x + dt * a, g.lo_x, g.nx, g.hx)
+        pos[1, p] = _inside(y + dt * b, g.lo_y, g.ny, g.hy)
+        pos[2, p] = _inside(z + dt * c, g.lo_z, g.nz, g.hz)

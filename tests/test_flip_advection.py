@@ -1,0 +1,131 @@
+"""The FLIP/APIC solver's extrapolation, ghost nodes and advection (issue 14, in progress):
+sampling reproduces linear fields, RK2 moves exactly through a uniform field and to second
+order through a rotation, extrapolation fills just its layers and keeps a constant field,
+no particle leaves the box."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from hybridfluid.solver.flip import PAD, mac_grid
+from hybridfluid.solver.flip.advection import (
+    advect,
+    extrapolate,
+    fill_ghosts,
+    known_faces,
+    sample,
+)
+from hybridfluid.solver.flip.projection import AIR, FLUID
+
+G = mac_grid([0.0, 0.0, 0.0], [0.4, 0.3, 0.2], 0.02)
+
+
+def _faces(axis):
+    shape = G.face_shape(axis)
+    idx = np.stack(np.meshgrid(*(np.arange(s) for s in shape), indexing="ij"), -1)
+    off = np.full(3, 0.5)
+    off[axis] = 0.0
+    return np.array([G.lo_x, G.lo_y, G.lo_z]) + (idx - PAD + off) * np.array([G.hx, G.hy, G.hz])
+
+
+def _field(fn):
+    return [np.ascontiguousarray(fn(_faces(a))[..., a]) for a in range(3)]
+
+
+def _inner(rng, n=500):
+    return np.ascontiguousarray(rng.uniform([0.05, 0.05, 0.05], [0.35, 0.25, 0.15], (n, 3)).T)
+
+
+def test_sampling_reproduces_a_linear_field(rng):
+    grad = np.array([[0.3, -1.0, 0.2], [0.5, 0.1, -0.4], [-0.2, 0.7, 0.9]])
+    u, v, w = _field(lambda x: 0.1 + x @ grad.T)
+    pos = _inner(rng)
+    out = np.zeros_like(pos)
+    sample(pos, u, v, w, G, out)
+    np.testing.assert_allclose(out, 0.1 + grad @ pos, atol=1e-12)
+
+
+def test_rk2_moves_exactly_through_a_uniform_field(rng):
+    u, v, w = _field(lambda x: np.broadcast_to([0.5, -0.25, 0.125], x.shape))
+    pos = _inner(rng)
+    start = pos.copy()
+    advect(pos, u, v, w, G, 0.04)
+    step = np.broadcast_to(0.04 * np.array([[0.5], [-0.25], [0.125]]), pos.shape)
+    np.testing.assert_allclose(pos - start, step, atol=1e-13)
+
+
+def test_rk2_is_second_order_in_a_rotation(rng):
+    # u = omega x (x - c) about z: the radius after one step grows as (omega dt)^3 / 8 ...,
+    # the local error of the midpoint rule is O(dt^3): halving dt divides it by ~8
+    c = np.array([0.2, 0.15, 0.1])
+    om = 2.0
+
+    def rot(x):
+        d = x - c
+        return np.stack([-om * d[..., 1], om * d[..., 0], 0.0 * d[..., 2]], -1)
+
+    u, v, w = _field(rot)
+    pos0 = np.ascontiguousarray((c + np.array([[0.05, 0.0, 0.0]])).T)
+    errors = []
+    for dt in (0.04, 0.02):
+        pos = pos0.copy()
+        advect(pos, u, v, w, G, dt)
+        angle = om * dt
+        exact = c + 0.05 * np.array([np.cos(angle), np.sin(angle), 0.0])
+        errors.append(np.linalg.norm(pos[:, 0] - exact))
+    assert errors[0] > 0 and 6.0 < errors[0] / errors[1] < 10.0, errors
+
+
+def test_no_particle_leaves_the_box(rng):
+    u, v, w = _field(lambda x: np.broadcast_to([30.0, -30.0, 30.0], x.shape))
+    for a, f in enumerate((u, v, w)):
+        fill_ghosts(f, a, G)
+    pos = _inner(rng)
+    advect(pos, u, v, w, G, 0.1)
+    hi = np.array([0.4, 0.3, 0.2])
+    assert np.all(pos > 0.0) and np.all(pos < hi[:, None])
+
+
+def test_extrapolation_fills_its_layers_and_keeps_a_constant_field():
+    cells = np.full((G.nx, G.ny, G.nz), AIR, dtype=np.int8)
+    cells[5:9, 4:8, 3:6] = FLUID
+    for axis in range(3):
+        known = np.zeros(G.face_shape(axis), dtype=np.int8)
+        known_faces(cells, axis, known)
+        u = np.where(known == 1, 1.7, 0.0)
+        before = int(known.sum())
+        extrapolate(u, known, 2)
+        assert known.sum() > before
+        np.testing.assert_allclose(u[known == 1], 1.7, rtol=1e-15)
+        assert np.all(u[known == 0] == 0.0)
+        # faces three or more steps from the known region are untouched by two layers
+        far = np.zeros_like(known)
+        far[PAD : PAD + 2, :, :] = 1
+        assert np.all(u[far == 1] == 0.0)
+
+
+def test_ghosts_copy_the_nearest_inside_face_and_walls_stop_the_normal_flow():
+    u, v, w = _field(lambda x: np.broadcast_to([1.0, 2.0, 3.0], x.shape) + x[..., :1])
+    for a, f in enumerate((u, v, w)):
+        fill_ghosts(f, a, G)
+    assert np.all(u[PAD, :, :] == 0.0) and np.all(u[PAD + G.nx, :, :] == 0.0)
+    assert np.all(v[:, PAD, :] == 0.0) and np.all(w[:, :, PAD + G.nz] == 0.0)
+    np.testing.assert_array_equal(v[0, PAD + 3, PAD + 2], v[PAD, PAD + 3, PAD + 2])
+    np.testing.assert_array_equal(w[PAD + 4, PAD + 2, 0], w[PAD + 4, PAD + 2, PAD + 1])
+
+
+@pytest.mark.parametrize("layers", [1, 3])
+def test_extrapolation_is_independent_of_the_visiting_order(layers):
+    # Jacobi sweeps: mirrored inputs give mirrored outputs
+    cells = np.full((G.nx, G.ny, G.nz), AIR, dtype=np.int8)
+    cells[6:10, 5:7, 4:6] = FLUID
+    known = np.zeros(G.face_shape(1), dtype=np.int8)
+    known_faces(cells, 1, known)
+    rng = np.random.default_rng(3)
+    u = np.where(known == 1, rng.normal(size=known.shape), 0.0)
+    a, ka = u.copy(), known.copy()
+    extrapolate(a, ka, layers)
+    b, kb = np.ascontiguousarray(u[::-1]), np.ascontiguousarray(known[::-1])
+    extrapolate(b, kb, layers)
+    np.testing.assert_array_equal(a, b[::-1])
