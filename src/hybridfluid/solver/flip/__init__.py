@@ -17,7 +17,9 @@ Bridson 2005, "Animating sand as a fluid", ACM TOG 24(3)). Built so far:
   a report of iterations, residual and convergence, and the velocity update;
 - ``advection.py``: velocity extrapolation into air (Jacobi sweeps), the ghost nodes
   around the box, trilinear sampling of the faces and the midpoint-rule (RK2) advection
-  with a clamp into the box.
+  with a clamp into the box;
+- ``step.py``: one substep on plain arrays, the stages in the solver's order (sort, P2G,
+  gravity, marking, projection, extrapolation, ghost nodes, G2P, advection).
 
 Still to build (issue 14): the ghost-fluid free surface, the other pressure solvers to
 measure against MIC(0) (multigrid-PCG, a library), obstacles as solid cells, gravity and
