@@ -180,3 +180,21 @@ def test_the_gather_is_the_same_bit_for_bit_on_one_thread(rng):
         numba.set_num_threads(threads)
     assert np.array_equal(results[0][0], results[1][0])
     assert np.array_equal(results[0][1], results[1][1])
+
+
+@pytest.mark.parametrize("axis", [0, 1, 2])
+def test_the_serial_scatter_gives_the_gathers_bits(rng, axis):
+    # both sum each node's particles in slot order with the same arithmetic
+    from hybridfluid.solver.flip.numba import p2g_scatter
+
+    g = mac_grid(LO, HI, 0.03)
+    pos = _particles(rng, 4000)
+    order, start = _sorted(pos, g)
+    pos = np.ascontiguousarray(pos[:, order])
+    vel = rng.normal(0, 1, pos.shape[1])
+    aff = rng.normal(0, 5, (3, pos.shape[1]))
+    u, m = np.zeros(g.face_shape(axis)), np.zeros(g.face_shape(axis))
+    p2g(axis, pos, vel, aff, 0.02, start, g, u, m)
+    u2, m2 = np.full_like(u, np.nan), np.full_like(m, np.nan)
+    p2g_scatter(axis, pos, vel, aff, 0.02, g, u2, m2)
+    assert np.array_equal(m, m2) and np.array_equal(u, u2)

@@ -10,10 +10,13 @@ D_p = h^2 / 4 per axis.
 **Particle to grid, APIC**, per component a (faces normal to a):
 m_i = sum_p w_ip m, u_i = sum_p w_ip m (v_pa + c_pa . (x_i - x_p)) / m_i. Written as a
 *gather*: every face node loops over the particles of the cells its support reaches (4 x 3
-x 3 cells for a node of its own axis' faces), in cell order and, within a cell, in particle
-order. No two threads write one node and each node's sum has one order: the result is the
-same bit for bit for any thread count, and no atomics are needed (the issue's other
-choice, a scatter, needs them or a serial loop; not measured yet).
+x 3 cells for a node of its own axis' faces), in slot order. No two threads write one node
+and each node's sum has one order: the same bits for any thread count, no atomics. The
+serial scatter :func:`p2g_scatter` sums each node in the same slot order with the same
+arithmetic, so it gives the same bits, and it is faster: one component at 50k particles
+8.1 ms against the gather's 70 ms on 2 threads, 32 against 284 ms at 200k (load ~1.3;
+``benchmarks/bench_flip_transfers.py``). The gather evaluates every candidate of 36 cells
+per node; the scatter, 27 nodes per particle. The substep uses the scatter.
 
 **Grid to particle**: v_pa = sum_i w_ip u_i and c_pa = D^-1 sum_i w_ip u_i (x_i - x_p),
 D^-1 = diag(4 / h_b^2) (APIC's affine vector of component a: the row a of C_p).
@@ -26,7 +29,7 @@ from numba import njit, prange
 
 from .mac import PAD, MacGrid
 
-__all__ = ["g2p", "p2g", "sort_by_cell"]
+__all__ = ["g2p", "p2g", "p2g_scatter", "sort_by_cell"]
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -178,3 +181,45 @@ def g2p(axis, pos, u, g: MacGrid, vel, aff):
         aff[0, p] = cx * dx2
         aff[1, p] = cy * dy2
         aff[2, p] = cz * dz2
+
+
+@njit(cache=True, nogil=True)
+def p2g_scatter(axis, pos, vel, aff, mass, g: MacGrid, u, m):
+    """:func:`p2g` as a serial scatter: each particle, in slot order, adds to its 27 nodes.
+    Every node then sums its particles in slot order, as the gather does, with the same
+    arithmetic: the same bits, with no parallelism (for the measurement the issue asks;
+    ``u`` and ``m`` are overwritten)."""
+    ox = 0.0 if axis == 0 else 0.5
+    oy = 0.0 if axis == 1 else 0.5
+    oz = 0.0 if axis == 2 else 0.5
+    mu = np.zeros_like(u)
+    m[:] = 0.0
+    for p in range(pos.shape[1]):
+        sx = (pos[0, p] - g.lo_x) / g.hx - ox
+        sy = (pos[1, p] - g.lo_y) / g.hy - oy
+        sz = (pos[2, p] - g.lo_z) / g.hz - oz
+        bx = _weights(sx)[0]
+        by = _weights(sy)[0]
+        bz = _weights(sz)[0]
+        for c in range(3):
+            gk = bz + c
+            z_i = g.lo_z + (gk + oz) * g.hz
+            for b in range(3):
+                gj = by + b
+                y_i = g.lo_y + (gj + oy) * g.hy
+                for a in range(3):
+                    gi = bx + a
+                    x_i = g.lo_x + (gi + ox) * g.hx
+                    w = _weight_at(sx, gi) * _weight_at(sy, gj) * _weight_at(sz, gk)
+                    if w != 0.0:
+                        dx = x_i - pos[0, p]
+                        dy = y_i - pos[1, p]
+                        dz = z_i - pos[2, p]
+                        wm = w * mass
+                        lin = aff[0, p] * dx + aff[1, p] * dy + aff[2, p] * dz
+                        m[gi + PAD, gj + PAD, gk + PAD] += wm
+                        mu[gi + PAD, gj + PAD, gk + PAD] += wm * (vel[p] + lin)
+    for i in range(u.shape[0]):
+        for j in range(u.shape[1]):
+            for k in range(u.shape[2]):
+                u[i, j, k] = mu[i, j, k] / m[i, j, k] if m[i, j, k] > 0.0 else 0.0

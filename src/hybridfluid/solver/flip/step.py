@@ -4,6 +4,9 @@
     sort by cell -> APIC particle-to-grid -> gravity -> mark cells -> project (MIC(0)-PCG)
     -> extrapolate into air -> ghost nodes -> grid-to-particle -> RK2 advection
 
+The particle-to-grid transfer is the serial scatter: measured 8.7x faster than the
+parallel gather, with the same bits (``benchmarks/bench_flip_transfers.py``).
+
 on plain arrays: positions ``pos`` (3, N), velocities ``vel`` (3, N) and APIC's affine
 matrices ``aff`` (3, 3, N) (row a: component a's affine vector), all float64, updated in
 place in particle order.
@@ -15,7 +18,7 @@ import numpy as np
 
 from .advection import advect, extrapolate, fill_ghosts, known_faces
 from .mac import MacGrid
-from .numba import g2p, p2g, sort_by_cell
+from .numba import g2p, p2g_scatter, sort_by_cell
 from .projection import SolveReport, mark_cells, project
 
 __all__ = ["EXTRAPOLATION_LAYERS", "substep"]
@@ -47,17 +50,8 @@ def substep(
     for axis in range(3):
         u = np.zeros(g.face_shape(axis))
         m = np.zeros_like(u)
-        p2g(
-            axis,
-            xs,
-            np.ascontiguousarray(vel[axis, order]),
-            np.ascontiguousarray(aff[axis][:, order]),
-            mass,
-            start,
-            g,
-            u,
-            m,
-        )
+        v_a = np.ascontiguousarray(vel[axis, order])
+        p2g_scatter(axis, xs, v_a, np.ascontiguousarray(aff[axis][:, order]), mass, g, u, m)
         u += dt * float(gravity[axis])
         faces.append(u)
     cells = np.zeros((g.nx, g.ny, g.nz), dtype=np.int8)
