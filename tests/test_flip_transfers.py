@@ -198,3 +198,23 @@ def test_the_serial_scatter_gives_the_gathers_bits(rng, axis):
     u2, m2 = np.full_like(u, np.nan), np.full_like(m, np.nan)
     p2g_scatter(axis, pos, vel, aff, 0.02, g, u2, m2)
     assert np.array_equal(m, m2) and np.array_equal(u, u2)
+
+
+def test_the_three_components_at_once_give_the_same_bits(rng):
+    from hybridfluid.solver.flip.numba import p2g_all, p2g_scatter
+
+    g = mac_grid(LO, HI, 0.03)
+    pos = _particles(rng, 3000)
+    order, _ = _sorted(pos, g)
+    pos = np.ascontiguousarray(pos[:, order])
+    vel = rng.normal(0, 1, (3, pos.shape[1]))
+    aff = rng.normal(0, 5, (3, 3, pos.shape[1]))
+    us = [np.zeros(g.face_shape(a)) for a in range(3)]
+    ms = [np.zeros(g.face_shape(a)) for a in range(3)]
+    p2g_all(pos, vel, aff, 0.02, g, *us, *ms)
+    for a in range(3):
+        u, m = np.zeros(g.face_shape(a)), np.zeros(g.face_shape(a))
+        p2g_scatter(
+            a, pos, np.ascontiguousarray(vel[a]), np.ascontiguousarray(aff[a]), 0.02, g, u, m
+        )
+        assert np.array_equal(u, us[a]) and np.array_equal(m, ms[a])

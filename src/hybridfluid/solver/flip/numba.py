@@ -29,7 +29,7 @@ from numba import njit, prange
 
 from .mac import PAD, MacGrid
 
-__all__ = ["g2p", "p2g", "p2g_scatter", "sort_by_cell"]
+__all__ = ["g2p", "p2g", "p2g_all", "p2g_scatter", "sort_by_cell"]
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -223,3 +223,14 @@ def p2g_scatter(axis, pos, vel, aff, mass, g: MacGrid, u, m):
         for j in range(u.shape[1]):
             for k in range(u.shape[2]):
                 u[i, j, k] = mu[i, j, k] / m[i, j, k] if m[i, j, k] > 0.0 else 0.0
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def p2g_all(pos, vel, aff, mass, g: MacGrid, u0, u1, u2, m0, m1, m2):
+    """:func:`p2g_scatter` of the three components at once, one component a thread (they
+    write different arrays: the same bits as three calls). ``vel`` (3, N), ``aff`` (3, 3, N)
+    in slot order."""
+    us = (u0, u1, u2)
+    ms = (m0, m1, m2)
+    for axis in prange(3):
+        p2g_scatter(axis, pos, vel[axis], aff[axis], mass, g, us[axis], ms[axis])

@@ -4,8 +4,8 @@
     sort by cell -> APIC particle-to-grid -> gravity -> mark cells -> project (MIC(0)-PCG)
     -> extrapolate into air -> ghost nodes -> grid-to-particle -> RK2 advection
 
-The particle-to-grid transfer is the serial scatter: measured 8.7x faster than the
-parallel gather, with the same bits (``benchmarks/bench_flip_transfers.py``).
+The particle-to-grid transfer is the serial scatter, one component a thread: measured 8x
+faster than the parallel gather, with the same bits (``benchmarks/bench_flip_transfers.py``).
 
 on plain arrays: positions ``pos`` (3, N), velocities ``vel`` (3, N) and APIC's affine
 matrices ``aff`` (3, 3, N) (row a: component a's affine vector), all float64, updated in
@@ -18,7 +18,7 @@ import numpy as np
 
 from .advection import advect, extrapolate, fill_ghosts, known_faces
 from .mac import MacGrid
-from .numba import g2p, p2g_scatter, sort_by_cell
+from .numba import g2p, p2g_all, sort_by_cell
 from .projection import SolveReport, mark_cells, project
 
 __all__ = ["EXTRAPOLATION_LAYERS", "substep"]
@@ -46,14 +46,12 @@ def substep(
     start = np.zeros(g.n_cells + 1, dtype=np.int64)
     sort_by_cell(pos, g, order, start)
     xs = np.ascontiguousarray(pos[:, order])
-    faces = []
-    for axis in range(3):
-        u = np.zeros(g.face_shape(axis))
-        m = np.zeros_like(u)
-        v_a = np.ascontiguousarray(vel[axis, order])
-        p2g_scatter(axis, xs, v_a, np.ascontiguousarray(aff[axis][:, order]), mass, g, u, m)
+    faces = [np.zeros(g.face_shape(axis)) for axis in range(3)]
+    masses = [np.zeros(g.face_shape(axis)) for axis in range(3)]
+    vs = np.ascontiguousarray(vel[:, order])
+    p2g_all(xs, vs, np.ascontiguousarray(aff[:, :, order]), mass, g, *faces, *masses)
+    for axis, u in enumerate(faces):
         u += dt * float(gravity[axis])
-        faces.append(u)
     cells = np.zeros((g.nx, g.ny, g.nz), dtype=np.int8)
     mark_cells(xs, g, cells)
     _, report = project(cells, g, *faces, tol=tol, max_iter=max_iter)
