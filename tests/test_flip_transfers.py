@@ -38,6 +38,13 @@ def _sorted(pos, g):
     return order, start
 
 
+def _sorted_particles(rng, n, g):
+    """``n`` random particles in the box, in slot order, and their cells' starts."""
+    pos = _particles(rng, n)
+    order, start = _sorted(pos, g)
+    return np.ascontiguousarray(pos[:, order]), start
+
+
 def _faces(g, axis):
     shape = g.face_shape(axis)
     idx = np.stack(np.meshgrid(*(np.arange(s) for s in shape), indexing="ij"), -1)
@@ -73,9 +80,7 @@ def test_counting_sort_groups_particles_by_cell_in_particle_order(rng):
 @pytest.mark.parametrize("axis", [0, 1, 2])
 def test_p2g_matches_a_brute_force_of_the_formula(rng, axis):
     g = mac_grid(LO, HI, 0.05)
-    pos = _particles(rng, 150)
-    order, start = _sorted(pos, g)
-    pos = np.ascontiguousarray(pos[:, order])
+    pos, start = _sorted_particles(rng, 150, g)
     vel = rng.normal(0, 1, pos.shape[1])
     aff = rng.normal(0, 3, (3, pos.shape[1]))
     mass = 0.7
@@ -126,9 +131,7 @@ def test_apic_carries_an_affine_field_to_the_particles_and_back_exactly(rng, axi
     # every particle v = u(x_p) and c = G, and those particles give back u(x_i) at every
     # node they reach
     g = mac_grid(LO, HI, 0.05)
-    pos = _particles(rng, 3000)
-    order, start = _sorted(pos, g)
-    pos = np.ascontiguousarray(pos[:, order])
+    pos, start = _sorted_particles(rng, 3000, g)
     u0, grad = 0.3, np.array([1.5, -2.0, 0.7])
     field = u0 + _faces(g, axis) @ grad
     vel = np.zeros(pos.shape[1])
@@ -148,9 +151,7 @@ def test_apic_carries_an_affine_field_to_the_particles_and_back_exactly(rng, axi
 def test_p2g_keeps_linear_momentum(rng, axis):
     # sum_i m_i u_i = sum_p m (v_p + c_p . sum_i w_ip (x_i - x_p)) = sum_p m v_p
     g = mac_grid(LO, HI, 0.05)
-    pos = _particles(rng, 2000)
-    order, start = _sorted(pos, g)
-    pos = np.ascontiguousarray(pos[:, order])
+    pos, start = _sorted_particles(rng, 2000, g)
     vel = rng.normal(0, 1, pos.shape[1])
     aff = rng.normal(0, 5, (3, pos.shape[1]))
     u = np.zeros(g.face_shape(axis))
@@ -162,9 +163,7 @@ def test_p2g_keeps_linear_momentum(rng, axis):
 
 def test_the_gather_is_the_same_bit_for_bit_on_one_thread(rng):
     g = mac_grid(LO, HI, 0.03)
-    pos = _particles(rng, 5000)
-    order, start = _sorted(pos, g)
-    pos = np.ascontiguousarray(pos[:, order])
+    pos, start = _sorted_particles(rng, 5000, g)
     vel = rng.normal(0, 1, pos.shape[1])
     aff = rng.normal(0, 5, (3, pos.shape[1]))
     results = []
@@ -188,9 +187,7 @@ def test_the_serial_scatter_gives_the_gathers_bits(rng, axis):
     from hybridfluid.solver.flip.numba import p2g_scatter
 
     g = mac_grid(LO, HI, 0.03)
-    pos = _particles(rng, 4000)
-    order, start = _sorted(pos, g)
-    pos = np.ascontiguousarray(pos[:, order])
+    pos, start = _sorted_particles(rng, 4000, g)
     vel = rng.normal(0, 1, pos.shape[1])
     aff = rng.normal(0, 5, (3, pos.shape[1]))
     u, m = np.zeros(g.face_shape(axis)), np.zeros(g.face_shape(axis))
@@ -204,9 +201,7 @@ def test_the_three_components_at_once_give_the_same_bits(rng):
     from hybridfluid.solver.flip.numba import p2g_all, p2g_scatter
 
     g = mac_grid(LO, HI, 0.03)
-    pos = _particles(rng, 3000)
-    order, _ = _sorted(pos, g)
-    pos = np.ascontiguousarray(pos[:, order])
+    pos, _ = _sorted_particles(rng, 3000, g)
     vel = rng.normal(0, 1, (3, pos.shape[1]))
     aff = rng.normal(0, 5, (3, 3, pos.shape[1]))
     us = [np.zeros(g.face_shape(a)) for a in range(3)]

@@ -198,9 +198,12 @@ def p2g_scatter(axis, pos, vel, aff, mass, g: MacGrid, u, m):
         sx = (pos[0, p] - g.lo_x) / g.hx - ox
         sy = (pos[1, p] - g.lo_y) / g.hy - oy
         sz = (pos[2, p] - g.lo_z) / g.hz - oz
-        bx = _weights(sx)[0]
-        by = _weights(sy)[0]
-        bz = _weights(sz)[0]
+        bx, wx0, wx1, wx2 = _weights(sx)
+        by, wy0, wy1, wy2 = _weights(sy)
+        bz, wz0, wz1, wz2 = _weights(sz)
+        wx = (wx0, wx1, wx2)
+        wy = (wy0, wy1, wy2)
+        wz = (wz0, wz1, wz2)
         for c in range(3):
             gk = bz + c
             z_i = g.lo_z + (gk + oz) * g.hz
@@ -210,7 +213,8 @@ def p2g_scatter(axis, pos, vel, aff, mass, g: MacGrid, u, m):
                 for a in range(3):
                     gi = bx + a
                     x_i = g.lo_x + (gi + ox) * g.hx
-                    w = _weight_at(sx, gi) * _weight_at(sy, gj) * _weight_at(sz, gk)
+                    # the weights _weight_at gives the gather for these nodes
+                    w = wx[a] * wy[b] * wz[c]
                     if w != 0.0:
                         dx = x_i - pos[0, p]
                         dy = y_i - pos[1, p]
