@@ -6,16 +6,7 @@ from __future__ import annotations
 
 from numba import njit, prange
 
-from ..walls import WallTables, wall_record, wall_tables
-
-__all__ = [
-    "WallTables",
-    "wall_fraction_gradient",
-    "wall_record",
-    "wall_tables",
-    "wall_density",
-    "wall_pressure_force",
-]
+__all__ = ["wall_density", "wall_fraction_gradient", "wall_pressure_force"]
 
 
 @njit(cache=True, nogil=True, inline="always")

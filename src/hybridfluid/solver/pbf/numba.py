@@ -61,7 +61,8 @@ from ...backends.numba_kernels import (
     _grown,
     _slide_window,
 )
-from ...backends.numba_walls import wall_fraction_gradient, wall_record
+from ...backends.numba_walls import wall_fraction_gradient
+from ...walls import wall_record
 
 __all__ = [
     "Stages",

@@ -21,6 +21,7 @@ from ...backends.numba_kernels import (
     _grown,
     _slide_window,
 )
+from ...walls import wall_record
 from .consts import DensityConsts, ForceConsts, WallConsts
 
 __all__ = ["Stages", "density_summation", "forces", "integrate"]
@@ -274,7 +275,7 @@ class Stages:
     ) -> None:
         """Add the density of the regions beyond the walls (see :mod:`hybridfluid.walls`)."""
         b = self.b
-        walls = numba_walls.wall_record(lo, hi, h, spacing)
+        walls = wall_record(lo, hi, h, spacing)
         numba_walls.wall_density(b.cur.pos, walls, rest_density, b.rho, b.inv_rho)
 
     def forces(self, c: ForceConsts) -> None:
@@ -288,7 +289,7 @@ class Stages:
     ) -> None:
         """Add the walls' pressure force, mirrored from each particle's own pressure."""
         b = self.b
-        walls = numba_walls.wall_record(lo, hi, h, spacing)
+        walls = wall_record(lo, hi, h, spacing)
         numba_walls.wall_pressure_force(b.cur.pos, walls, rest_density, b.p, b.inv_rho, b.acc)
 
     def integrate(self, dt: float, w: WallConsts, limit: float) -> tuple[float, int]:
