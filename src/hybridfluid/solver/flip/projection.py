@@ -34,6 +34,7 @@ __all__ = [
     "mark_cells",
     "mic0_factor",
     "project",
+    "solve_poisson",
 ]
 
 AIR = 0
@@ -293,6 +294,16 @@ def mic0_factor(cells, g: MacGrid, tau: float = MIC_TAU, sigma: float = MIC_SIGM
     return precon
 
 
+def solve_poisson(cells, g: MacGrid, b, *, tol: float, max_iter: int):
+    """Solve A q = ``b`` (A: the module docstring's matrix, 1/m^2, on the fluid cells; b
+    (nx, ny, nz), read on the fluid cells only) by MIC(0)-PCG. Returns (q, SolveReport);
+    ``tol``: the largest residual left, in b's units."""
+    b = np.where(cells == FLUID, b, 0.0)
+    q = np.zeros_like(b)
+    iterations, residual = _pcg(cells, g, b, q, float(tol), int(max_iter), MIC_TAU, MIC_SIGMA)
+    return q, SolveReport(int(iterations), float(residual), bool(residual <= tol))
+
+
 def project(cells, g: MacGrid, u, v, w, *, tol: float, max_iter: int):
     """Make the face velocities divergence-free in the fluid cells (in place): walls get no
     normal flow, then the MIC(0)-PCG solve of the module docstring's system and the
@@ -301,8 +312,6 @@ def project(cells, g: MacGrid, u, v, w, *, tol: float, max_iter: int):
     _solid_walls(u, v, w, g)
     div = np.zeros((g.nx, g.ny, g.nz))
     divergence(u, v, w, g, div)
-    b = np.where(cells == FLUID, -div, 0.0)
-    q = np.zeros_like(b)
-    iterations, residual = _pcg(cells, g, b, q, float(tol), int(max_iter), MIC_TAU, MIC_SIGMA)
+    q, report = solve_poisson(cells, g, -div, tol=tol, max_iter=max_iter)
     _subtract_gradient(cells, g, q, u, v, w)
-    return q, SolveReport(int(iterations), float(residual), bool(residual <= tol))
+    return q, report
