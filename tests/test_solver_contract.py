@@ -103,5 +103,6 @@ def test_a_solver_in_its_own_folder_runs_through_scene_simulation_and_frames(bal
 def test_solver_protocol_lists_what_the_simulation_asks():
     # a guard against the contract drifting from its users: each member is a real name
     hints = typing.get_type_hints(Solver, include_extras=False)
-    assert {"name", "backends", "density_kernel", "h_over_spacing", "geometry"} <= set(hints)
+    members = {"name", "backends", "density_kernel", "h_over_spacing", "obstacles", "periodic"}
+    assert members <= set(hints)
     assert {"substep", "check_params", "likely_cause", "check_scene"} <= _members(Solver)

@@ -139,7 +139,7 @@ class FluidParams:
     solver: str = _param(
         "wcsph",
         kind="choice",
-        choices=("wcsph", "pbf", "accurate"),
+        choices=("wcsph", "pbf", "accurate", "flip"),
         group="solver",
         live=False,
         help="The solver: 'wcsph', weakly-compressible SPH (Müller et al. 2003 forces, an "
@@ -148,8 +148,10 @@ class FluidParams:
         "constraint solved by pbf_iterations Jacobi projections per step, stable at 1/60 to "
         "1/240 s steps); 'accurate', the WCSPH of the validation cases (Wendland C2 kernel, "
         "boundary particles of Adami et al. 2012 for walls and obstacles, viscosity_model, "
-        "periodic axes; see docs/validation.md). The built-in live scenes use 'pbf', the "
-        "deck's scene 'wcsph'.",
+        "periodic axes; see docs/validation.md); 'flip', the particle-grid hybrid (FLIP/APIC "
+        "on a staggered MAC grid: no neighbour search, an incompressible pressure solve, "
+        "steps of about a cell; the flip_* parameters). The built-in live scenes use 'pbf', "
+        "the deck's scene 'wcsph'.",
     )
     boundary: str = _param(
         "particles",
@@ -261,6 +263,7 @@ class FluidParams:
         high=10.0,
         group="fluid",
         live=True,
+        solver="wcsph,pbf,accurate",
         derived="2 x particle spacing (about 30 neighbours); 3 x for solver 'accurate' "
         "(Wendland C2, about 110)",
         help="Kernel support radius h: particles closer than h interact. It must be 1.2 to 5 "
@@ -378,6 +381,77 @@ class FluidParams:
         "|grad|omega||: puts back the swirl that the projections and XSPH damp. 0 (the "
         "default): off. It adds energy: keep it small.",
     )
+    # --- FLIP/APIC (Jiang et al. 2015; Zhu & Bridson 2005) -----------------------------
+    flip_transfer: str = _param(
+        "apic",
+        kind="choice",
+        choices=("apic", "flip"),
+        group="flip",
+        live=True,
+        solver="flip",
+        help="How the particles and the MAC grid exchange velocity. 'apic' (the default): "
+        "the affine particle-in-cell transfer of Jiang et al. 2015, each particle carrying an "
+        "affine velocity matrix as well: no numerical noise, little dissipation, angular "
+        "momentum kept by the transfers. 'flip': the particle keeps its own velocity and "
+        "takes the grid's change (Zhu & Bridson 2005), blended with the grid's velocity "
+        "(PIC) by flip_blend: livelier splashes, some noise.",
+    )
+    flip_blend: float = _param(
+        0.95,
+        low=0.0,
+        high=1.0,
+        group="flip",
+        live=True,
+        solver="flip",
+        help="flip_transfer 'flip': the share of FLIP in the PIC/FLIP blend, v = blend (v_p "
+        "+ grid change) + (1 - blend) grid velocity. 1: pure FLIP (noisy), 0: pure PIC "
+        "(viscous); Zhu & Bridson suggest 0.95.",
+    )
+    flip_cell: float = _param(
+        2.0,
+        low=1.0,
+        high=4.0,
+        group="flip",
+        live=False,
+        solver="flip",
+        help="The MAC grid's cell size in initial particle spacings: 2 (the default) puts 8 "
+        "particles in a cell. Larger: a coarser, faster, smoother flow with more particles "
+        "per cell. Set in the scene and reset.",
+    )
+    flip_cfl: float = _param(
+        1.0,
+        low=0.05,
+        high=2.0,
+        group="flip",
+        live=True,
+        solver="flip",
+        help="The FLIP step's CFL number in cells: dt <= flip_cfl cell / |v|max (and "
+        "time_step, and sqrt(flip_cfl cell / |g|) from rest), so no particle crosses more "
+        "than that many cells in a step (the velocity is extrapolated far enough into air).",
+    )
+    flip_tolerance: float = _param(
+        1e-4,
+        unit="1/s",
+        low=1e-8,
+        high=1.0,
+        group="flip",
+        live=True,
+        log=True,
+        solver="flip",
+        help="The pressure solve stops when no fluid cell's divergence exceeds this, 1/s (the "
+        "volume a cell gains in a step is dt times it). A solve that reaches "
+        "flip_max_iterations first is counted and reported (Simulation.pressure_solve).",
+    )
+    flip_max_iterations: int = _param(
+        500,
+        kind="int",
+        low=1,
+        high=100000,
+        group="flip",
+        live=True,
+        solver="flip",
+        help="The most conjugate-gradient iterations of one pressure solve.",
+    )
     # --- walls ---------------------------------------------------------------------------
     wall_stiffness: float = _param(
         0.5,
@@ -436,7 +510,8 @@ class FluidParams:
         live=True,
         log=True,
         help="WCSPH: the fixed step, or the upper bound of the CFL step. PBF: the step, "
-        "shortened only where cfl_number h / |v|max is shorter.",
+        "shortened only where cfl_number h / |v|max is shorter. FLIP: the step, shortened "
+        "where flip_cfl cells / |v|max is shorter.",
     )
     cfl_number: float = _param(
         0.4,
@@ -444,6 +519,7 @@ class FluidParams:
         high=1.0,
         group="time",
         live=True,
+        solver="wcsph,pbf,accurate",
         help="Courant number. WCSPH: dt = cfl_number h / (c + |v|max), with force and "
         "viscosity limits alongside. PBF: dt <= cfl_number h / |v|max (no particle moves "
         "more than that fraction of h in a step, so fast splashes do not tunnel) and "

@@ -151,6 +151,14 @@ class Simulation:
         return self._solver.guarded
 
     @property
+    def pressure_solve(self):
+        """FLIP: what the pressure solves did since the reset (a
+        :class:`~hybridfluid.solver.flip.solver.PressureSolves`: the last solve's
+        iterations and residual, the count that stopped at flip_max_iterations). None for
+        the SPH solvers, which have no linear solve."""
+        return self._solver.pressure_solve
+
+    @property
     def derived(self) -> dict[str, Any]:
         """The parameter values derived from the scene (not set by it), and the spacing."""
         return dict(self._resolved.derived)
@@ -195,9 +203,11 @@ class Simulation:
     def checkpoint(self) -> dict[str, Any]:
         """Everything the next steps depend on, as plain values and array copies: time, step
         count, the particle arrays (``pos``, ``vel``, ``rho``, ``p``, component-major, in the
-        state's dtype) and the live parameters that differ from the scene's (``params``).
-        :meth:`restore` on a simulation of the same scene continues bit for bit as this one
-        would (the solvers keep nothing else between calls)."""
+        state's dtype), the live parameters that differ from the scene's (``params``) and
+        the per-particle arrays the solver carries between calls (``solver``, by name: APIC's
+        affine matrices; empty for the SPH solvers). :meth:`restore` on a simulation of the
+        same scene continues bit for bit as this one would (the solvers keep nothing else
+        between calls)."""
         with self._lock:
             if self._pushes:
                 raise RuntimeError("checkpoint with pointer pushes pending: step first")
@@ -215,6 +225,7 @@ class Simulation:
                 "rho": st.rho.copy(),
                 "p": st.p.copy(),
                 "params": changed,
+                "solver": {name: a.copy() for name, a in self._solver.carried().items()},
             }
 
     def restore(self, checkpoint: dict[str, Any]) -> None:
@@ -234,6 +245,7 @@ class Simulation:
             st = self._host_state(writable=True)
             for name in ("pos", "vel", "rho", "p"):
                 getattr(st, name)[...] = checkpoint[name]
+            self._solver.carry(checkpoint.get("solver", {}))
             self._time = float(checkpoint["time"])
             self._steps = int(checkpoint["steps"])
 
@@ -348,6 +360,7 @@ class Simulation:
             # from the state itself: the user or a push may have changed velocities
             vmax = math.sqrt(b.max_speed2())
             done = 0
+            kept = True
             try:
                 while done < n_steps and time < until:
                     # the last substep lands on `until` exactly
@@ -357,6 +370,7 @@ class Simulation:
                         # drop the whole call's work: the state stays at its start, the last
                         # state known to be good, and time and step count with it
                         b.abandon()
+                        kept = False
                         self._time, self._steps = start_time, start_steps
                         raise self._blow_up(res, self._steps + done + 1, time + res.dt)
                     time += res.dt
@@ -372,6 +386,7 @@ class Simulation:
                         break
             finally:
                 b.finish()
+                self._solver.end_step(kept)
                 self.wall_seconds += _time.perf_counter() - t0
             return done
 

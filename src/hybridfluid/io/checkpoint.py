@@ -3,7 +3,8 @@
 
 One file, replaced atomically each time (a run killed while writing it keeps the previous
 one): the simulation's :meth:`~hybridfluid.Simulation.checkpoint` (time, step count, the
-particle arrays in their own dtype, the live parameters changed from the scene's, as JSON),
+particle arrays in their own dtype, the live parameters changed from the scene's, as JSON,
+and the arrays the solver carries, as ``solver_<name>``),
 and the run loop's place: how many frames were written and the index of the next frame time.
 A checkpoint is taken right after a frame is written, so a resumed run starts on a frame
 time, exactly where the interrupted one was.
@@ -35,6 +36,9 @@ CHECKPOINT_DIR = "checkpoints"
 CHECKPOINT_NAME = "checkpoint.npz"
 _FORMAT = 1
 _ARRAYS = ("pos", "vel", "rho", "p")
+_SOLVER = "solver_"
+"""The prefix of the solver's carried arrays in the file (``Simulation.checkpoint``'s
+``solver``)."""
 
 
 def checkpoint_path(run_dir: str | os.PathLike[str]) -> Path:
@@ -58,6 +62,8 @@ def write_checkpoint(
         "next_frame": next_frame,
     }
     arrays = {name: sim_checkpoint[name] for name in _ARRAYS}
+    # the solver's carried arrays (APIC's affine matrices) as solver_<name>
+    arrays.update({_SOLVER + k: v for k, v in sim_checkpoint.get("solver", {}).items()})
     with atomic_path(path) as tmp, open(tmp, "wb") as f:
         # time travels in the JSON as repr-exact text and as a float64 for numpy readers
         np.savez(f, meta=np.array(json.dumps(meta)), time=np.float64(meta["time"]), **arrays)
@@ -78,6 +84,9 @@ def read_checkpoint(run_dir: str | os.PathLike[str]) -> dict[str, Any]:
         with np.load(path, allow_pickle=False) as data:
             meta = json.loads(str(data["meta"]))
             arrays = {name: data[name] for name in _ARRAYS}
+            carried = {
+                k[len(_SOLVER) :]: data[k] for k in data.files if k.startswith(_SOLVER)
+            }
     except (OSError, KeyError, ValueError, RecursionError) as exc:
         raise ValueError(f"{str(path)!r} is not a readable checkpoint: {exc}") from None
     if not isinstance(meta, dict) or meta.get("format") != _FORMAT:
@@ -88,7 +97,7 @@ def read_checkpoint(run_dir: str | os.PathLike[str]) -> dict[str, Any]:
     for key, ok in _META_CHECKS.items():
         if not ok(meta.get(key)):
             raise ValueError(f"{str(path)!r} is not a readable checkpoint: bad or no {key!r}")
-    return {**meta, **arrays}
+    return {**meta, **arrays, "solver": carried}
 
 
 def _whole(x: Any, low: int) -> bool:

@@ -48,26 +48,24 @@ def _check_h_over_spacing(where: str, h: float, s: float, margin: float = 1.0) -
 
 
 def _check_geometry(scene: Scene, params: dict[str, Any]) -> None:
-    """Obstacles and periodic axes need a solver that runs them (``geometry``: the accurate
-    solver, with its boundary particles)."""
-    wants = []
-    if scene.obstacles:
-        wants.append("obstacles")
-    if any(scene.periodic):
-        wants.append("periodic axes")
-    if not wants:
-        return
-    what = " and ".join(wants)
-    if not solver_class(params["solver"]).geometry:
-        able = " or ".join(repr(name) for name, cls in SOLVERS.items() if cls.geometry)
+    """Obstacles and periodic axes need a solver that runs them (its class's ``obstacles``
+    and ``periodic``); obstacles run as boundary particles need boundary = 'particles'."""
+    cls = solver_class(params["solver"])
+    name = params["solver"]
+    if scene.obstacles and not cls.obstacles:
+        able = " or ".join(repr(n) for n, c in SOLVERS.items() if c.obstacles)
         raise SceneError(
-            f"scene {scene.name!r} has {what}: they need solver = {able} (boundary "
-            f"particles), not {params['solver']!r}"
+            f"scene {scene.name!r} has obstacles: they need solver = {able}, not {name!r}"
         )
-    if scene.obstacles and not uses_boundary_particles(params):
+    if any(scene.periodic) and not cls.periodic:
+        able = " or ".join(repr(n) for n, c in SOLVERS.items() if c.periodic)
         raise SceneError(
-            f"scene {scene.name!r} has obstacles: they need boundary = 'particles', not "
-            f"{params['boundary']!r}"
+            f"scene {scene.name!r} has periodic axes: they need solver = {able}, not {name!r}"
+        )
+    if scene.obstacles and cls.obstacles == "particles" and not uses_boundary_particles(params):
+        raise SceneError(
+            f"scene {scene.name!r} has obstacles: solver {name!r} runs them as boundary "
+            f"particles, which need boundary = 'particles', not {params['boundary']!r}"
         )
 
 

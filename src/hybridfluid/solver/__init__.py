@@ -13,6 +13,7 @@ from __future__ import annotations
 from ..params import add_choice
 from .accurate import Accurate, accurate_step_limits
 from .base import Geometry, Solver, SolverDefaults
+from .flip import FLIP
 from .pbf import PBF
 from .timestep import (
     PBFLimits,
@@ -26,6 +27,7 @@ from .wcsph import WCSPH
 
 __all__ = [
     "Accurate",
+    "FLIP",
     "Geometry",
     "PBF",
     "PBFLimits",
@@ -65,3 +67,4 @@ def solver_class(name: str) -> type[Solver]:
 register(WCSPH)
 register(PBF)
 register(Accurate)
+register(FLIP)

@@ -27,8 +27,9 @@ __all__ = ["Geometry", "Solver", "stages"]
 
 class Geometry:
     """What a solver may need of the scene beyond the parameters: boundary particles (M, 3),
-    obstacles (from the scene) and periodic axes (only a solver with
-    :attr:`Solver.geometry` reads them; the others have only the box's walls)."""
+    obstacles (from the scene) and periodic axes (only a solver whose
+    :attr:`Solver.obstacles` and :attr:`Solver.periodic` say so reads them; the others have
+    only the box's walls)."""
 
     def __init__(
         self,
@@ -60,11 +61,19 @@ class Solver(Protocol):
     names it ('poly6', 'wendland'): the scenes check the lattice's density with it."""
     h_over_spacing: ClassVar[float]
     """The smoothing length a scene gets when it gives none, in particle spacings."""
-    geometry: ClassVar[bool]
-    """Whether it runs obstacles and periodic axes (with boundary particles)."""
+    obstacles: ClassVar[str]
+    """How it runs a scene's obstacles: '' (it does not: such scenes are refused),
+    'particles' (as boundary particles: the scene must have boundary = 'particles') or
+    'cells' (as solid cells of its grid)."""
+    periodic: ClassVar[bool]
+    """Whether it runs periodic axes."""
     guarded: int | None
     """Particle-steps in which a guard put a particle back since the start (None: the
     solver has no such count)."""
+    pressure_solve: Any
+    """What its pressure solves did since the start (a record with the last solve's
+    iterations and residual and the count that did not converge), or None for a solver
+    without a linear solve."""
 
     def substep(self, params: FluidParams, at: Substep) -> SubstepResult:
         """One substep between the backend's begin and finish (``at``: the box, the top
@@ -73,6 +82,20 @@ class Solver(Protocol):
     def check_params(self, params: FluidParams) -> None:
         """Refuse (ParamError) parameters this instance cannot run, before a live change
         takes effect."""
+
+    def end_step(self, kept: bool) -> None:
+        """After the substeps of one call: ``kept`` when the backend wrote them back into
+        the state, False when it dropped them (a blow-up): per-particle state of the solver's
+        own must follow the same choice."""
+
+    def carried(self) -> dict[str, np.ndarray]:
+        """The per-particle arrays it carries between calls besides positions and
+        velocities (APIC's affine matrices), in particle order, by name: a checkpoint saves
+        them. Empty for a solver that carries none."""
+
+    def carry(self, arrays: dict[str, np.ndarray]) -> None:
+        """Take back :meth:`carried`'s arrays (a restored checkpoint; names it lacks keep
+        their reset value)."""
 
     def likely_cause(
         self, params: FluidParams, dt: float, limits: StepLimits | PBFLimits, recent: list[str]
@@ -107,11 +130,23 @@ class SolverDefaults:
     backends: ClassVar[tuple[str, ...]] = ("numba", "warp")
     density_kernel: ClassVar[str] = "poly6"
     h_over_spacing: ClassVar[float] = 2.0
-    geometry: ClassVar[bool] = False
+    obstacles: ClassVar[str] = ""
+    periodic: ClassVar[bool] = False
     guarded: int | None = None
+    pressure_solve: Any = None
 
     def check_params(self, params: FluidParams) -> None:
         """Nothing to refuse beyond :meth:`check_scene`."""
+
+    def end_step(self, kept: bool) -> None:
+        """Nothing of its own to keep or drop."""
+
+    def carried(self) -> dict[str, np.ndarray]:
+        """Nothing carried besides positions and velocities."""
+        return {}
+
+    def carry(self, arrays: dict[str, np.ndarray]) -> None:
+        """Nothing to take back."""
 
     @classmethod
     def check_scene(cls, params: FluidParams, spacing: float, v_fall: float) -> None:

@@ -92,7 +92,8 @@ class Accurate(SolverDefaults):
     backends = ("numba",)
     density_kernel = "wendland"
     h_over_spacing = 3.0
-    geometry = True
+    obstacles = "particles"
+    periodic = True
 
     def __init__(self, backend, params: FluidParams | None = None, geometry=None) -> None:
         self.geometry = geometry or Geometry(np.zeros((0, 3)))

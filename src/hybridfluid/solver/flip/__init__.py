@@ -29,5 +29,6 @@ solver class and its registration, the Warp kernels, the validation cases.
 from __future__ import annotations
 
 from .mac import PAD, MacGrid, mac_grid
+from .solver import FLIP, FlipLimits, PressureSolves, flip_step_limits
 
-__all__ = ["PAD", "MacGrid", "mac_grid"]
+__all__ = ["FLIP", "FlipLimits", "PAD", "MacGrid", "PressureSolves", "flip_step_limits", "mac_grid"]

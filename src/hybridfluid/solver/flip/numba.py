@@ -238,3 +238,73 @@ def p2g_all(pos, vel, aff, mass, g: MacGrid, u0, u1, u2, m0, m1, m2):
     ms = (m0, m1, m2)
     for axis in prange(3):
         p2g_scatter(axis, pos, vel[axis], aff[axis], mass, g, us[axis], ms[axis])
+
+
+class Stages:
+    """The FLIP/APIC substep over the Numba backend's sorted buffers: the particles of the
+    current buffers (the state at a call's first substep) are sorted by MAC cell, moved by
+    one :class:`~hybridfluid.solver.flip.step.Pipeline` run in float64, and written into
+    the other buffer set in the state's dtype, which becomes current. ``ids`` are the
+    particle ids of the current buffers' rows."""
+
+    def __init__(self, backend, geometry) -> None:
+        # step.py imports this module's kernels: its Pipeline is imported when used
+        from .step import Pipeline
+
+        self._pipeline = Pipeline
+        self.backend = backend
+        self.geometry = geometry
+        self.pipe = None
+        self.ids = np.zeros(0, dtype=np.int64)
+
+    def substep(self, params, g: MacGrid, dt: float, affine: np.ndarray, spacing: float):
+        """Advance the current particles by ``dt`` on grid ``g`` (``affine``: their APIC
+        matrices in the current buffers' order); returns (the new affine matrices in the
+        new order, the pressure solve's report). Fills the backend's ``p`` (Pa, from the
+        grid) and ``rho`` in the new order."""
+        from .step import extrapolation_layers
+
+        b = self.backend
+        if self.pipe is None or self.pipe.g != g:
+            self.pipe = self._pipeline(g)
+        src, dst = b.sort_source()
+        pos = src.pos.astype(np.float64)
+        order = self.pipe.order(pos)
+        xs = np.ascontiguousarray(pos[:, order])
+        vs = np.ascontiguousarray(src.vel[:, order], dtype=np.float64)
+        apic = params.flip_transfer == "apic"
+        # FLIP's particles carry no affine matrix
+        aff = np.ascontiguousarray(affine[:, :, order]) if apic else np.zeros((3, 3, len(order)))
+        rho0 = params.rest_density
+        out = self.pipe.run(
+            xs,
+            vs,
+            aff,
+            rho0 * spacing**3,
+            dt,
+            params.gravity,
+            apic=apic,
+            blend=params.flip_blend,
+            tol=params.flip_tolerance,
+            max_iter=params.flip_max_iterations,
+            layers=extrapolation_layers(params.flip_cfl),
+        )
+        dst.pos[...] = xs
+        dst.vel[...] = out.vel
+        dst.ids[...] = src.ids[order]
+        b.set_current(dst)
+        self.ids = dst.ids.copy()
+        cell = _cells_of(xs, g)
+        b.p[...] = (rho0 / dt) * out.q.reshape(-1)[cell]
+        b.rho[...] = rho0
+        return out.aff, out.report
+
+
+def _cells_of(pos, g: MacGrid) -> np.ndarray:
+    """The flat (x-major, C order) index of each particle's cell."""
+    idx = []
+    for a, (lo, h, n) in enumerate(
+        ((g.lo_x, g.hx, g.nx), (g.lo_y, g.hy, g.ny), (g.lo_z, g.hz, g.nz))
+    ):
+        idx.append(np.clip(np.floor((pos[a] - lo) / h).astype(np.int64), 0, n - 1))
+    return (idx[0] * g.ny + idx[1]) * g.nz + idx[2]
