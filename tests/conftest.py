@@ -41,7 +41,7 @@ def warm_kernels() -> None:
     minutes on 2 cores (measured: 2m05s for PBF, 1m06s more for WCSPH), longer than the
     tests' waits, which are for the command or the page, not the compiler. A subprocess
     then loads them from the cache."""
-    for solver in ("pbf", "wcsph", "accurate"):
+    for solver in ("pbf", "wcsph", "accurate", "flip"):
         sim = hf.Simulation(hf.load_scene("dam_break", particles=500, solver=solver))
         sim.push([0.15, 0.79, 0.2], [0.0, -1.0, 0.0], [1.0, 0.0, 0.0], 0.05)
         sim.step(2)

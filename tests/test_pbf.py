@@ -63,8 +63,8 @@ def speeds(sim: hf.Simulation) -> np.ndarray:
 
 
 def test_solver_registry_and_param_declarations():
-    assert set(SOLVERS) == {"wcsph", "pbf", "accurate"} and SOLVERS["pbf"] is PBF
-    assert PARAM_SPECS["solver"].choices == ("wcsph", "pbf", "accurate")
+    assert set(SOLVERS) == {"wcsph", "pbf", "accurate", "flip"} and SOLVERS["pbf"] is PBF
+    assert PARAM_SPECS["solver"].choices == ("wcsph", "pbf", "accurate", "flip")
     pbf_names = {
         "pbf_iterations",
         "pbf_relaxation",
@@ -82,9 +82,15 @@ def test_solver_registry_and_param_declarations():
         assert PARAM_SPECS[name].read_by("accurate") and not PARAM_SPECS[name].read_by("pbf")
     for name in ("boundary", "viscosity_model", "artificial_alpha"):
         assert PARAM_SPECS[name].solver == "accurate", name
-    for name in ("rest_density", "smoothing_length", "gravity", "time_step", "cfl_number"):
+    for name in ("rest_density", "gravity", "time_step"):
         assert PARAM_SPECS[name].solver == "", name
         assert all(PARAM_SPECS[name].read_by(s) for s in SOLVERS)
+    for name in ("smoothing_length", "cfl_number"):  # the SPH solvers', not FLIP's
+        assert PARAM_SPECS[name].solver == "wcsph,pbf,accurate", name
+    flip_names = {n for n, s in PARAM_SPECS.items() if s.solver == "flip"}
+    assert flip_names == {n for n in PARAM_SPECS if n.startswith("flip_")}
+    assert all(PARAM_SPECS[n].group == "flip" for n in flip_names)
+    assert [n for n in flip_names if not PARAM_SPECS[n].live] == ["flip_cell"]
     for spec in PARAM_SPECS.values():
         assert spec.solver == "" or set(spec.solver.split(",")) <= set(SOLVERS), spec.name
     assert {d["name"]: d["solver"] for d in spec_dicts()}["scorr_k"] == "pbf"

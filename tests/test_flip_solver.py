@@ -1,0 +1,193 @@
+"""The FLIP/APIC solver as users meet it (``solver = "flip"`` in a scene, through
+:class:`hybridfluid.Simulation`): physics against closed forms, the determinism contract
+(run to run, thread count, batching, checkpoints), the carried affine matrices, bad
+parameters refused by name."""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+import pytest
+
+import hybridfluid as hf
+from hybridfluid.params import ParamError
+from hybridfluid.scenes import scene_from_dict
+
+
+def flip_scene(particles=4000, *, hi=(0.4, 0.4, 0.2), fill_lo=(0, 0, 0), fill_hi=None, **params):
+    data = {
+        "name": "flip_box",
+        "particles": particles,
+        "domain": {"hi": list(hi)},
+        "fluid": [{"shape": "box", "lo": list(fill_lo), "hi": list(fill_hi or hi)}],
+        "params": {"solver": "flip", "time_step": 1 / 240, **params},
+    }
+    return scene_from_dict(data)
+
+
+# --- physics ---------------------------------------------------------------------------------
+
+
+def test_a_blob_in_free_fall_falls_as_the_closed_form_says():
+    # a cube of fluid far from the walls: the projection leaves a uniform velocity alone,
+    # so after n steps v = n g dt (f32 state: to its rounding)
+    scene = flip_scene(
+        1000, hi=(1.0, 1.0, 1.0), fill_lo=(0.4, 0.6, 0.4), fill_hi=(0.6, 0.8, 0.6), precision="f64"
+    )
+    sim = hf.Simulation(scene)
+    dt = sim.params.time_step
+    sim.step(20)
+    n = sim.steps
+    assert sim.time == pytest.approx(n * dt)
+    v = sim.state.v
+    np.testing.assert_allclose(v[:, 1], -9.81 * sim.time, rtol=1e-9)
+    np.testing.assert_allclose(v[:, [0, 2]], 0.0, atol=1e-9)
+    assert sim.pressure_solve.unconverged == 0
+
+
+def test_a_resting_pool_stays_at_rest_and_carries_hydrostatic_pressure():
+    # a pool filling the bottom 40 % of the box: at rest, p at depth d = rho g d (from the
+    # grid, interpolated to the particles)
+    sim = hf.Simulation(flip_scene(8000, fill_hi=(0.4, 0.16, 0.2)))
+    sim.step(60)
+    st = sim.read_state()
+    rms = float(np.sqrt((st.vel.astype(np.float64) ** 2).sum(axis=0).mean()))
+    print(f"resting pool, {sim.n} particles, 60 steps: velocity RMS {1e3 * rms:.3g} mm/s")
+    assert rms < 1e-3
+    y = st.x[:, 1].astype(np.float64)
+    rho, g = sim.params.rest_density, 9.81
+    surface = 0.16
+    deep = y < 0.08
+    err = np.abs(st.p[deep] - rho * g * (surface - y[deep])) / (rho * g * surface)
+    print(f"hydrostatic pressure, deep half: largest error {100 * err.max():.2f} % of rho g H")
+    assert err.max() < 0.1
+
+
+def test_the_dam_break_stays_in_the_box_and_its_solves_converge():
+    scene = hf.load_scene("dam_break", particles=3000, solver="flip")
+    sim = hf.Simulation(scene)
+    sim.advance_to(0.5)
+    x = sim.read_state().x
+    lo, hi = sim.domain
+    assert np.all(x >= lo) and np.all(x <= hi)
+    assert sim.pressure_solve.solves == sim.steps and sim.pressure_solve.unconverged == 0
+    # the front has left the column (0.3 m wide at the start)
+    assert x[:, 0].max() > 0.8
+
+
+def test_a_pointer_push_moves_the_fluid():
+    sim = hf.Simulation(flip_scene(4000, fill_hi=(0.4, 0.16, 0.2)))
+    sim.step(2)
+    assert sim.push([0.2, 0.3, 0.1], [0.0, -1.0, 0.0], [1.0, 0.0, 0.0], 0.05)
+    sim.step(1)
+    assert sim.read_state().vel[0].max() > 0.3
+
+
+# --- determinism -----------------------------------------------------------------------------
+
+
+def _run(scene, calls, threads=None):
+    before = numba.get_num_threads()
+    try:
+        if threads is not None:
+            numba.set_num_threads(threads)
+        sim = hf.Simulation(scene)
+        for n in calls:
+            sim.step(n)
+        st = sim.read_state()
+        return st.pos.copy(), st.vel.copy(), st.p.copy(), sim.checkpoint()["solver"]["affine"]
+    finally:
+        numba.set_num_threads(before)
+
+
+def _same(a, b):
+    for x, y in zip(a, b, strict=True):
+        assert x.tobytes() == y.tobytes()
+
+
+@pytest.mark.parametrize("transfer", ["apic", "flip"])
+def test_runs_are_the_same_bit_for_bit_for_any_thread_count_and_batching(transfer):
+    scene = hf.load_scene("dam_break", particles=2000, solver="flip", flip_transfer=transfer)
+    ref = _run(scene, [12])
+    _same(ref, _run(scene, [12]))
+    _same(ref, _run(scene, [12], threads=1))
+    _same(ref, _run(scene, [5, 7]))
+    if transfer == "apic":
+        assert np.abs(ref[3]).max() > 0  # the affine matrices are carried
+    else:
+        assert np.abs(ref[3]).max() == 0  # FLIP's particles carry none
+
+
+def test_a_restored_checkpoint_continues_bit_for_bit_affine_matrices_included():
+    scene = hf.load_scene("dam_break", particles=2000, solver="flip")
+    a = hf.Simulation(scene)
+    a.step(6)
+    cp = a.checkpoint()
+    assert cp["solver"]["affine"].shape == (3, 3, a.n)
+    a.step(6)
+    b = hf.Simulation(scene)
+    b.restore(cp)
+    b.step(6)
+    assert a.read_state().pos.tobytes() == b.read_state().pos.tobytes()
+    # without the affine matrices the run differs: they are state
+    c = hf.Simulation(scene)
+    c.restore({**cp, "solver": {}})
+    c.step(6)
+    assert a.read_state().pos.tobytes() != c.read_state().pos.tobytes()
+
+
+def test_a_dropped_call_drops_its_affine_matrices_too():
+    sim = hf.Simulation(hf.load_scene("dam_break", particles=1000, solver="flip"))
+    sim.step(3)
+    kept = sim.checkpoint()["solver"]["affine"].copy()
+    solver = sim._solver
+    solver.substep(sim.params, hf.solver.Substep(*sim.domain, 1.0, math.inf, sim.spacing))
+    solver.end_step(False)
+    assert solver.carried()["affine"].tobytes() == kept.tobytes()
+
+
+# --- parameters ------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "message"),
+    [
+        ("flip_blend", 1.5, "flip_blend"),
+        ("flip_transfer", "pic", "flip_transfer"),
+        ("flip_tolerance", 0.0, "flip_tolerance"),
+        ("flip_cfl", 5.0, "flip_cfl"),
+        ("flip_max_iterations", 0, "flip_max_iterations"),
+    ],
+)
+def test_bad_flip_parameters_are_refused_by_name(key, value, message):
+    sim = hf.Simulation(flip_scene(500))
+    with pytest.raises(ParamError, match=message):
+        sim.set_params(**{key: value})
+    with pytest.raises(hf.SceneError, match=message):
+        hf.load_scene("dam_break", solver="flip", **{key: value})
+
+
+def test_the_cell_size_is_fixed_at_the_reset_and_the_live_ones_take_effect():
+    sim = hf.Simulation(flip_scene(500))
+    with pytest.raises(ParamError, match="flip_cell cannot change while the simulation runs"):
+        sim.set_params(flip_cell=3.0)
+    sim.set_params(flip_transfer="flip", flip_blend=0.5, flip_cfl=0.5, flip_tolerance=1e-5)
+    sim.step(2)
+    assert sim.params.flip_transfer == "flip" and sim.last_limits.dt <= 1 / 240
+
+
+def test_flip_on_warp_is_refused_by_name():
+    pytest.importorskip("warp", reason="warp-lang is not installed")
+    with pytest.raises(ParamError, match="solver 'flip' runs on the numba backend"):
+        hf.Simulation(flip_scene(500), backend="warp")
+
+
+def test_a_solve_that_runs_out_of_iterations_is_counted():
+    sim = hf.Simulation(hf.load_scene("dam_break", particles=2000, solver="flip"))
+    sim.set_params(flip_max_iterations=2, flip_tolerance=1e-8)
+    sim.step(3)
+    ps = sim.pressure_solve
+    assert ps.solves == 3 and ps.unconverged == 3 and not ps.last.converged
+    assert ps.last.iterations == 2 and ps.last.residual > 1e-8
