@@ -1,6 +1,8 @@
 """The FLIP/APIC pressure projection (issue 14, in progress): the MIC(0)-PCG solve against
-a direct sparse solve of the same system, the divergence left below the tolerance, and a
-resting pool under gravity held by a hydrostatic pressure."""
+a direct sparse solve of the same system, the divergence left below the tolerance, a
+resting pool under gravity held by a hydrostatic pressure, the ghost-fluid free surface
+(its extra diagonal against a brute force, the solve against a direct one, a pool whose
+surface lies between cell centres held by the exact hydrostatic pressure)."""
 
 from __future__ import annotations
 
@@ -14,9 +16,13 @@ from hybridfluid.solver.flip.projection import (
     AIR,
     FLUID,
     SOLID,
+    THETA_MIN,
     divergence,
+    ghost_fluid_diagonal,
     mark_cells,
+    mic0_factor,
     project,
+    solve_poisson,
 )
 
 
@@ -32,8 +38,9 @@ def _blob(g):
     return np.where(sphere | (c[1] < 0.2), FLUID, AIR).astype(np.int8)
 
 
-def _matrix(cells, g):
-    """The module's system, assembled independently as a SciPy sparse matrix."""
+def _matrix(cells, g, extra=None):
+    """The module's system, assembled independently as a SciPy sparse matrix (plus the
+    ghost fluid's ``extra`` diagonal)."""
     fluid = np.argwhere(cells == FLUID)
     index = {tuple(c): n for n, c in enumerate(fluid)}
     rows, cols, vals = [], [], []
@@ -54,7 +61,7 @@ def _matrix(cells, g):
                     vals.append(-inv[a])
         rows.append(n)
         cols.append(n)
-        vals.append(diag)
+        vals.append(diag + (0.0 if extra is None else extra[tuple(c)]))
     return sp.csr_matrix((vals, (rows, cols)), shape=(len(fluid),) * 2), fluid
 
 
@@ -132,10 +139,10 @@ def test_mic0_keeps_the_iterations_low_as_the_grid_refines(rng, cell):
     assert report.converged and report.iterations < 4 * fluid ** (1 / 3) + 20
 
 
-def _factor(precon, cells, g):
+def _factor(precon, cells, g, extra=None):
     """L = F E^-1 + E (Bridson 2015, 5.3) as a dense matrix over the fluid cells, in the
     factor's x-fastest order: F the strict lower triangle of A, E = diag(1 / precon)."""
-    a, fluid = _matrix(cells, g)
+    a, fluid = _matrix(cells, g, extra)
     order = np.lexsort((fluid[:, 0], fluid[:, 1], fluid[:, 2]))  # k, then j, then i
     a = a.toarray()[np.ix_(order, order)]
     e = 1.0 / precon[tuple(fluid[order].T)]
@@ -146,8 +153,6 @@ def _factor(precon, cells, g):
 def test_the_incomplete_cholesky_factor_matches_the_matrix_on_its_pattern():
     # tau = 0 is IC(0): L L^T equals A wherever A is nonzero; tau = 1 (full MIC) keeps A's
     # row sums instead (sigma 0: no safeguard)
-    from hybridfluid.solver.flip.projection import mic0_factor
-
     g = mac_grid([0.0, 0.0, 0.0], [0.3, 0.25, 0.2], 0.05)
     cells = _blob(g)
     lo, a = _factor(mic0_factor(cells, g, tau=0.0, sigma=0.0), cells, g)
@@ -157,3 +162,156 @@ def test_the_incomplete_cholesky_factor_matches_the_matrix_on_its_pattern():
     assert np.abs(m[~pattern]).max() > 0  # the dropped fill-in is really dropped
     lo, a = _factor(mic0_factor(cells, g, tau=1.0, sigma=0.0), cells, g)
     np.testing.assert_allclose((lo @ lo.T).sum(axis=1), a.sum(axis=1), rtol=1e-10, atol=1e-8)
+
+
+def test_the_incomplete_cholesky_factor_takes_the_ghost_fluids_full_diagonal(rng):
+    # with an extra diagonal (the ghost fluid's), IC(0) matches A + diag(extra) on its
+    # pattern: the diagonal the factor used is the full one
+    g = mac_grid([0.0, 0.0, 0.0], [0.3, 0.25, 0.2], 0.05)
+    cells = _blob(g)
+    extra = np.where(cells == FLUID, rng.uniform(0.0, 3000.0, cells.shape), 0.0)
+    precon = mic0_factor(cells, g, tau=0.0, sigma=0.0, extra_diag=extra)
+    lo, a = _factor(precon, cells, g, extra)
+    pattern = a != 0
+    np.testing.assert_allclose((lo @ lo.T)[pattern], a[pattern], rtol=1e-12)
+    lo0, _ = _factor(mic0_factor(cells, g, tau=0.0, sigma=0.0), cells, g)
+    assert np.abs(np.diag(lo) - np.diag(lo0)).max() > 1.0  # the extra term changed it
+
+
+def _ghost_fluid_brute(cells, g, phi):
+    """The ghost fluid's extra diagonal by NumPy, from the definition."""
+    extra = np.zeros(cells.shape)
+    inv = (1 / g.hx**2, 1 / g.hy**2, 1 / g.hz**2)
+    dims = (g.nx, g.ny, g.nz)
+    for c in np.argwhere(cells == FLUID):
+        for a in range(3):
+            for step in (-1, 1):
+                nb = c.copy()
+                nb[a] += step
+                if not 0 <= nb[a] < dims[a] or cells[tuple(nb)] != AIR:
+                    continue
+                pc, pa = phi[tuple(c)], phi[tuple(nb)]
+                if pc >= 0:
+                    theta = THETA_MIN
+                elif pa <= 0:
+                    theta = 1.0
+                else:
+                    theta = max(pc / (pc - pa), THETA_MIN)
+                extra[tuple(c)] += (1 / theta - 1) * inv[a]
+    return extra
+
+
+def _sphere_phi(g, centre, radius):
+    idx = np.stack(np.meshgrid(np.arange(g.nx), np.arange(g.ny), np.arange(g.nz), indexing="ij"))
+    h = np.array([g.hx, g.hy, g.hz])[:, None, None, None]
+    x = (idx + 0.5) * h
+    c = np.asarray(centre, dtype=np.float64)[:, None, None, None]
+    return np.sqrt(((x - c) ** 2).sum(axis=0)) - radius
+
+
+def test_the_ghost_fluid_diagonal_matches_a_brute_force():
+    g = mac_grid([0.0, 0.0, 0.0], [0.5, 0.4, 0.3], 0.025)
+    phi = _sphere_phi(g, [0.26, 0.19, 0.14], 0.11)
+    cells = np.where(phi < 0.0, FLUID, AIR).astype(np.int8)
+    cells[0, :, :] = SOLID  # a solid slab: its faces are not air faces
+    cells[cells.shape[0] // 2, 0, 0] = FLUID  # a fluid cell with phi > 0: theta = THETA_MIN
+    extra = np.zeros(cells.shape)
+    ghost_fluid_diagonal(cells, g, phi, extra)
+    ref = _ghost_fluid_brute(cells, g, phi)
+    np.testing.assert_allclose(extra, ref, rtol=1e-13, atol=0.0)
+    assert np.all(extra >= 0.0) and np.all(extra[cells != FLUID] == 0.0)
+    assert (extra > 0).sum() > 50  # the sphere's surface cells
+    # the lone fluid cell outside the level set: theta = THETA_MIN on its four air faces
+    # (the other two are the box's walls)
+    lone = extra[cells.shape[0] // 2, 0, 0]
+    expected = (1 / THETA_MIN - 1) * (2 / g.hx**2 + 1 / g.hy**2 + 1 / g.hz**2)
+    assert lone == pytest.approx(expected, rel=1e-12)
+
+
+def test_the_ghost_fluid_solve_matches_a_direct_solve_stays_spd_and_leaves_no_divergence(rng):
+    g = mac_grid([0.0, 0.0, 0.0], [0.3, 0.25, 0.2], 0.025)
+    phi = _sphere_phi(g, [0.15, 0.12, 0.1], 0.085)
+    cells = np.where(phi < 0.0, FLUID, AIR).astype(np.int8)
+    u, v, w = _random_velocities(g, rng)
+    u[PAD, :, :] = u[PAD + g.nx, :, :] = 0.0
+    v[:, PAD, :] = v[:, PAD + g.ny, :] = 0.0
+    w[:, :, PAD] = w[:, :, PAD + g.nz] = 0.0
+    div0 = np.zeros((g.nx, g.ny, g.nz))
+    divergence(u, v, w, g, div0)
+    extra = np.zeros(cells.shape)
+    ghost_fluid_diagonal(cells, g, phi, extra)
+    a, fluid = _matrix(cells, g, extra)
+    dense = a.toarray()
+    np.testing.assert_allclose(dense, dense.T, rtol=0, atol=0)
+    eig = np.linalg.eigvalsh(dense)
+    assert eig.min() > 0.0  # SPD with the extra diagonal
+    q, report = project(cells, g, u, v, w, tol=1e-9, max_iter=500, phi=phi)
+    print(
+        f"ghost fluid, {len(fluid)} fluid cells: {report.iterations} iterations, "
+        f"eigenvalues {eig.min():.3g} .. {eig.max():.3g} 1/m^2"
+    )
+    assert report.converged and report.residual <= 1e-9
+    q_ref = spla.spsolve(a.tocsc(), -div0[tuple(fluid.T)])
+    np.testing.assert_allclose(q[tuple(fluid.T)], q_ref, rtol=1e-6, atol=1e-9 * np.abs(q_ref).max())
+    div = np.zeros_like(div0)
+    divergence(u, v, w, g, div)
+    assert np.abs(div[cells == FLUID]).max() <= 1e-9
+    assert np.abs(div0[cells == FLUID]).max() > 10.0
+
+
+def _pool(g, depth, dt, grav, phi):
+    """A pool of the given depth (m), at rest after gravity's dt g: the projection with the
+    level set ``phi`` (None: the surface on the first air cell's centre). Returns (q in the
+    pool's column, the largest |v| on the pool's faces, the report)."""
+    y = (np.arange(g.ny) + 0.5) * g.hy
+    cells = np.broadcast_to(np.where(y < depth, FLUID, AIR)[None, :, None], (g.nx, g.ny, g.nz))
+    cells = np.ascontiguousarray(cells, dtype=np.int8)
+    u = np.zeros(g.face_shape(0))
+    w = np.zeros(g.face_shape(2))
+    v = np.full(g.face_shape(1), -dt * grav)
+    q, report = project(cells, g, u, v, w, tol=1e-10, max_iter=500, phi=phi)
+    n = int((y < depth).sum())
+    v_pool = v[PAD : PAD + g.nx, PAD : PAD + n + 1, PAD : PAD + g.nz]  # the surface face too
+    return q[:, :n, :], np.abs(v_pool).max(), report
+
+
+@pytest.mark.parametrize("fraction", [0.05, 0.3, 0.7, 0.95])
+def test_a_pool_with_its_surface_between_cell_centres_gets_the_exact_hydrostatic_pressure(
+    fraction,
+):
+    # the surface at y = H, a fraction of the way through a cell: the ghost fluid puts q = 0
+    # at the level set's zero, so q = dt g (H - y) exactly (the hydrostatic pressure is
+    # linear); without it the surface sits on the first air cell's centre, off by up to a
+    # cell. phi = y - H, the fluid cells those with phi < 0.
+    g = mac_grid([0.0, 0.0, 0.0], [0.3, 0.4, 0.2], 0.02)
+    dt, grav = 1e-2, 9.81
+    depth = (10 + fraction) * g.hy
+    y = (np.arange(g.ny) + 0.5) * g.hy
+    phi = np.ascontiguousarray(np.broadcast_to((y - depth)[None, :, None], (g.nx, g.ny, g.nz)))
+    errors = {}
+    for name, level_set in (("ghost fluid", phi), ("air-cell surface", None)):
+        q, v_max, report = _pool(g, depth, dt, grav, level_set)
+        assert report.converged and v_max < 1e-8, (name, v_max)
+        expected = dt * grav * (depth - y[: q.shape[1]])
+        # the error as a shift of the surface, in cells
+        errors[name] = float(np.abs(q - expected[None, :, None]).max() / (dt * grav * g.hy))
+    print(
+        f"surface {fraction} into a cell: hydrostatic error {errors['ghost fluid']:.2g} cells "
+        f"(ghost fluid) against {errors['air-cell surface']:.2g} (surface on the air cell)"
+    )
+    assert errors["ghost fluid"] < 1e-8
+    # without it: the first air cell's centre is 1/2 - f (f < 1/2) or 3/2 - f above H
+    off = 0.5 - fraction if fraction < 0.5 else 1.5 - fraction
+    assert errors["air-cell surface"] == pytest.approx(off, rel=1e-8)
+
+
+@pytest.mark.parametrize("bad", [-1.0, np.nan, np.inf])
+def test_an_extra_diagonal_that_would_break_the_spd_matrix_is_refused(bad):
+    g = mac_grid([0.0, 0.0, 0.0], [0.2, 0.2, 0.2], 0.05)
+    cells = np.full((g.nx, g.ny, g.nz), FLUID, dtype=np.int8)
+    extra = np.zeros(cells.shape)
+    extra[1, 2, 3] = bad
+    with pytest.raises(ValueError, match="extra_diag"):
+        solve_poisson(cells, g, np.ones(cells.shape), tol=1e-8, max_iter=10, extra_diag=extra)
+    with pytest.raises(ValueError, match="shape"):
+        solve_poisson(cells, g, np.ones(cells.shape), tol=1e-8, max_iter=10, extra_diag=extra[1:])
