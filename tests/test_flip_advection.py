@@ -1,7 +1,8 @@
 """The FLIP/APIC solver's extrapolation, ghost nodes and advection (issue 14, in progress):
 sampling reproduces linear fields, RK2 moves exactly through a uniform field and to second
 order through a rotation, extrapolation fills just its layers and keeps a constant field,
-no particle leaves the box."""
+no particle leaves the box, obstacles: the tangential flow continued into them, no normal
+flow through their faces."""
 
 from __future__ import annotations
 
@@ -15,8 +16,9 @@ from hybridfluid.solver.flip.advection import (
     fill_ghosts,
     known_faces,
     sample,
+    zero_solid_faces,
 )
-from hybridfluid.solver.flip.projection import AIR, FLUID
+from hybridfluid.solver.flip.projection import AIR, FLUID, SOLID
 
 G = mac_grid([0.0, 0.0, 0.0], [0.4, 0.3, 0.2], 0.02)
 
@@ -129,3 +131,40 @@ def test_extrapolation_is_independent_of_the_visiting_order(layers):
     b, kb = np.ascontiguousarray(u[::-1]), np.ascontiguousarray(known[::-1])
     extrapolate(b, kb, layers)
     np.testing.assert_array_equal(a, b[::-1])
+
+
+def test_extrapolation_continues_the_tangential_flow_into_an_obstacle_and_stops_the_normal():
+    # fluid over a solid floor (rows 0-3), air above row 8 with a solid block in it: the u
+    # faces inside the floor (between two solid cells, tangential to its top) take the
+    # fluid's 1.7 (free slip for the sampling next to it); the faces between a solid cell
+    # and a cell that is not end 0, the air-side ones (the block's) which the sweeps filled
+    cells = np.full((G.nx, G.ny, G.nz), AIR, dtype=np.int8)
+    cells[:, :4, :] = SOLID
+    cells[:, 4:8, :] = FLUID
+    cells[3:6, 9:11, 2:5] = SOLID
+    P = PAD
+    for axis, value in ((0, 1.7), (1, 0.5)):
+        known = np.zeros(G.face_shape(axis), dtype=np.int8)
+        known_faces(cells, axis, known)
+        u = np.where(known == 1, value, 0.0)
+        if axis == 1:
+            u[:, P + 4, :] = 0.0  # the floor's top faces: no flow (the projection's)
+        extrapolate(u, known, 3)
+        before = u.copy()
+        zero_solid_faces(cells, axis, u)
+        inner = u[P : P + G.nx + (axis == 0), P : P + G.ny + (axis == 1), P : P + G.nz]
+        if axis == 0:
+            b = before[P : P + G.nx + 1, P : P + G.ny, P : P + G.nz]
+            sides = np.zeros(inner.shape, dtype=bool)
+            sides[[3, 6], 9:11, 2:5] = True  # the block's x sides: stopped, filled before
+            assert np.all(inner[sides] == 0.0) and np.all(b[sides] == 1.7)
+            np.testing.assert_array_equal(inner[~sides], b[~sides])
+            np.testing.assert_allclose(inner[1:-1, 1:4, :], 1.7, rtol=1e-15)
+            assert np.all(inner[1:-1, 0, :] == 0.0)  # beyond three layers
+        else:
+            assert np.all(inner[:, 4, :] == 0.0)
+            block = inner[3:6, 9, 2:5], inner[3:6, 11, 2:5]  # the block's bottom and top
+            assert np.all(block[0] == 0.0) and np.all(block[1] == 0.0)
+            b = before[P : P + G.nx, P : P + G.ny + 1, P : P + G.nz]
+            assert np.all(b[3:6, 9, 2:5] == 0.5) and np.all(b[3:6, 11, 2:5] == 0.5)
+            np.testing.assert_array_equal(inner[3:6, 10, 2:5], b[3:6, 10, 2:5])  # inside

@@ -6,6 +6,15 @@ around the box, trilinear sampling of the MAC faces, and RK2 advection.
   fluid cell touches it; each sweep gives every unknown face with known neighbours (the six
   along the grid axes) their mean and marks it known, ``layers`` times. Sweeps are Jacobi
   (read one copy, write another): the result does not depend on the visiting order.
+- **Obstacles** (solid cells, :mod:`.solids`): a face between a fluid and a solid cell is
+  known (its normal velocity 0, from the projection) and extends into the air like any
+  other; the faces inside an obstacle (between two solid cells) are unknown, so they take
+  the fluid's velocity next to them: for a face tangential to the obstacle's surface that
+  is the fluid's tangential velocity continued into it (free slip for the trilinear
+  sampling of a particle in the cell next to the obstacle, which reads a face half a cell
+  inside). After the sweeps :func:`zero_solid_faces` puts the normal velocity back to 0 on
+  every face between a solid cell and one that is not (the air-side ones, which the sweeps
+  filled), so no sampled velocity points into an obstacle through its surface faces.
 - **Ghost nodes**: the :data:`~.mac.PAD` layers outside the box copy the nearest face
   inside (a zero gradient: free slip for the tangential components); the normal component
   on the walls stays 0.
@@ -20,9 +29,9 @@ import numpy as np
 from numba import njit, prange
 
 from .mac import PAD, MacGrid
-from .projection import FLUID
+from .projection import FLUID, SOLID
 
-__all__ = ["advect", "extrapolate", "fill_ghosts", "known_faces", "sample"]
+__all__ = ["advect", "extrapolate", "fill_ghosts", "known_faces", "sample", "zero_solid_faces"]
 
 CLAMP_MARGIN = 1e-6
 """The clamp keeps particles this fraction of a cell inside the walls."""
@@ -80,6 +89,25 @@ def extrapolate(u, known, layers):
                         new_k[i, j, k] = 1
         u[:] = new_u
         known[:] = new_k
+
+
+@njit(cache=True, nogil=True)
+def zero_solid_faces(cells, axis, u):
+    """Set ``u`` (component ``axis``, stored with its ghost nodes) to 0 on every face between
+    a solid cell and a cell that is not (the obstacles' surface faces: no flow into a
+    static obstacle); faces between two solid cells are left alone (see the module
+    docstring). To be called after :func:`extrapolate`, before :func:`fill_ghosts`."""
+    nx, ny, nz = cells.shape
+    di = 1 if axis == 0 else 0
+    dj = 1 if axis == 1 else 0
+    dk = 1 if axis == 2 else 0
+    for i in range(di, nx):
+        for j in range(dj, ny):
+            for k in range(dk, nz):
+                a = cells[i - di, j - dj, k - dk] == SOLID
+                b = cells[i, j, k] == SOLID
+                if a != b:
+                    u[PAD + i, PAD + j, PAD + k] = 0.0
 
 
 @njit(cache=True, nogil=True)
