@@ -191,3 +191,51 @@ def test_a_solve_that_runs_out_of_iterations_is_counted():
     ps = sim.pressure_solve
     assert ps.solves == 3 and ps.unconverged == 3 and not ps.last.converged
     assert ps.last.iterations == 2 and ps.last.residual > 1e-8
+
+
+# --- live switching --------------------------------------------------------------------------
+
+
+def test_switching_solvers_live_keeps_the_particles_and_their_momentum():
+    sim = hf.Simulation(hf.load_scene("dam_break", particles=2000))
+    assert sim.params.solver == "pbf"
+    sim.step(8)
+    for name in ("flip", "wcsph", "pbf", "flip"):
+        before = sim.checkpoint()
+        sim.set_params(solver=name)
+        after = sim.read_state()
+        # the switch itself moves nothing: the same positions and velocities, bit for bit
+        assert after.pos.tobytes() == before["pos"].tobytes()
+        assert after.vel.tobytes() == before["vel"].tobytes()
+        assert sim.params.solver == name and sim.time == before["time"]
+        sim.step(4)
+        x = sim.read_state().x
+        assert np.all(np.isfinite(x)) and np.all(x >= sim.domain[0]) and np.all(x <= sim.domain[1])
+    assert sim.pressure_solve is not None and sim.pressure_solve.solves == 4
+    # a reset goes back to the scene's solver
+    sim.reset()
+    assert sim.params.solver == "pbf" and sim.pressure_solve is None
+
+
+def test_a_switch_to_the_accurate_solver_is_refused_with_the_way_out():
+    sim = hf.Simulation(hf.load_scene("dam_break", particles=500))
+    with pytest.raises(ParamError, match="cannot switch live from 'pbf' to 'accurate'.*reset"):
+        sim.set_params(solver="accurate")
+    assert sim.params.solver == "pbf"
+    sim.step(1)
+
+
+def test_a_live_switch_is_replayed_from_a_checkpoint():
+    scene = hf.load_scene("dam_break", particles=1500)
+    a = hf.Simulation(scene)
+    a.step(4)
+    a.set_params(solver="flip")
+    a.step(4)
+    cp = a.checkpoint()
+    assert cp["params"]["solver"] == "flip"
+    a.step(4)
+    b = hf.Simulation(scene)
+    b.restore(cp)
+    b.step(4)
+    assert b.params.solver == "flip"
+    assert a.read_state().pos.tobytes() == b.read_state().pos.tobytes()

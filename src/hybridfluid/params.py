@@ -141,7 +141,7 @@ class FluidParams:
         kind="choice",
         choices=("wcsph", "pbf", "accurate", "flip"),
         group="solver",
-        live=False,
+        live=True,
         help="The solver: 'wcsph', weakly-compressible SPH (Müller et al. 2003 forces, an "
         "equation of state, explicit steps limited by the sound speed: ~1e-4 s at water "
         "stiffness); 'pbf', Position Based Fluids (Macklin & Müller 2013: the density "
@@ -151,7 +151,9 @@ class FluidParams:
         "periodic axes; see docs/validation.md); 'flip', the particle-grid hybrid (FLIP/APIC "
         "on a staggered MAC grid: no neighbour search, an incompressible pressure solve, "
         "steps of about a cell; the flip_* parameters). The built-in live scenes use 'pbf', "
-        "the deck's scene 'wcsph'.",
+        "the deck's scene 'wcsph'. Live, 'pbf', 'wcsph' and 'flip' switch on the same "
+        "particles (positions and velocities kept; APIC's affine matrices start at zero); "
+        "'accurate' sums another kernel at another smoothing length and needs a reset.",
     )
     boundary: str = _param(
         "particles",

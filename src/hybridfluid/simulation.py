@@ -187,11 +187,11 @@ class Simulation:
             self._backend = make_backend(self.backend_name, self._state.n, dtype)
             if self._backend.resident:  # its host mirror (pinned on CUDA)
                 self._state = self._backend.adopt_state(self._state)
-            geometry = Geometry(
+            self._geometry = Geometry(
                 r.boundary, self.scene.obstacles, self.scene.periodic, domain=(self._lo, self._hi)
             )
             cls = solver_class(self._params.solver)
-            self._solver = cls(self._backend, self._params, geometry)
+            self._solver = cls(self._backend, self._params, self._geometry)
             self._time = 0.0
             self._steps = 0
             self._limits: StepLimits | PBFLimits | None = None
@@ -266,7 +266,12 @@ class Simulation:
             vel = self._host_state(writable=False).vel.astype(np.float64)
             vmax = float(np.sqrt((vel * vel).sum(axis=0).max()))
             _check_combination(new, self.spacing, self._box_diagonal, vmax)
-            self._solver.check_params(new)
+            if new.solver != self._params.solver:
+                solver = self._switched_solver(new)
+            else:
+                self._solver.check_params(new)
+                solver = self._solver
+            self._solver = solver
             for name in live:
                 old = getattr(self._params, name)
                 if getattr(new, name) != old:
@@ -274,6 +279,37 @@ class Simulation:
             del self._changes[:-20]
             self._params = new
             return new
+
+    def _switched_solver(self, params: FluidParams):
+        """The solver ``params.solver`` on the same particles (a live switch), or ParamError
+        naming why it needs a reset: the scene's smoothing length, particle mass and
+        boundary particles were derived for the solver it started with, so only a solver
+        that sums density with the same kernel at the same h / spacing, and needs the same
+        boundary particles and geometry, takes over the particles as they are."""
+        old, new = solver_class(self._params.solver), solver_class(params.solver)
+        reset = (
+            f"set solver = {params.solver!r} in the scene (--set solver={params.solver}) and reset"
+        )
+        if (new.density_kernel, new.h_over_spacing) != (old.density_kernel, old.h_over_spacing):
+            raise ParamError(
+                f"solver cannot switch live from {old.name!r} to {new.name!r}: the scene's "
+                f"smoothing length and particle mass were derived for {old.name!r} "
+                f"({old.density_kernel} kernel, h = {old.h_over_spacing:g} spacings; "
+                f"{new.name!r} sums {new.density_kernel} at {new.h_over_spacing:g}); {reset}"
+            )
+        values = {**self.scene.params, "solver": params.solver}
+        if new.boundary_particles(values) != old.boundary_particles(self.scene.params):
+            raise ParamError(
+                f"solver cannot switch live from {old.name!r} to {new.name!r}: they differ "
+                f"in boundary particles; {reset}"
+            )
+        if self.scene.obstacles and not new.obstacles:
+            raise ParamError(f"solver {new.name!r} does not run this scene's obstacles")
+        if any(self.scene.periodic) and not new.periodic:
+            raise ParamError(f"solver {new.name!r} does not run this scene's periodic axes")
+        solver = new(self._backend, params, self._geometry)
+        solver.check_params(params)
+        return solver
 
     def push(
         self,
