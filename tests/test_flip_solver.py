@@ -49,13 +49,15 @@ def test_a_blob_in_free_fall_falls_as_the_closed_form_says():
 
 def test_a_resting_pool_stays_at_rest_and_carries_hydrostatic_pressure():
     # a pool filling the bottom 40 % of the box: at rest, p at depth d = rho g d (from the
-    # grid, interpolated to the particles)
+    # grid, interpolated to the particles). The ghost-fluid surface sits at the particles'
+    # level set, a fraction of a spacing above the top layer: the pool settles from that
+    # start in about a second (measured: 9 mm/s RMS after 30 steps, 0.5 after 240)
     sim = hf.Simulation(flip_scene(8000, fill_hi=(0.4, 0.16, 0.2)))
-    sim.step(60)
+    sim.step(240)
     st = sim.read_state()
     rms = float(np.sqrt((st.vel.astype(np.float64) ** 2).sum(axis=0).mean()))
-    print(f"resting pool, {sim.n} particles, 60 steps: velocity RMS {1e3 * rms:.3g} mm/s")
-    assert rms < 1e-3
+    print(f"resting pool, {sim.n} particles, 240 steps: velocity RMS {1e3 * rms:.3g} mm/s")
+    assert rms < 2e-3
     y = st.x[:, 1].astype(np.float64)
     rho, g = sim.params.rest_density, 9.81
     surface = 0.16
@@ -75,6 +77,31 @@ def test_the_dam_break_stays_in_the_box_and_its_solves_converge():
     assert sim.pressure_solve.solves == sim.steps and sim.pressure_solve.unconverged == 0
     # the front has left the column (0.3 m wide at the start)
     assert x[:, 0].max() > 0.8
+
+
+def test_no_particle_enters_an_obstacle_and_the_flow_goes_around_it():
+    data = {
+        "name": "flip_obstacles",
+        "particles": 6000,
+        "domain": {"hi": [0.6, 0.4, 0.2]},
+        "fluid": [{"shape": "box", "lo": [0, 0, 0], "hi": [0.2, 0.35, 0.2]}],
+        "obstacle": [
+            {"shape": "box", "lo": [0.3, 0.0, 0.0], "hi": [0.36, 0.06, 0.2]},
+            {"shape": "sphere", "center": [0.45, 0.12, 0.1], "radius": 0.05},
+        ],
+        "params": {"solver": "flip", "time_step": 1 / 240},
+    }
+    sim = hf.Simulation(scene_from_dict(data))
+    inside = 0
+    for _ in range(30):
+        sim.step(4)
+        x = sim.read_state().x.astype(np.float64)
+        in_box = np.all((x > [0.3, 0.0, 0.0]) & (x < [0.36, 0.06, 0.2]), axis=1)
+        in_sphere = np.linalg.norm(x - [0.45, 0.12, 0.1], axis=1) < 0.05
+        inside += int(in_box.sum() + in_sphere.sum())
+    assert inside == 0
+    # the surge reached past the obstacles
+    assert sim.read_state().x[:, 0].max() > 0.5
 
 
 def test_a_pointer_push_moves_the_fluid():

@@ -266,7 +266,8 @@ class Stages:
 
         b = self.backend
         if self.pipe is None or self.pipe.g != g:
-            self.pipe = self._pipeline(g)
+            geo = self.geometry
+            self.pipe = self._pipeline(g, geo.boxes, geo.spheres, radius=spacing)
         src, dst = b.sort_source()
         pos = src.pos.astype(np.float64)
         order = self.pipe.order(pos)

@@ -71,6 +71,7 @@ class FLIP(SolverDefaults):
 
     name = "flip"
     backends = ("numba",)
+    obstacles = "cells"
 
     def __init__(self, backend, params: FluidParams, geometry: Geometry | None = None) -> None:
         self.backend = backend

@@ -19,10 +19,12 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .advection import advect, extrapolate, fill_ghosts, known_faces
+from .advection import advect, extrapolate, fill_ghosts, known_faces, zero_solid_faces
 from .mac import MacGrid
 from .numba import g2p, p2g_all, sort_by_cell
 from .projection import SolveReport, mark_cells, project
+from .solids import mark_solids, push_out
+from .surface import liquid_phi
 
 __all__ = ["EXTRAPOLATION_LAYERS", "Pipeline", "StepOut", "extrapolation_layers", "substep"]
 
@@ -50,12 +52,40 @@ class StepOut(NamedTuple):
     report: SolveReport
 
 
-class Pipeline:
-    """The grid arrays of one MAC grid ``g`` and the stages over them. ``solid`` (nx, ny,
-    nz) int8, or None: cells inside obstacles."""
+PUSH_MARGIN = 1e-3
+"""A particle pushed out of an obstacle lands this fraction of a cell outside its surface."""
 
-    def __init__(self, g: MacGrid) -> None:
+
+class Pipeline:
+    """The grid arrays of one MAC grid ``g`` and the stages over them. ``boxes`` (K, 6) and
+    ``spheres`` (K, 4): the obstacles (as :class:`~hybridfluid.solver.base.Geometry` holds
+    them), solid cells where their centres lie inside, free slip on their faces; particles
+    that advection carries into one are put back just outside it. ``radius``: the
+    particles' radius in the liquid level set of the ghost-fluid free surface (about the
+    initial spacing; 0 puts the surface on the air cells' centres)."""
+
+    def __init__(
+        self,
+        g: MacGrid,
+        boxes: np.ndarray | None = None,
+        spheres: np.ndarray | None = None,
+        *,
+        radius: float = 0.0,
+    ) -> None:
         self.g = g
+        self.boxes = np.zeros((0, 6)) if boxes is None else np.asarray(boxes, dtype=np.float64)
+        self.spheres = (
+            np.zeros((0, 4)) if spheres is None else np.asarray(spheres, dtype=np.float64)
+        )
+        self.radius = float(radius)
+        self.solid = np.zeros((g.nx, g.ny, g.nz), dtype=np.int8)
+        mark_solids(g, self.boxes, self.spheres, self.solid)
+        self.has_obstacles = bool(len(self.boxes) or len(self.spheres))
+        self.domain = (
+            np.array([g.lo_x, g.lo_y, g.lo_z]),
+            np.array([g.lo_x + g.nx * g.hx, g.lo_y + g.ny * g.hy, g.lo_z + g.nz * g.hz]),
+        )
+        self.phi = np.zeros((g.nx, g.ny, g.nz))
         self.faces = [np.zeros(g.face_shape(a)) for a in range(3)]
         self.old = [np.zeros(g.face_shape(a)) for a in range(3)]
         self.masses = [np.zeros(g.face_shape(a)) for a in range(3)]
@@ -97,16 +127,18 @@ class Pipeline:
         for axis, u in enumerate(faces):
             u += dt * float(gravity[axis])
         cells = self.cells
-        mark_cells(xs, g, cells)
-        q, report = project(cells, g, *faces, tol=tol, max_iter=max_iter)
+        mark_cells(xs, g, cells, self.solid)
+        phi = None
+        if self.radius > 0:
+            liquid_phi(xs, g, self.radius, self.phi)
+            phi = self.phi
+        q, report = project(cells, g, *faces, tol=tol, max_iter=max_iter, phi=phi)
         for axis, u in enumerate(faces):
             known_faces(cells, axis, known[axis])
             if not apic:
                 mask = known[axis].copy()
-                extrapolate(old[axis], mask, layers)
-                fill_ghosts(old[axis], axis, g)
-            extrapolate(u, known[axis], layers)
-            fill_ghosts(u, axis, g)
+                self._extend(old[axis], axis, mask, layers)
+            self._extend(u, axis, known[axis], layers)
         v_new = np.zeros((3, n))
         a_new = np.zeros((3, 3, n))
         for axis, u in enumerate(faces):
@@ -121,7 +153,18 @@ class Pipeline:
                 v_new[axis] = blend * (vs[axis] + change) + (1.0 - blend) * v_new[axis]
             a_new[...] = 0.0
         advect(xs, *faces, g, dt)
+        if self.has_obstacles:
+            margin = PUSH_MARGIN * min(g.hx, g.hy, g.hz)
+            push_out(xs, self.boxes, self.spheres, margin, domain=self.domain)
         return StepOut(v_new, a_new, q, cells, report)
+
+    def _extend(self, u: np.ndarray, axis: int, known: np.ndarray, layers: int) -> None:
+        """The velocity beyond the fluid: extrapolated into air (and obstacles), the faces
+        between a solid cell and an open one stopped, the ghost nodes filled."""
+        extrapolate(u, known, layers)
+        if self.has_obstacles:
+            zero_solid_faces(self.cells, axis, u)
+        fill_ghosts(u, axis, self.g)
 
 
 def substep(
@@ -155,4 +198,3 @@ def substep(
     vel[:, order] = out.vel
     aff[:, :, order] = out.aff
     return out.report
-
