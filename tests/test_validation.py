@@ -240,6 +240,11 @@ def test_metric_and_result_verdicts():
     assert Metric("m", 5.0, tolerance=1.0, checked=False).verdict == "not checked"
     r = _hand_built("x", 0.4)
     assert r.summary_line() == "x: PASS (error 0.4 %) 1.5 s"
+    # a NumPy value over its tolerance fails the case too (np.False_ is not False: the
+    # hydrostatic case's bottom pressure, a NumPy float, once passed a case it failed)
+    assert Metric("m", np.float64(2.0), tolerance=1.0).passed is False
+    bad = _hand_built("y", np.float64(4.36))
+    assert bad.passed is False and bad.summary_line().startswith("y: FAIL")
     r.error = "simulation blew up at step 3"
     assert r.passed is False and "did not finish" in r.summary_line()
 

@@ -41,7 +41,10 @@ class Metric:
         """True/False against the tolerance; None for information or an unchecked run."""
         if self.tolerance is None or not self.checked:
             return None
-        return self.value is not None and math.isfinite(self.value) and self.value <= self.tolerance
+        # a Python bool, also for NumPy values: the case's verdict tests `is False`
+        return bool(
+            self.value is not None and math.isfinite(self.value) and self.value <= self.tolerance
+        )
 
     @property
     def verdict(self) -> str:
