@@ -58,8 +58,11 @@ class DamBreakCase(Case):
         front_csv: str,
         height_csv: str,
         extra_fronts: tuple[tuple[str, str], ...] = (),
+        method: str = "",
     ) -> None:
         self.name = name
+        self.method = method
+        """The solver in words where it is not the accurate one (the title says it)."""
         self.n2 = n2
         self.T_end = T_end
         self.front_csv = front_csv
@@ -67,6 +70,8 @@ class DamBreakCase(Case):
         self.extra_fronts = extra_fronts
         self.scene_name = f"validate_{name}"
         self.title = f"Dam break n^2 = {n2} (Martin & Moyce 1952): surge front and column height"
+        if method:
+            self.title += f", {method}"
         t_scale = "sqrt(2 g / a)" if n2 == 2 else "sqrt(g / a)"
         self.description = (
             f"A water column of width a = 0.05715 m and height {'2a' if n2 == 2 else 'a'} "
@@ -87,9 +92,10 @@ class DamBreakCase(Case):
         return f"a = {self.characteristic_length(scene):.5g} m (the column's width)"
 
     def list_line(self) -> str:
+        by = f" ({self.method})" if self.method else ""
         return (
-            f"Martin & Moyce 1952 dam break, column height {'2a' if self.n2 == 2 else 'a'}: "
-            f"surge front within {self.FRONT_TOLERANCE:g} a for T <= {self.FRONT_T_MAX:g}"
+            f"Martin & Moyce 1952 dam break, column height {'2a' if self.n2 == 2 else 'a'}"
+            f"{by}: surge front within {self.FRONT_TOLERANCE:g} a for T <= {self.FRONT_T_MAX:g}"
         )
 
     def run(self, resolution, *, quick=False, backend="numba", tick=None, overrides=None):

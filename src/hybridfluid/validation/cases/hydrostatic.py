@@ -44,6 +44,13 @@ class HydrostaticCase(Case):
             "closed tank at rest: bottom pressure within 1 % of rho g H, mean density error <= 1 %"
         )
 
+    def reference_pressure(
+        self, sim, weight_per_area: float, area: float, H: float
+    ) -> tuple[float, str]:
+        """The bottom pressure the case checks against, Pa, and its definition: the weight
+        of the particles per floor area (SPH: the fluid is its particles' mass)."""
+        return weight_per_area, (f"W/A = N m g / A = {weight_per_area:.4g} Pa (A = {area:.4g} m^2)")
+
     def run(self, resolution, *, quick=False, backend="numba", tick=None, overrides=None):
         scene, result, sim, settings = self._start(resolution, overrides, quick, backend)
         p = sim.params
@@ -53,8 +60,8 @@ class HydrostaticCase(Case):
         H = self.characteristic_length(scene)
         area = (region.hi[0] - region.lo[0]) * (region.hi[2] - region.lo[2])
         m, n = p.particle_mass, sim.n
-        weight_per_area = n * m * g / area
-        H0 = n * m / (p.rest_density * area)
+        weight_per_area, reference_text = self.reference_pressure(sim, n * m * g / area, area, H)
+        H0 = weight_per_area / (p.rest_density * g)
         end = self.SETTLE_TIME * (QUICK_FRACTION if quick else 1.0)
         ts, kes, dens = [], [], []
         stepper = _Stepper(sim, tick)
@@ -102,8 +109,7 @@ class HydrostaticCase(Case):
                 tolerance=self.PRESSURE_TOLERANCE,
                 short="bottom pressure",
                 definition=f"p_b: linear fit of p(y) over the central column's particles, "
-                f"{fit_text}, at y = 0; W/A = N m g / A = {weight_per_area:.4g} Pa "
-                f"(A = {area:.4g} m^2)",
+                f"{fit_text}, at y = 0; {reference_text}",
                 checked=not quick,
             ),
             Metric(
@@ -178,3 +184,32 @@ class HydrostaticCase(Case):
             )
         )
         return result
+
+
+class FlipHydrostaticCase(HydrostaticCase):
+    """The hydrostatic tank run by the FLIP/APIC solver: the grid's pressure against
+    rho0 g H."""
+
+    name = "flip_hydrostatic"
+    scene_name = "validate_flip_hydrostatic"
+    title = "Hydrostatic tank, FLIP/APIC: bottom pressure from the grid after settling"
+    description = (
+        "The tank of 'hydrostatic' (0.05 x 0.12 x 0.05 m, filled to H = 0.1 m, 1 s of "
+        "settling) run by the FLIP/APIC solver. The bottom pressure p_b (the grid's pressure "
+        "interpolated to the particles, a linear fit of p(y) over the central column with y "
+        "in [2h, H - 2h], extrapolated to y = 0) is checked against rho0 g H: FLIP's fluid is "
+        "incompressible at rho0, filling the tank to the fill height H. The density error is "
+        "checked against 1 % as for SPH (the density from the particles on the grid)."
+    )
+
+    def list_line(self) -> str:
+        return "closed tank at rest (FLIP/APIC): bottom pressure within 1 % of rho0 g H"
+
+    def reference_pressure(
+        self, sim, weight_per_area: float, area: float, H: float
+    ) -> tuple[float, str]:
+        """rho0 g H, H the fill height."""
+        p = sim.params
+        g = float(np.linalg.norm(p.gravity))
+        value = p.rest_density * g * H
+        return value, f"rho0 g H = {value:.4g} Pa (H = {H:.4g} m, the fill height)"
