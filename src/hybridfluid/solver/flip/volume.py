@@ -1,0 +1,284 @@
+"""The FLIP/APIC solver's volume correction and its particle outputs (issue 14, in
+progress): the fluid density at cell centres from the particles, a density projection that
+moves the particles toward the rest density, and the trilinear interpolation of a
+cell-centred field (the density, the pressure) to the particles.
+
+FLIP's known failure is volume drift: the grid velocity is divergence-free but the
+particles that sample it cluster, so the fluid occupies fewer cells over time (in a 50k dam
+break, 6804 fluid cells fell to 6264 by t = 0.5 s). The correction measures where the
+particles are too dense and moves them, by a pressure-like solve on the same cells and
+matrix as the projection (after Kugelstadt, Longva, Thuerey & Bender 2019, "Implicit
+density projection for volume conserving liquids", IEEE TVCG 27(4); Bridson 2015, "Fluid
+Simulation for Computer Graphics", 7.5.3, particle separation by a pressure solve):
+
+- **Density**: rho_c = sum_p m w_cp / V, with w the quadratic B-spline of the transfers
+  (:mod:`.numba`) centred on cell c, V the cell's volume. A uniform lattice of 8 particles a
+  cell (spacing half a cell) gives 8 m / V exactly: the B-spline's shifts sum to one. At
+  the box's walls the weight a particle gives the ghost cell beyond the wall is folded
+  back onto its mirror inside the box (the mirrored particle's weight), so a fluid at rest
+  against a wall has its interior density in its wall cells too.
+- **Correction**: on the fluid cells, solve A s = rho / rho0 - 1 (A: the projection's
+  matrix, 1/m^2, s = 0 in air, no flux through the walls and solid cells; s in m^2) and
+  move each particle by d = -grad s, the face differences of s interpolated trilinearly as
+  the advection samples velocities. Then div d = -(A s) = -(rho / rho0 - 1): to first
+  order the displaced particles have the rest density. The ratio is **clamped to be >= 0
+  in the cells along the free surface** (a fluid cell with an air neighbour): those are
+  only partly filled, and pulling on them would draw the surface into clumps (Kugelstadt
+  et al. clamp likewise). **Under-dense interior cells pull back** (the default,
+  ``pull_back``): measured in a dam break of 9600 particles over 10 s, pushing apart alone
+  ratchets the volume up (every noisy over-dense cell is spread, no under-dense one is
+  refilled: +22 % in the particles' volume sum m / rho, the fluid settling 20 % under its
+  rest density), pulling back too leaves +0.5 % (-22 % without a correction). Each
+  particle's move is limited to ``max_move`` of the smallest cell side (the linearised step
+  overshoots in strongly compressed cells; the next substeps finish the job; 0.25, 0.5 and 1
+  measured alike) and it is clamped into the box as the advection clamps. A fluid region
+  that touches no air cell (a box filled to the lid) makes A singular: pulling back there
+  needs a right-hand side of zero mean, which the correction does not enforce; use
+  ``pull_back=False`` for such a scene.
+
+Every kernel is deterministic for any thread count: the density is a serial scatter in
+particle order, the face differences and the moves are serial loops, and the
+interpolation to particles writes one particle per iteration.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, prange
+
+from .advection import CLAMP_MARGIN, extrapolate, fill_ghosts, known_faces
+from .mac import PAD, MacGrid
+from .numba import _weights
+from .projection import AIR, FLUID, SOLID, SolveReport, solve_poisson
+
+__all__ = ["DISPLACEMENT_LAYERS", "MAX_MOVE", "cell_density", "correct_volume", "to_particles"]
+
+MAX_MOVE = 0.5
+"""The default limit of one correction's move per particle, as a fraction of the smallest
+cell side."""
+
+DISPLACEMENT_LAYERS = 1
+"""Face layers the displacement is extended into air (the trilinear stencil of a particle
+in a surface cell reaches the faces of its air neighbours, half a cell away)."""
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _fold(c, n):
+    """The cell inside the box that the ghost cell ``c`` mirrors (``c`` itself inside)."""
+    if c < 0:
+        c = -1 - c
+    elif c >= n:
+        c = 2 * n - 1 - c
+    return min(max(c, 0), n - 1)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _inside(x, lo, n, h):
+    m = CLAMP_MARGIN * h
+    return min(max(x, lo + m), lo + n * h - m)
+
+
+@njit(cache=True, nogil=True)
+def cell_density(pos, mass, g: MacGrid, out):
+    """``out`` (nx, ny, nz): the fluid density at the cell centres, kg/m^3, from the
+    particles at ``pos`` (3, N) of ``mass`` kg each: sum_p m w_cp / V by the transfers'
+    quadratic B-spline, the weight beyond a wall folded onto its mirror cell (the module
+    docstring). A serial scatter in particle order: the same bits for any thread count.
+    Positions outside the box count as clamped into it."""
+    out[:] = 0.0
+    mv = mass / (g.hx * g.hy * g.hz)
+    for p in range(pos.shape[1]):
+        x = _inside(pos[0, p], g.lo_x, g.nx, g.hx)
+        y = _inside(pos[1, p], g.lo_y, g.ny, g.hy)
+        z = _inside(pos[2, p], g.lo_z, g.nz, g.hz)
+        bx, wx0, wx1, wx2 = _weights((x - g.lo_x) / g.hx - 0.5)
+        by, wy0, wy1, wy2 = _weights((y - g.lo_y) / g.hy - 0.5)
+        bz, wz0, wz1, wz2 = _weights((z - g.lo_z) / g.hz - 0.5)
+        wx = (wx0, wx1, wx2)
+        wy = (wy0, wy1, wy2)
+        wz = (wz0, wz1, wz2)
+        for c in range(3):
+            k = _fold(bz + c, g.nz)
+            for b in range(3):
+                j = _fold(by + b, g.ny)
+                wyz = wy[b] * wz[c] * mv
+                for a in range(3):
+                    i = _fold(bx + a, g.nx)
+                    out[i, j, k] += wx[a] * wyz
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def to_particles(field, g: MacGrid, pos, out):
+    """``out`` (N): the cell-centred ``field`` (nx, ny, nz) interpolated trilinearly to the
+    particles at ``pos`` (3, N), the coordinates clamped to the outermost cell centres (the
+    edge values hold out to the walls). Use it for the density of :func:`cell_density` and
+    for the pressure p = rho q / dt of the projection's q. Exact for a linear field between
+    the cell centres; one particle an iteration."""
+    nx, ny, nz = field.shape
+    for p in prange(pos.shape[1]):
+        sx = min(max((pos[0, p] - g.lo_x) / g.hx - 0.5, 0.0), nx - 1.0)
+        sy = min(max((pos[1, p] - g.lo_y) / g.hy - 0.5, 0.0), ny - 1.0)
+        sz = min(max((pos[2, p] - g.lo_z) / g.hz - 0.5, 0.0), nz - 1.0)
+        i = min(int(np.floor(sx)), max(nx - 2, 0))
+        j = min(int(np.floor(sy)), max(ny - 2, 0))
+        k = min(int(np.floor(sz)), max(nz - 2, 0))
+        fx, fy, fz = sx - i, sy - j, sz - k
+        i1, j1, k1 = min(i + 1, nx - 1), min(j + 1, ny - 1), min(k + 1, nz - 1)
+        c00 = field[i, j, k] * (1.0 - fx) + field[i1, j, k] * fx
+        c10 = field[i, j1, k] * (1.0 - fx) + field[i1, j1, k] * fx
+        c01 = field[i, j, k1] * (1.0 - fx) + field[i1, j, k1] * fx
+        c11 = field[i, j1, k1] * (1.0 - fx) + field[i1, j1, k1] * fx
+        c0 = c00 * (1.0 - fy) + c10 * fy
+        c1 = c01 * (1.0 - fy) + c11 * fy
+        out[p] = c0 * (1.0 - fz) + c1 * fz
+
+
+@njit(cache=True, nogil=True)
+def _interior(cells, i, j, k):
+    """Whether fluid cell (i, j, k) has no air neighbour (walls and solids count as closed)."""
+    nx, ny, nz = cells.shape
+    for di, dj, dk in ((-1, 0, 0), (1, 0, 0), (0, -1, 0), (0, 1, 0), (0, 0, -1), (0, 0, 1)):
+        a, b, c = i + di, j + dj, k + dk
+        if 0 <= a < nx and 0 <= b < ny and 0 <= c < nz and cells[a, b, c] == AIR:
+            return False
+    return True
+
+
+@njit(cache=True, nogil=True)
+def _excess(rho, rho0, cells, pull_back, out):
+    """``out``: rho / rho0 - 1 on the fluid cells, clamped to >= 0 in the cells next to air
+    and, unless ``pull_back``, in the interior ones too; 0 outside the fluid."""
+    nx, ny, nz = rho.shape
+    for i in range(nx):
+        for j in range(ny):
+            for k in range(nz):
+                e = rho[i, j, k] / rho0 - 1.0
+                pull = pull_back and _interior(cells, i, j, k)
+                fluid = cells[i, j, k] == FLUID
+                out[i, j, k] = e if fluid and (e > 0.0 or pull) else 0.0
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _face(cells, s, a, b):
+    """Whether the face between cells ``a`` and ``b`` (index triples) is open and touches
+    fluid, and s on each side (0 outside the fluid)."""
+    ca = cells[a[0], a[1], a[2]]
+    cb = cells[b[0], b[1], b[2]]
+    ok = ca != SOLID and cb != SOLID and (ca == FLUID or cb == FLUID)
+    sa = s[a[0], a[1], a[2]] if ca == FLUID else 0.0
+    sb = s[b[0], b[1], b[2]] if cb == FLUID else 0.0
+    return ok, sa, sb
+
+
+@njit(cache=True, nogil=True)
+def _displacement_faces(cells, g: MacGrid, s, du, dv, dw):
+    """``du, dv, dw`` (the stored face arrays): -grad s on every face between two open
+    cells of which one is fluid, 0 elsewhere (the walls' faces and the solid ones
+    included)."""
+    P = PAD
+    nx, ny, nz = g.nx, g.ny, g.nz
+    du[:] = 0.0
+    dv[:] = 0.0
+    dw[:] = 0.0
+    for i in range(nx + 1):
+        for j in range(ny + 1):
+            for k in range(nz + 1):
+                if 0 < i < nx and j < ny and k < nz:
+                    ok, sa, sb = _face(cells, s, (i - 1, j, k), (i, j, k))
+                    if ok:
+                        du[P + i, P + j, P + k] = -(sb - sa) / g.hx
+                if i < nx and 0 < j < ny and k < nz:
+                    ok, sa, sb = _face(cells, s, (i, j - 1, k), (i, j, k))
+                    if ok:
+                        dv[P + i, P + j, P + k] = -(sb - sa) / g.hy
+                if i < nx and j < ny and 0 < k < nz:
+                    ok, sa, sb = _face(cells, s, (i, j, k - 1), (i, j, k))
+                    if ok:
+                        dw[P + i, P + j, P + k] = -(sb - sa) / g.hz
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _trilinear(u, axis, x, y, z, g):
+    """The trilinear interpolation of the stored face array ``u`` of component ``axis`` at
+    (x, y, z) inside the box, as the advection samples velocities."""
+    sx = (x - g.lo_x) / g.hx - (0.0 if axis == 0 else 0.5)
+    sy = (y - g.lo_y) / g.hy - (0.0 if axis == 1 else 0.5)
+    sz = (z - g.lo_z) / g.hz - (0.0 if axis == 2 else 0.5)
+    i = int(np.floor(sx))
+    j = int(np.floor(sy))
+    k = int(np.floor(sz))
+    fx, fy, fz = sx - i, sy - j, sz - k
+    i += PAD
+    j += PAD
+    k += PAD
+    c00 = u[i, j, k] * (1.0 - fx) + u[i + 1, j, k] * fx
+    c10 = u[i, j + 1, k] * (1.0 - fx) + u[i + 1, j + 1, k] * fx
+    c01 = u[i, j, k + 1] * (1.0 - fx) + u[i + 1, j, k + 1] * fx
+    c11 = u[i, j + 1, k + 1] * (1.0 - fx) + u[i + 1, j + 1, k + 1] * fx
+    c0 = c00 * (1.0 - fy) + c10 * fy
+    c1 = c01 * (1.0 - fy) + c11 * fy
+    return c0 * (1.0 - fz) + c1 * fz
+
+
+@njit(cache=True, nogil=True)
+def _move(pos, du, dv, dw, g: MacGrid, limit):
+    """Move each particle by the displacement faces ``du, dv, dw`` interpolated at it,
+    scaled down to at most ``limit`` m, then clamp it into the box. Serial: 4x faster than
+    a prange loop at 9600 particles on this 2-core machine under load (2.1 against 8.4 ms a
+    correction), where the thread pool's start costs more than the work."""
+    for p in range(pos.shape[1]):
+        x = _inside(pos[0, p], g.lo_x, g.nx, g.hx)
+        y = _inside(pos[1, p], g.lo_y, g.ny, g.hy)
+        z = _inside(pos[2, p], g.lo_z, g.nz, g.hz)
+        dx = _trilinear(du, 0, x, y, z, g)
+        dy = _trilinear(dv, 1, x, y, z, g)
+        dz = _trilinear(dw, 2, x, y, z, g)
+        d = np.sqrt(dx * dx + dy * dy + dz * dz)
+        f = limit / d if d > limit else 1.0
+        pos[0, p] = _inside(x + f * dx, g.lo_x, g.nx, g.hx)
+        pos[1, p] = _inside(y + f * dy, g.lo_y, g.ny, g.hy)
+        pos[2, p] = _inside(z + f * dz, g.lo_z, g.nz, g.hz)
+
+
+def correct_volume(
+    pos: np.ndarray,
+    mass: float,
+    rho0: float,
+    g: MacGrid,
+    cells: np.ndarray,
+    *,
+    tol: float,
+    max_iter: int,
+    max_move: float = MAX_MOVE,
+    pull_back: bool = True,
+) -> SolveReport:
+    """Move the particles toward the rest density (in place on ``pos`` (3, N), float64) by
+    the density projection of the module docstring: the density of ``mass`` kg particles
+    against ``rho0`` kg/m^3, the solve of A s = rho / rho0 - 1 on the fluid cells of
+    ``cells`` (the marking of ``pos``, :func:`~.projection.mark_cells`, with any solid
+    cells; the ratio clamped to >= 0 in the cells next to air, and in every cell unless
+    ``pull_back``), each particle moved by -grad s, at most ``max_move`` of the smallest
+    cell side, and clamped into the box. Returns the solve's :class:`SolveReport`; ``tol``:
+    the largest residual left, in density ratio (dimensionless). A fluid at its rest
+    density everywhere (to within ``tol``) does not move: the solve stops at iteration 0."""
+    if not (rho0 > 0 and mass > 0):
+        raise ValueError(f"rest density {rho0!r} and particle mass {mass!r} must be > 0")
+    if not max_move >= 0:
+        raise ValueError(f"max_move {max_move!r} must be a fraction of a cell >= 0")
+    shape = (g.nx, g.ny, g.nz)
+    rho = np.zeros(shape)
+    cell_density(pos, float(mass), g, rho)
+    b = np.zeros(shape)
+    _excess(rho, float(rho0), cells, bool(pull_back), b)
+    s, report = solve_poisson(cells, g, b, tol=tol, max_iter=max_iter)
+    if report.iterations == 0:
+        return report
+    faces = [np.zeros(g.face_shape(axis)) for axis in range(3)]
+    _displacement_faces(cells, g, s, *faces)
+    for axis, d in enumerate(faces):
+        known = np.zeros(d.shape, dtype=np.int8)
+        known_faces(cells, axis, known)
+        extrapolate(d, known, DISPLACEMENT_LAYERS)
+        fill_ghosts(d, axis, g)
+    _move(pos, *faces, g, float(max_move) * min(g.hx, g.hy, g.hz))
+    return report
