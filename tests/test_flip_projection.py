@@ -315,3 +315,27 @@ def test_an_extra_diagonal_that_would_break_the_spd_matrix_is_refused(bad):
         solve_poisson(cells, g, np.ones(cells.shape), tol=1e-8, max_iter=10, extra_diag=extra)
     with pytest.raises(ValueError, match="shape"):
         solve_poisson(cells, g, np.ones(cells.shape), tol=1e-8, max_iter=10, extra_diag=extra[1:])
+
+
+@pytest.mark.parametrize("solver", ["mic0", "multigrid"])
+def test_a_fluid_cell_walled_in_by_solid_keeps_q_zero_and_the_rest_solves(rng, solver):
+    # a lone fluid cell with solid on all six sides has no equation (a zero row); MIC(0)
+    # once divided by its zero diagonal (ZeroDivisionError)
+    from hybridfluid.solver.flip.multigrid import solve_poisson_mg
+
+    solve = {"mic0": solve_poisson, "multigrid": solve_poisson_mg}[solver]
+    g = mac_grid([0.0, 0.0, 0.0], [1.0, 1.0, 1.0], 0.1)
+    cells = np.full((g.nx, g.ny, g.nz), AIR, dtype=np.int8)
+    cells[:, :4, :] = FLUID
+    cells[6:9, 6:9, 6:9] = SOLID
+    cells[7, 7, 7] = FLUID
+    b = rng.normal(size=cells.shape)
+    b[7, 7, 7] = 0.0
+    q, report = solve(cells, g, b, tol=1e-8, max_iter=500)
+    assert report.converged and q[7, 7, 7] == 0.0
+    A, _ = _matrix(cells, g)  # rows: the fluid cells in C order
+    flat = np.flatnonzero(cells.ravel() == FLUID)
+    keep = flat != np.ravel_multi_index((7, 7, 7), cells.shape)
+    ref = spla.spsolve(A[keep][:, keep].tocsc(), b.ravel()[flat[keep]])
+    err = np.abs(q.ravel()[flat[keep]] - ref).max()
+    assert err <= 1e-7 * np.abs(ref).max()

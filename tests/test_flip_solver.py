@@ -64,7 +64,7 @@ def test_a_resting_pool_stays_at_rest_and_carries_hydrostatic_pressure():
     deep = y < 0.08
     err = np.abs(st.p[deep] - rho * g * (surface - y[deep])) / (rho * g * surface)
     print(f"hydrostatic pressure, deep half: largest error {100 * err.max():.2f} % of rho g H")
-    assert err.max() < 0.1
+    assert err.max() < 0.015  # measured 0.75 %: the level-set surface 1.2 mm (0.1 spacing) low
 
 
 def test_the_dam_break_stays_in_the_box_and_its_solves_converge():

@@ -173,6 +173,13 @@ def test_to_particles_reproduces_a_linear_field_and_holds_the_edges(rng):
     cx = np.clip(edge[0], centres[0][0], centres[0][-1])
     cy = np.clip(edge[1], centres[1][0], centres[1][-1])
     np.testing.assert_allclose(out, coef[0] * cx + coef[1] * cy + coef[2] * 0.25 + coef[3])
+    # with edge 0.5 (the pressure's) the line continues out to the walls, and holds beyond
+    walls = rng.uniform(lo, lo + n * h, (1000, 3)).T.copy()
+    out = np.zeros(walls.shape[1])
+    to_particles(field, g, walls, out, 0.5)
+    exact = coef[0] * walls[0] + coef[1] * walls[1] + coef[2] * walls[2] + coef[3]
+    np.testing.assert_allclose(out, exact, rtol=0, atol=1e-13)
+    to_particles(field, g, edge, np.zeros(3), 0.5)  # beyond the walls: clamped, no error
 
 
 def test_the_results_are_the_same_bit_for_bit_on_one_thread(rng):

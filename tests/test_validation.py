@@ -341,6 +341,7 @@ SLOW_CASES = [
     ("dam_break_n1", 20),
     ("poiseuille", 12),
     ("obstacle", 12),
+    ("flip_hydrostatic", 20),  # the FLIP/APIC solver's: 2000 particles, 20 s
 ]
 
 

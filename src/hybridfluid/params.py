@@ -444,6 +444,30 @@ class FluidParams:
         "volume a cell gains in a step is dt times it). A solve that reaches "
         "flip_max_iterations first is counted and reported (Simulation.pressure_solve).",
     )
+    flip_pressure_solver: str = _param(
+        "multigrid",
+        kind="choice",
+        choices=("multigrid", "mic0"),
+        group="flip",
+        live=True,
+        solver="flip",
+        help="The preconditioner of the pressure solve's conjugate gradient: 'multigrid' (the "
+        "default: a V-cycle after McAdams, Sifakis & Teran 2010) or 'mic0' (modified "
+        "incomplete Cholesky, Bridson 2015). Measured on the dam break at 1e-4 1/s "
+        "(benchmarks/bench_flip_pressure.py): 8 iterations and 3.4 ms against 21 and 8.2 ms "
+        "at 50k particles, 9 and 13 ms against 29 and 43 ms at 200k.",
+    )
+    flip_volume_correction: bool = _param(
+        True,
+        kind="bool",
+        group="flip",
+        live=True,
+        solver="flip",
+        help="Keep the fluid's volume: after each step, move the particles toward the rest "
+        "density by a second, pressure-like solve on the grid (after Kugelstadt et al. 2019). "
+        "Off: FLIP's particles drift together and the fluid loses volume (measured in a 9,600 "
+        "particle dam break: -22 % over 10 s off, +0.5 % on).",
+    )
     flip_max_iterations: int = _param(
         500,
         kind="int",

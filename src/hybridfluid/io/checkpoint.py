@@ -84,9 +84,7 @@ def read_checkpoint(run_dir: str | os.PathLike[str]) -> dict[str, Any]:
         with np.load(path, allow_pickle=False) as data:
             meta = json.loads(str(data["meta"]))
             arrays = {name: data[name] for name in _ARRAYS}
-            carried = {
-                k[len(_SOLVER) :]: data[k] for k in data.files if k.startswith(_SOLVER)
-            }
+            carried = {k[len(_SOLVER) :]: data[k] for k in data.files if k.startswith(_SOLVER)}
     except (OSError, KeyError, ValueError, RecursionError) as exc:
         raise ValueError(f"{str(path)!r} is not a readable checkpoint: {exc}") from None
     if not isinstance(meta, dict) or meta.get("format") != _FORMAT:

@@ -259,15 +259,16 @@ class Stages:
 
     def substep(self, params, g: MacGrid, dt: float, affine: np.ndarray, spacing: float):
         """Advance the current particles by ``dt`` on grid ``g`` (``affine``: their APIC
-        matrices in the current buffers' order); returns (the new affine matrices in the
-        new order, the pressure solve's report). Fills the backend's ``p`` (Pa, from the
-        grid) and ``rho`` in the new order."""
+        matrices in the current buffers' order); returns the
+        :class:`~hybridfluid.solver.flip.step.StepOut` (the new affine matrices in the new
+        order, the solves' reports). Fills the backend's ``p`` (Pa, from the grid) and
+        ``rho`` (from the particles on the grid) in the new order."""
         from .step import extrapolation_layers
 
         b = self.backend
         if self.pipe is None or self.pipe.g != g:
             geo = self.geometry
-            self.pipe = self._pipeline(g, geo.boxes, geo.spheres, radius=spacing)
+            self.pipe = self._pipeline(g, geo.boxes, geo.spheres, surface="density")
         src, dst = b.sort_source()
         pos = src.pos.astype(np.float64)
         order = self.pipe.order(pos)
@@ -289,23 +290,16 @@ class Stages:
             tol=params.flip_tolerance,
             max_iter=params.flip_max_iterations,
             layers=extrapolation_layers(params.flip_cfl),
+            rho0=rho0,
+            volume=params.flip_volume_correction,
+            outputs=True,
+            pressure_solver=params.flip_pressure_solver,
         )
         dst.pos[...] = xs
         dst.vel[...] = out.vel
         dst.ids[...] = src.ids[order]
         b.set_current(dst)
         self.ids = dst.ids.copy()
-        cell = _cells_of(xs, g)
-        b.p[...] = (rho0 / dt) * out.q.reshape(-1)[cell]
-        b.rho[...] = rho0
-        return out.aff, out.report
-
-
-def _cells_of(pos, g: MacGrid) -> np.ndarray:
-    """The flat (x-major, C order) index of each particle's cell."""
-    idx = []
-    for a, (lo, h, n) in enumerate(
-        ((g.lo_x, g.hx, g.nx), (g.lo_y, g.hy, g.ny), (g.lo_z, g.hz, g.nz))
-    ):
-        idx.append(np.clip(np.floor((pos[a] - lo) / h).astype(np.int64), 0, n - 1))
-    return (idx[0] * g.ny + idx[1]) * g.nz + idx[2]
+        b.p[...] = out.p
+        b.rho[...] = out.rho
+        return out

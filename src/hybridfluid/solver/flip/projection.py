@@ -280,6 +280,11 @@ def _mic0(cells, g, precon, tau, sigma, extra):
                     + ay * (fx_y + fz_y) * py * py
                     + az * (fx_z + fy_z) * pz * pz
                 )
+                if diag == 0.0:
+                    # walled in by solid on every side: no equation couples it (its row is
+                    # zero); it keeps q = 0
+                    precon[i, j, k] = 0.0
+                    continue
                 if e < sigma * diag:
                     e = diag
                 precon[i, j, k] = 1.0 / np.sqrt(e)
@@ -462,14 +467,15 @@ def solve_poisson(cells, g: MacGrid, b, *, tol: float, max_iter: int, extra_diag
     return q, SolveReport(int(iterations), float(residual), bool(residual <= tol))
 
 
-def project(cells, g: MacGrid, u, v, w, *, tol: float, max_iter: int, phi=None):
+def project(cells, g: MacGrid, u, v, w, *, tol: float, max_iter: int, phi=None, solve=None):
     """Make the face velocities divergence-free in the fluid cells (in place): the walls and
     every face of a solid cell get no normal flow, then the MIC(0)-PCG solve of the module
     docstring's system and the gradient update. ``phi`` (nx, ny, nz): the liquid level set
     at the cell centres (:func:`.surface.liquid_phi`), for the ghost-fluid free surface;
     None puts the surface on the air cells' centres. Returns (q, :class:`SolveReport`);
     q = dt p / rho per cell (0 outside the fluid). ``tol``: the largest divergence left,
-    1/s."""
+    1/s. ``solve``: the linear solver, called as :func:`solve_poisson` (the default) is;
+    :func:`.multigrid.solve_poisson_mg` is the other."""
     _solid_walls(u, v, w, g)
     _solid_faces(cells, u, v, w, g)
     div = np.zeros((g.nx, g.ny, g.nz))
@@ -483,6 +489,7 @@ def project(cells, g: MacGrid, u, v, w, *, tol: float, max_iter: int, phi=None):
             raise ValueError(f"phi has shape {phi_arr.shape}, the cells {cells.shape}")
         extra = np.zeros(cells.shape)
         ghost_fluid_diagonal(cells, g, phi_arr, extra)
-    q, report = solve_poisson(cells, g, -div, tol=tol, max_iter=max_iter, extra_diag=extra)
+    solve = solve_poisson if solve is None else solve
+    q, report = solve(cells, g, -div, tol=tol, max_iter=max_iter, extra_diag=extra)
     _subtract_gradient(cells, g, q, u, v, w, phi_arr, phi is not None)
     return q, report

@@ -57,13 +57,20 @@ class PressureSolves:
     solves: int = 0
     unconverged: int = 0
     most_iterations: int = 0
+    last_volume: SolveReport | None = None
+    """The last volume correction's solve (None while the correction is off)."""
+    volume_unconverged: int = 0
+    """Volume corrections whose solve stopped at flip_max_iterations."""
 
-    def add(self, report: SolveReport) -> None:
-        """Count one solve."""
+    def add(self, report: SolveReport, volume: SolveReport | None = None) -> None:
+        """Count one substep's pressure solve and its volume correction's."""
         self.last = report
         self.solves += 1
         self.unconverged += not report.converged
         self.most_iterations = max(self.most_iterations, report.iterations)
+        if volume is not None:
+            self.last_volume = volume
+            self.volume_unconverged += not volume.converged
 
 
 class FLIP(SolverDefaults):
@@ -105,8 +112,9 @@ class FLIP(SolverDefaults):
         dt = landing_step(limits.dt, at.max_dt)
         first = self.backend.cur is None
         affine = self._affine if first else self._work
-        self._work, report = self.stages.substep(params, g, dt, affine, at.spacing)
-        self.pressure_solve.add(report)
+        out = self.stages.substep(params, g, dt, affine, at.spacing)
+        self._work = out.aff
+        self.pressure_solve.add(out.report, out.volume)
         vmax2, bad = self.backend.speed_check(params.max_speed)
         return SubstepResult(dt=dt, limits=limits, vmax=math.sqrt(vmax2), bad=bad)
 

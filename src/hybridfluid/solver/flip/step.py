@@ -21,10 +21,12 @@ import numpy as np
 
 from .advection import advect, extrapolate, fill_ghosts, known_faces, zero_solid_faces
 from .mac import MacGrid
+from .multigrid import solve_poisson_mg
 from .numba import g2p, p2g_all, sort_by_cell
-from .projection import SolveReport, mark_cells, project
+from .projection import SolveReport, mark_cells, project, solve_poisson
 from .solids import mark_solids, push_out
 from .surface import liquid_phi
+from .volume import cell_density, correct_volume, to_particles
 
 __all__ = ["EXTRAPOLATION_LAYERS", "Pipeline", "StepOut", "extrapolation_layers", "substep"]
 
@@ -43,26 +45,48 @@ def extrapolation_layers(cfl: float) -> int:
 class StepOut(NamedTuple):
     """What :meth:`Pipeline.run` leaves besides the new positions: the new velocities and
     affine matrices (in the order it was given), q = dt p / rho per cell (m^2/s, 0 outside
-    the fluid), the cells' labels and the solve's report."""
+    the fluid), the cells' labels, the pressure solve's report and the volume correction's
+    (None when it is off); with ``outputs``, the density (kg/m^3, from the particles on the
+    grid) and the pressure (Pa, the grid's) at the new positions, else None."""
 
     vel: np.ndarray
     aff: np.ndarray
     q: np.ndarray
     cells: np.ndarray
     report: SolveReport
+    volume: SolveReport | None = None
+    rho: np.ndarray | None = None
+    p: np.ndarray | None = None
 
+
+VOLUME_TOLERANCE = 1e-3
+"""The volume correction's solve stops when no fluid cell's density ratio rho / rho0 - 1
+is off by more than this after the move (to first order)."""
 
 PUSH_MARGIN = 1e-3
 """A particle pushed out of an obstacle lands this fraction of a cell outside its surface."""
+
+
+SURFACES = ("cells", "density", "spheres")
+"""Where the pressure's free surface lies (:class:`Pipeline`'s ``surface``): 'cells', on
+the air cells' centres (no ghost fluid); 'density', the ghost fluid's level set 1/2 -
+rho / rho0 from the particles' density on the grid (the surface where a cell is half
+full; the solver's); 'spheres', the level set of the union of the particles' spheres of
+``radius`` (:func:`~.surface.liquid_phi`). Measured in the closed tank of the
+flip_hydrostatic case (R = 20, fill height a whole number of cells): the bottom pressure
+1.8e-6 % off rho0 g H with 'density', 3.3 % with 'spheres' (radius one spacing: the
+distance to spheres is not linear between cell centres, so the interpolated surface sat
+0.6 spacing low); a resting pool of 8,000 particles settles to 0.0074 mm/s RMS in 1 s with
+'density', 0.5 with 'spheres'."""
 
 
 class Pipeline:
     """The grid arrays of one MAC grid ``g`` and the stages over them. ``boxes`` (K, 6) and
     ``spheres`` (K, 4): the obstacles (as :class:`~hybridfluid.solver.base.Geometry` holds
     them), solid cells where their centres lie inside, free slip on their faces; particles
-    that advection carries into one are put back just outside it. ``radius``: the
-    particles' radius in the liquid level set of the ghost-fluid free surface (about the
-    initial spacing; 0 puts the surface on the air cells' centres)."""
+    that advection carries into one are put back just outside it. ``surface``: where the
+    free surface lies (:data:`SURFACES`; 'density' needs ``rho0`` at :meth:`run`),
+    ``radius`` the particles' radius of the 'spheres' surface."""
 
     def __init__(
         self,
@@ -70,8 +94,14 @@ class Pipeline:
         boxes: np.ndarray | None = None,
         spheres: np.ndarray | None = None,
         *,
+        surface: str = "cells",
         radius: float = 0.0,
     ) -> None:
+        if surface not in SURFACES:
+            raise ValueError(f"surface {surface!r} is not one of {', '.join(SURFACES)}")
+        if surface == "spheres" and not radius > 0:
+            raise ValueError(f"the 'spheres' surface needs a particle radius > 0, not {radius}")
+        self.surface = surface
         self.g = g
         self.boxes = np.zeros((0, 6)) if boxes is None else np.asarray(boxes, dtype=np.float64)
         self.spheres = (
@@ -114,9 +144,18 @@ class Pipeline:
         tol: float,
         max_iter: int,
         layers: int = EXTRAPOLATION_LAYERS,
+        rho0: float | None = None,
+        volume: bool = False,
+        outputs: bool = False,
+        pressure_solver: str = "mic0",
     ) -> StepOut:
         """One substep on particles in cell order (``xs`` moved in place; ``aff`` read only
-        for APIC: FLIP's particles carry none). ``blend``: FLIP's share of the PIC/FLIP blend."""
+        for APIC: FLIP's particles carry none). ``blend``: FLIP's share of the PIC/FLIP
+        blend. ``volume``: correct the particles' positions toward the rest density
+        ``rho0`` after the advection (:func:`~.volume.correct_volume`, particles of
+        ``mass``); ``outputs``: the density and pressure at the particles;
+        ``pressure_solver``: 'multigrid' (:func:`~.multigrid.solve_poisson_mg`) or 'mic0'
+        (:func:`~.projection.solve_poisson`)."""
         g = self.g
         n = xs.shape[1]
         faces, old, known = self.faces, self.old, self.known
@@ -129,10 +168,17 @@ class Pipeline:
         cells = self.cells
         mark_cells(xs, g, cells, self.solid)
         phi = None
-        if self.radius > 0:
+        if self.surface == "density":
+            # the surface where the particles' density on the grid is half the rest density
+            cell_density(xs, mass, g, self.phi)
+            self.phi *= -1.0 / rho0
+            self.phi += 0.5
+            phi = self.phi
+        elif self.surface == "spheres":
             liquid_phi(xs, g, self.radius, self.phi)
             phi = self.phi
-        q, report = project(cells, g, *faces, tol=tol, max_iter=max_iter, phi=phi)
+        solve = solve_poisson_mg if pressure_solver == "multigrid" else solve_poisson
+        q, report = project(cells, g, *faces, tol=tol, max_iter=max_iter, phi=phi, solve=solve)
         for axis, u in enumerate(faces):
             known_faces(cells, axis, known[axis])
             if not apic:
@@ -153,10 +199,23 @@ class Pipeline:
                 v_new[axis] = blend * (vs[axis] + change) + (1.0 - blend) * v_new[axis]
             a_new[...] = 0.0
         advect(xs, *faces, g, dt)
+        volume_report = None
+        if volume:
+            mark_cells(xs, g, cells, self.solid)
+            volume_report = correct_volume(
+                xs, mass, rho0, g, cells, tol=VOLUME_TOLERANCE, max_iter=max_iter
+            )
         if self.has_obstacles:
             margin = PUSH_MARGIN * min(g.hx, g.hy, g.hz)
             push_out(xs, self.boxes, self.spheres, margin, domain=self.domain)
-        return StepOut(v_new, a_new, q, cells, report)
+        rho_p = p_p = None
+        if outputs:
+            rho_c = np.zeros(cells.shape)
+            cell_density(xs, mass, g, rho_c)
+            rho_p, p_p = np.zeros(n), np.zeros(n)
+            to_particles(rho_c, g, xs, rho_p)
+            to_particles(q * (rho0 / dt), g, xs, p_p, 0.5)
+        return StepOut(v_new, a_new, q, cells, report, volume_report, rho_p, p_p)
 
     def _extend(self, u: np.ndarray, axis: int, known: np.ndarray, layers: int) -> None:
         """The velocity beyond the fluid: extrapolated into air (and obstacles), the faces

@@ -108,20 +108,22 @@ def cell_density(pos, mass, g: MacGrid, out):
 
 
 @njit(cache=True, nogil=True, parallel=True)
-def to_particles(field, g: MacGrid, pos, out):
+def to_particles(field, g: MacGrid, pos, out, edge=0.0):
     """``out`` (N): the cell-centred ``field`` (nx, ny, nz) interpolated trilinearly to the
-    particles at ``pos`` (3, N), the coordinates clamped to the outermost cell centres (the
-    edge values hold out to the walls). Use it for the density of :func:`cell_density` and
-    for the pressure p = rho q / dt of the projection's q. Exact for a linear field between
-    the cell centres; one particle an iteration."""
+    particles at ``pos`` (3, N). Between the outermost cell centres and the walls (half a
+    cell) ``edge`` = 0 holds the edge values (the density of :func:`cell_density`, folded at
+    the walls), 0.5 continues the last two cells' line out to the walls (the pressure p =
+    rho q / dt of the projection's q: a hydrostatic pressure rises linearly to the floor).
+    Exact for a linear field (out to the walls with ``edge`` 0.5); one particle an
+    iteration."""
     nx, ny, nz = field.shape
     for p in prange(pos.shape[1]):
-        sx = min(max((pos[0, p] - g.lo_x) / g.hx - 0.5, 0.0), nx - 1.0)
-        sy = min(max((pos[1, p] - g.lo_y) / g.hy - 0.5, 0.0), ny - 1.0)
-        sz = min(max((pos[2, p] - g.lo_z) / g.hz - 0.5, 0.0), nz - 1.0)
-        i = min(int(np.floor(sx)), max(nx - 2, 0))
-        j = min(int(np.floor(sy)), max(ny - 2, 0))
-        k = min(int(np.floor(sz)), max(nz - 2, 0))
+        sx = min(max((pos[0, p] - g.lo_x) / g.hx - 0.5, -edge), nx - 1.0 + edge)
+        sy = min(max((pos[1, p] - g.lo_y) / g.hy - 0.5, -edge), ny - 1.0 + edge)
+        sz = min(max((pos[2, p] - g.lo_z) / g.hz - 0.5, -edge), nz - 1.0 + edge)
+        i = max(min(int(np.floor(sx)), nx - 2), 0)
+        j = max(min(int(np.floor(sy)), ny - 2), 0)
+        k = max(min(int(np.floor(sz)), nz - 2), 0)
         fx, fy, fz = sx - i, sy - j, sz - k
         i1, j1, k1 = min(i + 1, nx - 1), min(j + 1, ny - 1), min(k + 1, nz - 1)
         c00 = field[i, j, k] * (1.0 - fx) + field[i1, j, k] * fx
