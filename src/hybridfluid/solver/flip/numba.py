@@ -240,6 +240,21 @@ def p2g_all(pos, vel, aff, mass, g: MacGrid, u0, u1, u2, m0, m1, m2):
         p2g_scatter(axis, pos, vel[axis], aff[axis], mass, g, us[axis], ms[axis])
 
 
+@njit(cache=True, nogil=True, parallel=True)
+def _gather(order, pos, vel, ids, affine, apic, xs, vs, aff, out_ids):
+    """Row k of the float64 work arrays from row ``order[k]`` of the buffers (the state's
+    dtype): positions, velocities, APIC's affine matrices (0 unless ``apic``), particle
+    ids."""
+    for k in prange(order.shape[0]):
+        i = order[k]
+        for a in range(3):
+            xs[a, k] = pos[a, i]
+            vs[a, k] = vel[a, i]
+            for c in range(3):
+                aff[a, c, k] = affine[a, c, i] if apic else 0.0
+        out_ids[k] = ids[i]
+
+
 class Stages:
     """The FLIP/APIC substep over the Numba backend's sorted buffers: the particles of the
     current buffers (the state at a call's first substep) are sorted by MAC cell, moved by
@@ -270,13 +285,12 @@ class Stages:
             geo = self.geometry
             self.pipe = self._pipeline(g, geo.boxes, geo.spheres, surface="density")
         src, dst = b.sort_source()
-        pos = src.pos.astype(np.float64)
-        order = self.pipe.order(pos)
-        xs = np.ascontiguousarray(pos[:, order])
-        vs = np.ascontiguousarray(src.vel[:, order], dtype=np.float64)
+        order = self.pipe.order(src.pos)
+        n = len(order)
+        xs, vs, aff = np.empty((3, n)), np.empty((3, n)), np.empty((3, 3, n))
         apic = params.flip_transfer == "apic"
         # FLIP's particles carry no affine matrix
-        aff = np.ascontiguousarray(affine[:, :, order]) if apic else np.zeros((3, 3, len(order)))
+        _gather(order, src.pos, src.vel, src.ids, affine, apic, xs, vs, aff, dst.ids)
         rho0 = params.rest_density
         out = self.pipe.run(
             xs,
@@ -297,7 +311,6 @@ class Stages:
         )
         dst.pos[...] = xs
         dst.vel[...] = out.vel
-        dst.ids[...] = src.ids[order]
         b.set_current(dst)
         self.ids = dst.ids.copy()
         b.p[...] = out.p

@@ -15,6 +15,7 @@ entry). Positions ``pos`` (3, N), velocities ``vel`` (3, N) and APIC's affine ma
 from __future__ import annotations
 
 import math
+from time import perf_counter
 from typing import NamedTuple
 
 import numpy as np
@@ -47,7 +48,8 @@ class StepOut(NamedTuple):
     affine matrices (in the order it was given), q = dt p / rho per cell (m^2/s, 0 outside
     the fluid), the cells' labels, the pressure solve's report and the volume correction's
     (None when it is off); with ``outputs``, the density (kg/m^3, from the particles on the
-    grid) and the pressure (Pa, the grid's) at the new positions, else None."""
+    grid: with the volume correction, the density it corrected, before its move) and the
+    pressure (Pa, the grid's) at the new positions, else None."""
 
     vel: np.ndarray
     aff: np.ndarray
@@ -116,6 +118,9 @@ class Pipeline:
             np.array([g.lo_x + g.nx * g.hx, g.lo_y + g.ny * g.hy, g.lo_z + g.nz * g.hz]),
         )
         self.phi = np.zeros((g.nx, g.ny, g.nz))
+        self.times: dict[str, float] = {}
+        """Wall seconds spent in each stage since the pipeline was built (the benchmarks'
+        shares of a step)."""
         self.faces = [np.zeros(g.face_shape(a)) for a in range(3)]
         self.old = [np.zeros(g.face_shape(a)) for a in range(3)]
         self.masses = [np.zeros(g.face_shape(a)) for a in range(3)]
@@ -159,12 +164,14 @@ class Pipeline:
         g = self.g
         n = xs.shape[1]
         faces, old, known = self.faces, self.old, self.known
+        t = perf_counter()
         p2g_all(xs, vs, aff, mass, g, *faces, *self.masses)
         if not apic:
             for u, u_old in zip(faces, old, strict=True):
                 u_old[...] = u
         for axis, u in enumerate(faces):
             u += dt * float(gravity[axis])
+        t = self._lap("particle to grid", t)
         cells = self.cells
         mark_cells(xs, g, cells, self.solid)
         phi = None
@@ -177,14 +184,17 @@ class Pipeline:
         elif self.surface == "spheres":
             liquid_phi(xs, g, self.radius, self.phi)
             phi = self.phi
+        t = self._lap("cells and surface", t)
         solve = solve_poisson_mg if pressure_solver == "multigrid" else solve_poisson
         q, report = project(cells, g, *faces, tol=tol, max_iter=max_iter, phi=phi, solve=solve)
+        t = self._lap("pressure projection", t)
         for axis, u in enumerate(faces):
             known_faces(cells, axis, known[axis])
             if not apic:
                 mask = known[axis].copy()
                 self._extend(old[axis], axis, mask, layers)
             self._extend(u, axis, known[axis], layers)
+        t = self._lap("extrapolation", t)
         v_new = np.zeros((3, n))
         a_new = np.zeros((3, 3, n))
         for axis, u in enumerate(faces):
@@ -198,24 +208,39 @@ class Pipeline:
                 g2p(axis, xs, diff, g, change, scratch)
                 v_new[axis] = blend * (vs[axis] + change) + (1.0 - blend) * v_new[axis]
             a_new[...] = 0.0
+        t = self._lap("grid to particle", t)
         advect(xs, *faces, g, dt)
+        t = self._lap("advection", t)
         volume_report = None
+        rho_c = None
         if volume:
             mark_cells(xs, g, cells, self.solid)
+            rho_c = np.zeros(cells.shape)
             volume_report = correct_volume(
-                xs, mass, rho0, g, cells, tol=VOLUME_TOLERANCE, max_iter=max_iter
-            )
+                xs, mass, rho0, g, cells, tol=VOLUME_TOLERANCE, max_iter=max_iter, solve=solve,
+                rho=rho_c,
+            )  # fmt: skip
+        t = self._lap("volume correction", t)
         if self.has_obstacles:
             margin = PUSH_MARGIN * min(g.hx, g.hy, g.hz)
             push_out(xs, self.boxes, self.spheres, margin, domain=self.domain)
+        t = self._lap("obstacles", t)
         rho_p = p_p = None
         if outputs:
-            rho_c = np.zeros(cells.shape)
-            cell_density(xs, mass, g, rho_c)
+            if rho_c is None:
+                rho_c = np.zeros(cells.shape)
+                cell_density(xs, mass, g, rho_c)
             rho_p, p_p = np.zeros(n), np.zeros(n)
             to_particles(rho_c, g, xs, rho_p)
             to_particles(q * (rho0 / dt), g, xs, p_p, 0.5)
+        self._lap("outputs", t)
         return StepOut(v_new, a_new, q, cells, report, volume_report, rho_p, p_p)
+
+    def _lap(self, stage: str, since: float) -> float:
+        """Add the time since ``since`` to ``stage`` in :attr:`times`; returns now."""
+        now = perf_counter()
+        self.times[stage] = self.times.get(stage, 0.0) + (now - since)
+        return now
 
     def _extend(self, u: np.ndarray, axis: int, known: np.ndarray, layers: int) -> None:
         """The velocity beyond the fluid: extrapolated into air (and obstacles), the faces

@@ -253,6 +253,8 @@ def correct_volume(
     max_iter: int,
     max_move: float = MAX_MOVE,
     pull_back: bool = True,
+    solve=None,
+    rho: np.ndarray | None = None,
 ) -> SolveReport:
     """Move the particles toward the rest density (in place on ``pos`` (3, N), float64) by
     the density projection of the module docstring: the density of ``mass`` kg particles
@@ -262,17 +264,21 @@ def correct_volume(
     ``pull_back``), each particle moved by -grad s, at most ``max_move`` of the smallest
     cell side, and clamped into the box. Returns the solve's :class:`SolveReport`; ``tol``:
     the largest residual left, in density ratio (dimensionless). A fluid at its rest
-    density everywhere (to within ``tol``) does not move: the solve stops at iteration 0."""
+    density everywhere (to within ``tol``) does not move: the solve stops at iteration 0.
+    ``solve``: the linear solver, called as :func:`~.projection.solve_poisson` (the
+    default) is; ``rho`` (nx, ny, nz), when given, receives the cells' density before the
+    move."""
     if not (rho0 > 0 and mass > 0):
         raise ValueError(f"rest density {rho0!r} and particle mass {mass!r} must be > 0")
     if not max_move >= 0:
         raise ValueError(f"max_move {max_move!r} must be a fraction of a cell >= 0")
     shape = (g.nx, g.ny, g.nz)
-    rho = np.zeros(shape)
+    rho = np.zeros(shape) if rho is None else rho
     cell_density(pos, float(mass), g, rho)
     b = np.zeros(shape)
     _excess(rho, float(rho0), cells, bool(pull_back), b)
-    s, report = solve_poisson(cells, g, b, tol=tol, max_iter=max_iter)
+    solve = solve_poisson if solve is None else solve
+    s, report = solve(cells, g, b, tol=tol, max_iter=max_iter)
     if report.iterations == 0:
         return report
     faces = [np.zeros(g.face_shape(axis)) for axis in range(3)]
