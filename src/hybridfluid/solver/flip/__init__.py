@@ -1,29 +1,33 @@
-"""FLIP/APIC on a MAC grid (issue 14), **in progress and not registered as a solver**: what
-is here are its stages and one substep on plain arrays, each tested on its own.
+"""FLIP/APIC on a MAC grid: the particle-grid hybrid (``solver = "flip"``).
 
 The method: particles carry the fluid (velocity and, for APIC, an affine matrix: Jiang,
 Schroeder, Selle, Teran & Stomakhin 2015, "The affine particle-in-cell method", ACM TOG
 34(4)); a staggered MAC grid solves it (Harlow & Welch 1965; FLIP/PIC blending: Zhu &
-Bridson 2005, "Animating sand as a fluid", ACM TOG 24(3)). Built so far:
+Bridson 2005, "Animating sand as a fluid", ACM TOG 24(3)). Each substep transfers the
+particles' velocity to the grid, adds gravity, makes it divergence-free with the free
+surface between cells (ghost fluid: Gibou, Fedkiw, Cheng & Kang 2002; Enright, Nguyen,
+Gibou & Fedkiw 2003) by a multigrid-preconditioned conjugate gradient (McAdams, Sifakis &
+Teran 2010), extends it into air, transfers it back and moves the particles through it
+(RK2), then moves them toward the rest density against FLIP's volume drift (after
+Kugelstadt, Longva, Thuerey & Bender 2019).
 
-- ``mac.py``: the MAC grid over the box (cells of a given size, faces per axis, padding);
-- ``numba.py``: the counting sort of particles by MAC cell, the APIC particle-to-grid
-  transfer as a serial *scatter* or a parallel *gather* (each face node sums its particles
-  in slot order either way: the same bits, for any thread count; the scatter measured
-  8x faster) and the grid-to-particle transfer (velocity and APIC's affine vectors);
-- ``projection.py``: cell marking, the divergence, the pressure Poisson system (free
-  surface on the air cells, walls as solid faces) solved by MIC(0)-PCG (Bridson 2015), with
-  a report of iterations, residual and convergence, and the velocity update;
-- ``advection.py``: velocity extrapolation into air (Jacobi sweeps), the ghost nodes
-  around the box, trilinear sampling of the faces and the midpoint-rule (RK2) advection
-  with a clamp into the box;
-- ``step.py``: one substep on plain arrays, the stages in the solver's order (sort, P2G,
-  gravity, marking, projection, extrapolation, ghost nodes, G2P, advection).
+- ``solver.py``: the solver class (:class:`FLIP`), its step limits in cells, the carried
+  affine matrices, the pressure solves' record;
+- ``numba.py``: the transfers (the counting sort by cell, APIC's particle-to-grid as a
+  serial scatter or a parallel gather, the same bits; grid-to-particle) and the ``Stages``
+  over the Numba backend's buffers;
+- ``step.py``: :class:`~.step.Pipeline`, one substep's stages on float64 arrays, timed;
+- ``mac.py``: the MAC grid over the box;
+- ``projection.py``: cell marking, the ghost fluid, the Poisson system, MIC(0)-PCG and the
+  velocity update; ``multigrid.py``: the multigrid-preconditioned CG (the default);
+- ``advection.py``: extrapolation into air, ghost nodes, trilinear sampling, RK2;
+- ``volume.py``: the density on the grid, the volume correction, fields to particles;
+- ``solids.py``: obstacles as solid cells and the push out of them;
+- ``surface.py``: the union-of-spheres level set (measured against the density surface the
+  solver uses: see :data:`~.step.SURFACES`).
 
-Still to build (issue 14): the ghost-fluid free surface, the other pressure solvers to
-measure against MIC(0) (multigrid-PCG, a library), obstacles as solid cells, the CFL
-limit in cells, the volume correction, the speed (86 ms a substep at 50k today), the
-solver class and its registration, the Warp kernels, the validation cases.
+Not built: the Warp backend's kernels (``backends = ("numba",)``: warp is refused by name),
+periodic axes, viscosity (the fluid is inviscid; walls are free-slip).
 """
 
 from __future__ import annotations
