@@ -353,6 +353,40 @@ def test_panel_shows_only_the_parameters_of_the_solver_in_use(
     assert not page.locator("#panel .lil-title:text-is('pbf')").is_visible()
 
 
+def test_switching_the_solver_live_keeps_the_particles_and_shows_its_parameters(
+    page: Page, viewer: ServerThread
+) -> None:
+    def visible(name: str) -> bool:
+        return page.locator(f'[data-param="{name}"]').first.is_visible()
+
+    runner = viewer.runner
+    pause(page, runner)
+    before = runner.sim.checkpoint()
+    scene_solver = before["params"].get("solver", runner.sim.scene.params.get("solver"))
+    page.locator('[data-param="solver"] select').select_option("flip")
+    wait_until(lambda: runner.sim.params.solver == "flip", "solver flip in the simulation")
+    page.wait_for_function(
+        "() => { const e = document.querySelector('[data-param=\"flip_cfl\"]');"
+        " return e && e.offsetParent !== null; }",
+        timeout=WAIT_MS,
+    )
+    assert visible("flip_transfer") and visible("flip_tolerance")
+    assert not visible("viscosity") and not visible("xsph_c") and not visible("cfl_number")
+    # the switch moved nothing
+    st = runner.sim.read_state()
+    assert st.pos.tobytes() == before["pos"].tobytes() and runner.sim.time == before["time"]
+    # back to the scene's solver, for the tests after this one
+    page.locator('[data-param="solver"] select').select_option(scene_solver)
+    wait_until(lambda: runner.sim.params.solver == scene_solver, "the scene's solver again")
+    page.wait_for_function(
+        "() => { const e = document.querySelector('[data-param=\"flip_cfl\"]');"
+        " return e && e.offsetParent === null; }",
+        timeout=WAIT_MS,
+    )
+    button(page, "Start").click()
+    wait_until(lambda: runner.running, "the simulation to run again")
+
+
 def test_hovering_over_the_fluid_pushes_the_particles_near_the_ray(
     page: Page, viewer: ServerThread, monkeypatch: pytest.MonkeyPatch
 ) -> None:

@@ -383,6 +383,9 @@ export class Panel {
       this.values[name] = structuredClone(value);
       this.refresh(name);
     }
+    // a live solver switch (from this page or another): show the new solver's parameters
+    const solver = this.server.solver;
+    if (this.folders && solver !== undefined && solver !== this.solver) this.showSolver(solver);
   }
 
   /** Show `scene` (its name and particle count) in the scene controls. */
