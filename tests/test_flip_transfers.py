@@ -213,3 +213,36 @@ def test_the_three_components_at_once_give_the_same_bits(rng):
             a, pos, np.ascontiguousarray(vel[a]), np.ascontiguousarray(aff[a]), 0.02, g, u, m
         )
         assert np.array_equal(u, us[a]) and np.array_equal(m, ms[a])
+
+
+@pytest.mark.parametrize("hi", [(0.4, 0.3, 0.2), (0.3, 0.12, 0.4)])
+@pytest.mark.parametrize("slabs", [1, 2, 3, 5, 40])
+def test_the_slabs_of_the_parallel_scatter_change_no_bit(rng, hi, slabs):
+    # every slab scatters each particle that reaches its nodes, in slot order: the nodes
+    # sum in the serial scatter's order for any slab count (y slabs, then z slabs; most of
+    # the particles in a corner, so some slabs are empty and others crowded; some on the
+    # walls and a little outside the box, where the edge cells count them)
+    from hybridfluid.solver.flip.numba import _p2g_slabs, p2g_scatter
+
+    g = mac_grid(LO, hi, 0.03)
+    x = rng.uniform(LO, hi, (3000, 3))
+    x[:2000] *= 0.3
+    x[2000:2100, 1] = hi[1]
+    x[2100:2200, 2] = 0.0
+    x[2200:2300] += rng.uniform(-0.4, 0.4, (100, 3)) * 0.03
+    x[2300:2400] = rng.uniform(np.array(hi) - 0.01, np.array(hi) + 0.01, (100, 3))
+    pos = np.ascontiguousarray(x.T)
+    order, _ = _sorted(pos, g)
+    pos = np.ascontiguousarray(pos[:, order])
+    vel = rng.normal(0, 1, (3, pos.shape[1]))
+    aff = rng.normal(0, 5, (3, 3, pos.shape[1]))
+    us = [np.full(g.face_shape(a), np.nan) for a in range(3)]
+    ms = [np.full(g.face_shape(a), np.nan) for a in range(3)]
+    _p2g_slabs(pos, vel, aff, 0.02, g, *us, *ms, slabs)
+    for a in range(3):
+        u, m = np.zeros(g.face_shape(a)), np.zeros(g.face_shape(a))
+        p2g_scatter(
+            a, pos, np.ascontiguousarray(vel[a]), np.ascontiguousarray(aff[a]), 0.02, g, u, m
+        )
+        assert np.array_equal(u, us[a]) and np.array_equal(m, ms[a])
+        assert m.sum() == pytest.approx(0.02 * pos.shape[1], rel=1e-12)

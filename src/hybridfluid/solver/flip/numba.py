@@ -16,7 +16,12 @@ serial scatter :func:`p2g_scatter` sums each node in the same slot order with th
 arithmetic, so it gives the same bits, and it is faster: one component at 50k particles
 8.1 ms against the gather's 70 ms on 2 threads, 32 against 284 ms at 200k (load ~1.3;
 ``benchmarks/bench_flip_transfers.py``). The gather evaluates every candidate of 36 cells
-per node; the scatter, 27 nodes per particle. The substep uses the scatter.
+per node; the scatter, 27 nodes per particle. The substep uses the scatter, in parallel
+(:func:`p2g_all`): the nodes are cut into slabs of whole cell layers (along the longer of
+y and z), one a thread, and each slab scatters every particle that reaches its nodes (a
+particle near a slab's edge is visited by both, each writing its own nodes): no two tasks
+write one node, each node still sums its particles in slot order, so the bits are the
+serial scatter's for any thread count.
 
 **Grid to particle**: v_pa = sum_i w_ip u_i and c_pa = D^-1 sum_i w_ip u_i (x_i - x_p),
 D^-1 = diag(4 / h_b^2) (APIC's affine vector of component a: the row a of C_p).
@@ -25,7 +30,7 @@ D^-1 = diag(4 / h_b^2) (APIC's affine vector of component a: the row a of C_p).
 from __future__ import annotations
 
 import numpy as np
-from numba import njit, prange
+from numba import get_num_threads, njit, prange
 
 from .mac import PAD, MacGrid
 
@@ -184,60 +189,180 @@ def g2p(axis, pos, u, g: MacGrid, vel, aff):
 
 
 @njit(cache=True, nogil=True)
-def p2g_scatter(axis, pos, vel, aff, mass, g: MacGrid, u, m):
-    """:func:`p2g` as a serial scatter: each particle, in slot order, adds to its 27 nodes.
-    Every node then sums its particles in slot order, as the gather does, with the same
-    arithmetic: the same bits, with no parallelism (for the measurement the issue asks;
-    ``u`` and ``m`` are overwritten)."""
+def _scatter_window(axis, pos, vel, aff, mass, g: MacGrid, u, m, slots, window):
+    """The scatter of component ``axis`` into the stored nodes of ``window`` (j0, j1, k0,
+    k1: the nodes [j0, j1) along y and [k0, k1) along z, every x) from the particles of the
+    slot ranges ``slots`` (R, 2), in order: ``u`` and ``m`` are set there (0 where no
+    particle reaches) and nowhere else. A node outside the window is skipped, its weight
+    never computed: every node of the window sums its particles in slot order with the
+    arithmetic of the whole-grid scatter, whatever the window, when the ranges hold every
+    particle that reaches the window in slot order (:func:`_slab_slots`)."""
     ox = 0.0 if axis == 0 else 0.5
     oy = 0.0 if axis == 1 else 0.5
     oz = 0.0 if axis == 2 else 0.5
-    mu = np.zeros_like(u)
-    m[:] = 0.0
-    for p in range(pos.shape[1]):
-        sx = (pos[0, p] - g.lo_x) / g.hx - ox
-        sy = (pos[1, p] - g.lo_y) / g.hy - oy
-        sz = (pos[2, p] - g.lo_z) / g.hz - oz
-        bx, wx0, wx1, wx2 = _weights(sx)
-        by, wy0, wy1, wy2 = _weights(sy)
-        bz, wz0, wz1, wz2 = _weights(sz)
-        wx = (wx0, wx1, wx2)
-        wy = (wy0, wy1, wy2)
-        wz = (wz0, wz1, wz2)
-        for c in range(3):
-            gk = bz + c
-            z_i = g.lo_z + (gk + oz) * g.hz
-            for b in range(3):
-                gj = by + b
-                y_i = g.lo_y + (gj + oy) * g.hy
-                for a in range(3):
-                    gi = bx + a
-                    x_i = g.lo_x + (gi + ox) * g.hx
-                    # the weights _weight_at gives the gather for these nodes
-                    w = wx[a] * wy[b] * wz[c]
-                    if w != 0.0:
-                        dx = x_i - pos[0, p]
-                        dy = y_i - pos[1, p]
-                        dz = z_i - pos[2, p]
-                        wm = w * mass
-                        lin = aff[0, p] * dx + aff[1, p] * dy + aff[2, p] * dz
-                        m[gi + PAD, gj + PAD, gk + PAD] += wm
-                        mu[gi + PAD, gj + PAD, gk + PAD] += wm * (vel[p] + lin)
+    j0, j1, k0, k1 = window[0], window[1], window[2], window[3]
     for i in range(u.shape[0]):
-        for j in range(u.shape[1]):
-            for k in range(u.shape[2]):
-                u[i, j, k] = mu[i, j, k] / m[i, j, k] if m[i, j, k] > 0.0 else 0.0
+        for j in range(j0, j1):
+            for k in range(k0, k1):
+                u[i, j, k] = 0.0
+                m[i, j, k] = 0.0
+    for r in range(slots.shape[0]):
+        for p in range(slots[r, 0], slots[r, 1]):
+            px, py, pz = pos[0, p], pos[1, p], pos[2, p]
+            bx, wx0, wx1, wx2 = _weights((px - g.lo_x) / g.hx - ox)
+            by, wy0, wy1, wy2 = _weights((py - g.lo_y) / g.hy - oy)
+            bz, wz0, wz1, wz2 = _weights((pz - g.lo_z) / g.hz - oz)
+            wx = (wx0, wx1, wx2)
+            wy = (wy0, wy1, wy2)
+            wz = (wz0, wz1, wz2)
+            vp = vel[p]
+            a0, a1, a2 = aff[0, p], aff[1, p], aff[2, p]
+            # x outermost, z innermost: the stored arrays' order (one contribution per node
+            # and particle, so the order within a particle changes no sum)
+            for a in range(3):
+                gi = bx + a
+                tx = a0 * (g.lo_x + (gi + ox) * g.hx - px)
+                for b in range(3):
+                    gj = by + b
+                    jj = gj + PAD
+                    if jj < j0 or jj >= j1:
+                        continue
+                    # ((a0 dx + a1 dy) + a2 dz) and ((wx wy) wz), as the gather adds them
+                    txy = tx + a1 * (g.lo_y + (gj + oy) * g.hy - py)
+                    wxy = wx[a] * wy[b]
+                    for c in range(3):
+                        gk = bz + c
+                        kk = gk + PAD
+                        if kk < k0 or kk >= k1:
+                            continue
+                        lin = txy + a2 * (g.lo_z + (gk + oz) * g.hz - pz)
+                        # a zero weight adds +-0: no sum changes, as the gather's skip
+                        wm = wxy * wz[c] * mass
+                        m[gi + PAD, jj, kk] += wm
+                        u[gi + PAD, jj, kk] += wm * (vp + lin)
+    for i in range(u.shape[0]):
+        for j in range(j0, j1):
+            for k in range(k0, k1):
+                mi = m[i, j, k]
+                u[i, j, k] = u[i, j, k] / mi if mi > 0.0 else 0.0
+
+
+@njit(cache=True, nogil=True)
+def p2g_scatter(axis, pos, vel, aff, mass, g: MacGrid, u, m):
+    """:func:`p2g` as a serial scatter: each particle, in slot order, adds to its 27 nodes.
+    Every node then sums its particles in slot order, as the gather does, with the same
+    arithmetic: the same bits (``u`` and ``m`` are overwritten; the momentum is summed in
+    ``u``, no scratch array)."""
+    slots = np.empty((1, 2), dtype=np.int64)
+    slots[0, 0] = 0
+    slots[0, 1] = pos.shape[1]
+    window = np.array([0, u.shape[1], 0, u.shape[2]], dtype=np.int64)
+    _scatter_window(axis, pos, vel, aff, mass, g, u, m, slots, window)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _slot_cell(pos, p, g):
+    """The cell of particle ``p`` as :func:`sort_by_cell` counts it (x fastest)."""
+    cx = _cell(pos[0, p], g.lo_x, g.hx, g.nx)
+    cy = _cell(pos[1, p], g.lo_y, g.hy, g.ny)
+    cz = _cell(pos[2, p], g.lo_z, g.hz, g.nz)
+    return (cz * g.ny + cy) * g.nx + cx
+
+
+@njit(cache=True, nogil=True)
+def _first_slot(pos, g, cell):
+    """The first slot whose particle's cell is ``cell`` or later (``pos`` in slot order):
+    a binary search."""
+    lo, hi = 0, pos.shape[1]
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if _slot_cell(pos, mid, g) < cell:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
+
+
+@njit(cache=True, nogil=True)
+def _slab_slots(pos, g: MacGrid, slabs):
+    """The slabs of the parallel scatter: ``slabs`` of whole cell layers along the longer
+    of y and z (``axis``, returned), as equal in particles as the layers allow. Returns
+    (axis, bounds (S + 1) in cell layers, slots (S, R, 2): the slot ranges of the particles
+    that reach each slab's nodes, in slot order)."""
+    n = pos.shape[1]
+    sa = 1 if g.ny > g.nz else 2
+    nl = g.ny if sa == 1 else g.nz
+    rows = g.nz if sa == 1 else 1
+    # the first slot of every (row, layer): y layers within each z row, or z layers
+    first = np.empty((rows, nl + 1), dtype=np.int64)
+    for r in range(rows):
+        for c in range(nl + 1):
+            if sa == 1:
+                first[r, c] = _first_slot(pos, g, (r * g.ny + c) * g.nx)
+            else:
+                first[r, c] = _first_slot(pos, g, c * g.ny * g.nx)
+    count = np.zeros(nl, dtype=np.int64)
+    for r in range(rows):
+        for c in range(nl):
+            count[c] += first[r, c + 1] - first[r, c]
+    s_n = max(1, min(slabs, nl))
+    bounds = np.empty(s_n + 1, dtype=np.int64)
+    bounds[0] = 0
+    bounds[s_n] = nl
+    acc = 0
+    c = 0
+    for s in range(1, s_n):
+        # at least one layer a slab, and enough left for the slabs after it
+        while c < nl - (s_n - s) and (c < bounds[s - 1] + 1 or acc * s_n < s * n):
+            acc += count[c]
+            c += 1
+        bounds[s] = c
+    slots = np.empty((s_n, rows, 2), dtype=np.int64)
+    for s in range(s_n):
+        # a particle in layer c reaches the nodes c - 1 .. c + 2 along the axis (those of
+        # the cell centres c - 1 .. c + 1); one outside the box counts in the edge layer,
+        # and its nodes lie beyond that layer's
+        lo = min(max(bounds[s] - 2, 0), nl - 1)
+        hi = max(min(bounds[s + 1], nl - 1), 0)
+        for r in range(rows):
+            slots[s, r, 0] = first[r, lo]
+            slots[s, r, 1] = first[r, hi + 1]
+    return sa, bounds, slots
+
+
+def p2g_all(pos, vel, aff, mass, g: MacGrid, u0, u1, u2, m0, m1, m2):
+    """:func:`p2g_scatter` of the three components at once, in parallel over slabs of
+    nodes (:func:`_slab_slots`, one slab a thread) and components: each task writes the
+    nodes of its own slab, scattering every particle that reaches them, in slot order. So
+    every node sums its particles in slot order as the serial scatter does: the same bits
+    as three serial calls, for any thread count (the slabs change with it, the sums do
+    not). ``pos`` (3, N) sorted by cell (:func:`sort_by_cell`), ``vel`` (3, N), ``aff``
+    (3, 3, N) in slot order."""
+    _p2g_slabs(pos, vel, aff, mass, g, u0, u1, u2, m0, m1, m2, get_num_threads())
 
 
 @njit(cache=True, nogil=True, parallel=True)
-def p2g_all(pos, vel, aff, mass, g: MacGrid, u0, u1, u2, m0, m1, m2):
-    """:func:`p2g_scatter` of the three components at once, one component a thread (they
-    write different arrays: the same bits as three calls). ``vel`` (3, N), ``aff`` (3, 3, N)
-    in slot order."""
+def _p2g_slabs(pos, vel, aff, mass, g: MacGrid, u0, u1, u2, m0, m1, m2, slabs):
+    """:func:`p2g_all` in ``slabs`` slabs (at most)."""
     us = (u0, u1, u2)
     ms = (m0, m1, m2)
-    for axis in prange(3):
-        p2g_scatter(axis, pos, vel[axis], aff[axis], mass, g, us[axis], ms[axis])
+    sa, bounds, slots = _slab_slots(pos, g, slabs)
+    s_n = bounds.shape[0] - 1
+    windows = np.empty((3 * s_n, 4), dtype=np.int64)
+    for t in range(3 * s_n):
+        axis, s = t // s_n, t - (t // s_n) * s_n
+        shape = us[axis].shape
+        lo = 0 if s == 0 else PAD + bounds[s]
+        hi = shape[sa] if s == s_n - 1 else PAD + bounds[s + 1]
+        if sa == 1:
+            windows[t, 0], windows[t, 1], windows[t, 2], windows[t, 3] = lo, hi, 0, shape[2]
+        else:
+            windows[t, 0], windows[t, 1], windows[t, 2], windows[t, 3] = 0, shape[1], lo, hi
+    for t in prange(3 * s_n):
+        axis, s = t // s_n, t - (t // s_n) * s_n
+        _scatter_window(
+            axis, pos, vel[axis], aff[axis], mass, g, us[axis], ms[axis], slots[s], windows[t]
+        )
 
 
 @njit(cache=True, nogil=True, parallel=True)
