@@ -16,6 +16,7 @@ from .base import QUICK_FRACTION, Case, particles_for
 from .dam_break import GATE_DELAY_MAX as GATE_DELAY_MAX  # outside __all__, as before
 from .dam_break import DamBreakCase
 from .dam_break import gate_delay as gate_delay  # outside __all__, as before
+from .flip_volume import FlipVolumeCase
 from .hydrostatic import FlipHydrostaticCase, HydrostaticCase
 from .obstacle import ObstacleCase
 from .poiseuille import PoiseuilleCase
@@ -26,6 +27,7 @@ __all__ = [
     "Case",
     "DamBreakCase",
     "FlipHydrostaticCase",
+    "FlipVolumeCase",
     "HydrostaticCase",
     "ObstacleCase",
     "PoiseuilleCase",
@@ -72,6 +74,7 @@ CASES: dict[str, Case] = {
             method="FLIP/APIC",
         ),
         FlipHydrostaticCase(),
+        FlipVolumeCase(),
     )
 }
 """The validation cases by name, in the order `hybridfluid validate` runs them."""
