@@ -168,3 +168,46 @@ def test_extrapolation_continues_the_tangential_flow_into_an_obstacle_and_stops_
             b = before[P : P + G.nx, P : P + G.ny + 1, P : P + G.nz]
             assert np.all(b[3:6, 9, 2:5] == 0.5) and np.all(b[3:6, 11, 2:5] == 0.5)
             np.testing.assert_array_equal(inner[3:6, 10, 2:5], b[3:6, 10, 2:5])  # inside
+
+
+def _jacobi(u, known, layers):
+    """The reference extrapolation: full-grid Jacobi sweeps in NumPy, each mean adding the
+    neighbours in the order -x, +x, -y, +y, -z, +z."""
+    u, known = u.copy(), known.astype(bool)
+    for _ in range(layers):
+        s = np.zeros(u.shape)
+        c = np.zeros(u.shape, dtype=np.int64)
+        for axis in range(3):
+            for side in (-1, 1):
+                nb_u = np.zeros(u.shape)
+                nb_k = np.zeros(u.shape, dtype=bool)
+                src = [slice(None)] * 3
+                dst = [slice(None)] * 3
+                # the neighbour at +side along axis
+                src[axis] = slice(1, None) if side == 1 else slice(None, -1)
+                dst[axis] = slice(None, -1) if side == 1 else slice(1, None)
+                nb_u[tuple(dst)] = u[tuple(src)]
+                nb_k[tuple(dst)] = known[tuple(src)]
+                s = np.where(nb_k, s + nb_u, s)
+                c += nb_k
+        new = ~known & (c > 0)
+        u = np.where(new, s / np.maximum(c, 1), u)
+        known = known | new
+    return u, known.astype(np.int8)
+
+
+@pytest.mark.parametrize("layers", [1, 2, 3, 6])
+def test_the_banded_extrapolation_gives_the_full_grid_sweeps_bits(rng, layers):
+    # two blobs and an obstacle's hole, random values: the band's sweeps against the
+    # full-grid reference, bit for bit, the known faces too
+    cells = np.full((G.nx, G.ny, G.nz), AIR, dtype=np.int8)
+    cells[2:9, 1:7, 1:6] = FLUID
+    cells[4:6, 3:5, 2:4] = SOLID
+    cells[14:17, 10:14, 0:3] = FLUID
+    for axis in range(3):
+        known = np.zeros(G.face_shape(axis), dtype=np.int8)
+        known_faces(cells, axis, known)
+        u = np.where(known == 1, rng.normal(size=known.shape), 0.0)
+        ref_u, ref_k = _jacobi(u, known, layers)
+        extrapolate(u, known, layers)
+        assert u.tobytes() == ref_u.tobytes() and np.array_equal(known, ref_k)

@@ -5,7 +5,10 @@ around the box, trilinear sampling of the MAC faces, and RK2 advection.
 - **Extrapolation** (Bridson 2015, 4.5): a face is *known* after the projection when a
   fluid cell touches it; each sweep gives every unknown face with known neighbours (the six
   along the grid axes) their mean and marks it known, ``layers`` times. Sweeps are Jacobi
-  (read one copy, write another): the result does not depend on the visiting order.
+  (every mean from the faces known before the sweep): the result does not depend on the
+  visiting order. Each sweep visits only the band next to the previous sweep's new faces
+  (3 layers of 3 components at 50k particles: 3.3 -> 1.6 ms, the same bits as the full-grid
+  sweeps).
 - **Obstacles** (solid cells, :mod:`.solids`): a face between a fluid and a solid cell is
   known (its normal velocity 0, from the projection) and extends into the air like any
   other; the faces inside an obstacle (between two solid cells) are unknown, so they take
@@ -57,38 +60,86 @@ def known_faces(cells, axis, known):
                     known[PAD + i, PAD + j, PAD + k + 1] = 1
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _flat(i, j, k, sy, sz):
+    return (i * sy + j) * sz + k
+
+
 @njit(cache=True, nogil=True)
 def extrapolate(u, known, layers):
     """Extend ``u`` from its known faces into the unknown ones, ``layers`` sweeps (in place;
-    ``known`` is updated)."""
+    ``known``, 1 on the known faces and 0 elsewhere, is updated).
+
+    Each sweep is a Jacobi sweep restricted to the band where it changes anything: the
+    unknown faces next to the faces the previous sweep made known (the first sweep: next to
+    the known ones). Their means are computed from the faces known before the sweep, then
+    written: no face reads one written in the same sweep, so the visiting order changes
+    nothing, and each mean adds its neighbours in the order of the full-grid sweep."""
     sx, sy, sz = u.shape
+    n = sx * sy * sz
+    front = np.empty(n, dtype=np.int64)
+    nf = 0
+    for i in range(sx):
+        for j in range(sy):
+            for k in range(sz):
+                if known[i, j, k] != 0:
+                    known[i, j, k] = 1
+                    front[nf] = _flat(i, j, k, sy, sz)
+                    nf += 1
+    band = np.empty(n, dtype=np.int64)
+    means = np.empty(n)
     for _ in range(layers):
-        new_u = u.copy()
-        new_k = known.copy()
-        for i in range(sx):
-            for j in range(sy):
-                for k in range(sz):
-                    if known[i, j, k]:
-                        continue
-                    s = 0.0
-                    c = 0
-                    for di, dj, dk in (
-                        (-1, 0, 0),
-                        (1, 0, 0),
-                        (0, -1, 0),
-                        (0, 1, 0),
-                        (0, 0, -1),
-                        (0, 0, 1),
-                    ):
-                        a, b, d = i + di, j + dj, k + dk
-                        if 0 <= a < sx and 0 <= b < sy and 0 <= d < sz and known[a, b, d]:
-                            s += u[a, b, d]
-                            c += 1
-                    if c > 0:
-                        new_u[i, j, k] = s / c
-                        new_k[i, j, k] = 1
-        u[:] = new_u
-        known[:] = new_k
+        # the band: unknown neighbours of the front, each once (marked -1 while pending)
+        nb = 0
+        for t in range(nf):
+            f = front[t]
+            i = f // (sy * sz)
+            j = (f // sz) % sy
+            k = f % sz
+            for di, dj, dk in (
+                (-1, 0, 0),
+                (1, 0, 0),
+                (0, -1, 0),
+                (0, 1, 0),
+                (0, 0, -1),
+                (0, 0, 1),
+            ):
+                a, b, d = i + di, j + dj, k + dk
+                if 0 <= a < sx and 0 <= b < sy and 0 <= d < sz and known[a, b, d] == 0:
+                    known[a, b, d] = -1
+                    band[nb] = _flat(a, b, d, sy, sz)
+                    nb += 1
+        for t in range(nb):
+            f = band[t]
+            i = f // (sy * sz)
+            j = (f // sz) % sy
+            k = f % sz
+            s = 0.0
+            c = 0
+            for di, dj, dk in (
+                (-1, 0, 0),
+                (1, 0, 0),
+                (0, -1, 0),
+                (0, 1, 0),
+                (0, 0, -1),
+                (0, 0, 1),
+            ):
+                a, b, d = i + di, j + dj, k + dk
+                if 0 <= a < sx and 0 <= b < sy and 0 <= d < sz and known[a, b, d] == 1:
+                    s += u[a, b, d]
+                    c += 1
+            means[t] = s / c  # c >= 1: a face of the front is known
+        for t in range(nb):
+            f = band[t]
+            i = f // (sy * sz)
+            j = (f // sz) % sy
+            k = f % sz
+            u[i, j, k] = means[t]
+            known[i, j, k] = 1
+        front, band = band, front
+        nf = nb
+        if nf == 0:
+            break
 
 
 @njit(cache=True, nogil=True)
