@@ -99,13 +99,14 @@ def test_case_scene_loads_and_resolves(name):
     scene_name = f"validate_{name}"
     assert scene_name in builtin_scene_names()
     base = load_scene(scene_name)
-    assert base.params["solver"] == "accurate"
+    flip = name.startswith("flip_")  # the FLIP/APIC solver's cases: no boundary particles
+    assert base.params["solver"] == ("flip" if flip else "accurate")
     scene = CASES[name].scene(DEFAULT_RESOLUTION)
     r = resolve(scene)
     L = CASES[name].characteristic_length(scene)
     # R spacings across the characteristic length
     assert r.spacing == pytest.approx(L / DEFAULT_RESOLUTION, rel=0.02)
-    assert len(r.boundary) > 0
+    assert (len(r.boundary) == 0) if flip else (len(r.boundary) > 0)
     # the file's own particle count is the one of R = 20
     assert scene.particles == base.particles
 
@@ -342,6 +343,7 @@ SLOW_CASES = [
     ("poiseuille", 12),
     ("obstacle", 12),
     ("flip_hydrostatic", 20),  # the FLIP/APIC solver's: 2000 particles, 20 s
+    ("flip_volume", 20),  # 3000 particles for 10 s: 150 s
 ]
 
 
