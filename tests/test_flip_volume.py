@@ -278,3 +278,29 @@ def test_the_correction_holds_a_dam_breaks_volume(seconds):
     assert drift[False][0] < -10 and drift[False][1] < -10
     cells_bound = 3 if seconds <= 2 else 6
     assert abs(drift[True][0]) < cells_bound and abs(drift[True][1]) < 1.5
+
+
+@pytest.mark.parametrize("slabs", [2, 3, 7, 100])
+def test_the_densitys_slabs_and_the_parallel_move_change_no_bit(rng, slabs):
+    # each slab adds only to its own cells, every particle in particle order: the serial
+    # scatter's bits for any slab count (most particles at one end, some on the walls and
+    # corners, where the weights fold); the parallel move is the serial one's
+    from hybridfluid.solver.flip.volume import _density_slabs, _move, _move_parallel
+
+    g = mac_grid([0.0, -0.1, 0.2], [0.3, 0.2, 0.4], 0.025)
+    pos = np.stack(
+        [rng.uniform(0.0, 0.3, 4000), rng.uniform(-0.1, 0.2, 4000), rng.uniform(0.2, 0.4, 4000)]
+    )
+    pos[0, :3000] *= 0.2
+    pos[:, :50] = [[0.0], [-0.1], [0.4]]
+    pos[:, 50:100] = [[0.3], [0.2], [0.2]]
+    serial, sliced = np.zeros((g.nx, g.ny, g.nz)), np.full((g.nx, g.ny, g.nz), np.nan)
+    _density_slabs(pos, 2e-3, g, serial, 1)
+    _density_slabs(pos, 2e-3, g, sliced, slabs)
+    assert serial.tobytes() == sliced.tobytes()
+    np.testing.assert_allclose(serial, _brute_density(pos, 2e-3, g), rtol=1e-12, atol=1e-9)
+    faces = [rng.normal(0, 0.01, g.face_shape(a)) for a in range(3)]
+    a, b = pos.copy(), pos.copy()
+    _move(a, *faces, g, 0.01)
+    _move_parallel(b, *faces, g, 0.01)
+    assert a.tobytes() == b.tobytes()

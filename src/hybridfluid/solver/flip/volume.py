@@ -36,15 +36,16 @@ Simulation for Computer Graphics", 7.5.3, particle separation by a pressure solv
   needs a right-hand side of zero mean, which the correction does not enforce; use
   ``pull_back=False`` for such a scene.
 
-Every kernel is deterministic for any thread count: the density is a serial scatter in
-particle order, the face differences and the moves are serial loops, and the
-interpolation to particles writes one particle per iteration.
+Every kernel is deterministic for any thread count: the density is a scatter in particle
+order (in parallel over slabs of cells, each adding only to its own: the serial scatter's
+bits), the face differences are a serial loop, and the moves and the interpolation to
+particles write one particle per iteration.
 """
 
 from __future__ import annotations
 
 import numpy as np
-from numba import njit, prange
+from numba import get_num_threads, njit, prange
 
 from .advection import CLAMP_MARGIN, extrapolate, fill_ghosts, known_faces
 from .mac import PAD, MacGrid
@@ -78,33 +79,80 @@ def _inside(x, lo, n, h):
     return min(max(x, lo + m), lo + n * h - m)
 
 
-@njit(cache=True, nogil=True)
-def cell_density(pos, mass, g: MacGrid, out):
+PARALLEL_MIN = 16384
+"""Particles from which the density and the move run on the thread pool (below, its start
+costs more than the work: the move of 9600 particles ran 4x faster serial on this 2-core
+machine under load, 2.1 against 8.4 ms)."""
+
+
+def cell_density(pos, mass, g: MacGrid, out) -> None:
     """``out`` (nx, ny, nz): the fluid density at the cell centres, kg/m^3, from the
     particles at ``pos`` (3, N) of ``mass`` kg each: sum_p m w_cp / V by the transfers'
     quadratic B-spline, the weight beyond a wall folded onto its mirror cell (the module
-    docstring). A serial scatter in particle order: the same bits for any thread count.
-    Positions outside the box count as clamped into it."""
-    out[:] = 0.0
+    docstring). Positions outside the box count as clamped into it. A scatter in particle
+    order, in parallel over slabs of whole cell layers along x (as equal in particles as
+    the layers allow, one a thread): every slab reads all the particles and adds only to
+    its own cells, so each cell sums its particles in particle order, with the serial
+    scatter's arithmetic: the same bits for any thread count."""
+    slabs = get_num_threads() if pos.shape[1] >= PARALLEL_MIN else 1
+    _density_slabs(pos, float(mass), g, out, slabs)
+
+
+@njit(cache=True, nogil=True)
+def _density_window(pos, mass, g: MacGrid, out, i0, i1):
+    """:func:`cell_density` on the cells ``i0 <= i < i1`` (along x) only."""
+    out[i0:i1] = 0.0
     mv = mass / (g.hx * g.hy * g.hz)
     for p in range(pos.shape[1]):
         x = _inside(pos[0, p], g.lo_x, g.nx, g.hx)
+        bx, wx0, wx1, wx2 = _weights((x - g.lo_x) / g.hx - 0.5)
+        # inside the box bx >= -1 and bx + 2 <= nx: the folded cells lie in bx .. bx + 2
+        if bx + 2 < i0 or bx >= i1:
+            continue
         y = _inside(pos[1, p], g.lo_y, g.ny, g.hy)
         z = _inside(pos[2, p], g.lo_z, g.nz, g.hz)
-        bx, wx0, wx1, wx2 = _weights((x - g.lo_x) / g.hx - 0.5)
         by, wy0, wy1, wy2 = _weights((y - g.lo_y) / g.hy - 0.5)
         bz, wz0, wz1, wz2 = _weights((z - g.lo_z) / g.hz - 0.5)
         wx = (wx0, wx1, wx2)
         wy = (wy0, wy1, wy2)
         wz = (wz0, wz1, wz2)
+        ia = (_fold(bx, g.nx), _fold(bx + 1, g.nx), _fold(bx + 2, g.nx))
         for c in range(3):
             k = _fold(bz + c, g.nz)
             for b in range(3):
                 j = _fold(by + b, g.ny)
                 wyz = wy[b] * wz[c] * mv
                 for a in range(3):
-                    i = _fold(bx + a, g.nx)
-                    out[i, j, k] += wx[a] * wyz
+                    i = ia[a]
+                    if i0 <= i < i1:
+                        out[i, j, k] += wx[a] * wyz
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _density_slabs(pos, mass, g: MacGrid, out, slabs):
+    """:func:`cell_density` in ``slabs`` slabs along x (at most one a cell layer)."""
+    n = pos.shape[1]
+    s_n = max(1, min(slabs, g.nx))
+    if s_n == 1:
+        _density_window(pos, mass, g, out, 0, g.nx)
+        return
+    count = np.zeros(g.nx, dtype=np.int64)
+    for p in range(n):
+        x = _inside(pos[0, p], g.lo_x, g.nx, g.hx)
+        count[min(max(int(np.floor((x - g.lo_x) / g.hx)), 0), g.nx - 1)] += 1
+    bounds = np.empty(s_n + 1, dtype=np.int64)
+    bounds[0] = 0
+    bounds[s_n] = g.nx
+    acc = 0
+    c = 0
+    for s in range(1, s_n):
+        # at least one layer a slab, and enough left for the slabs after it
+        while c < g.nx - (s_n - s) and (c < bounds[s - 1] + 1 or acc * s_n < s * n):
+            acc += count[c]
+            c += 1
+        bounds[s] = c
+    for s in prange(s_n):
+        _density_window(pos, mass, g, out, bounds[s], bounds[s + 1])
 
 
 @njit(cache=True, nogil=True, parallel=True)
@@ -154,10 +202,13 @@ def _excess(rho, rho0, cells, pull_back, out):
     for i in range(nx):
         for j in range(ny):
             for k in range(nz):
-                e = rho[i, j, k] / rho0 - 1.0
-                pull = pull_back and _interior(cells, i, j, k)
-                fluid = cells[i, j, k] == FLUID
-                out[i, j, k] = e if fluid and (e > 0.0 or pull) else 0.0
+                e = 0.0
+                if cells[i, j, k] == FLUID:
+                    e = rho[i, j, k] / rho0 - 1.0
+                    # the neighbours only where they decide
+                    if not (e > 0.0 or (pull_back and _interior(cells, i, j, k))):
+                        e = 0.0
+                out[i, j, k] = e
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -222,24 +273,36 @@ def _trilinear(u, axis, x, y, z, g):
     return c0 * (1.0 - fz) + c1 * fz
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _move_one(pos, p, du, dv, dw, g: MacGrid, limit):
+    x = _inside(pos[0, p], g.lo_x, g.nx, g.hx)
+    y = _inside(pos[1, p], g.lo_y, g.ny, g.hy)
+    z = _inside(pos[2, p], g.lo_z, g.nz, g.hz)
+    dx = _trilinear(du, 0, x, y, z, g)
+    dy = _trilinear(dv, 1, x, y, z, g)
+    dz = _trilinear(dw, 2, x, y, z, g)
+    d = np.sqrt(dx * dx + dy * dy + dz * dz)
+    f = limit / d if d > limit else 1.0
+    pos[0, p] = _inside(x + f * dx, g.lo_x, g.nx, g.hx)
+    pos[1, p] = _inside(y + f * dy, g.lo_y, g.ny, g.hy)
+    pos[2, p] = _inside(z + f * dz, g.lo_z, g.nz, g.hz)
+
+
 @njit(cache=True, nogil=True)
 def _move(pos, du, dv, dw, g: MacGrid, limit):
     """Move each particle by the displacement faces ``du, dv, dw`` interpolated at it,
-    scaled down to at most ``limit`` m, then clamp it into the box. Serial: 4x faster than
-    a prange loop at 9600 particles on this 2-core machine under load (2.1 against 8.4 ms a
-    correction), where the thread pool's start costs more than the work."""
+    scaled down to at most ``limit`` m, then clamp it into the box. Serial, for fewer than
+    :data:`PARALLEL_MIN` particles (:func:`_move_parallel` above: the same bits, one
+    particle an iteration)."""
     for p in range(pos.shape[1]):
-        x = _inside(pos[0, p], g.lo_x, g.nx, g.hx)
-        y = _inside(pos[1, p], g.lo_y, g.ny, g.hy)
-        z = _inside(pos[2, p], g.lo_z, g.nz, g.hz)
-        dx = _trilinear(du, 0, x, y, z, g)
-        dy = _trilinear(dv, 1, x, y, z, g)
-        dz = _trilinear(dw, 2, x, y, z, g)
-        d = np.sqrt(dx * dx + dy * dy + dz * dz)
-        f = limit / d if d > limit else 1.0
-        pos[0, p] = _inside(x + f * dx, g.lo_x, g.nx, g.hx)
-        pos[1, p] = _inside(y + f * dy, g.lo_y, g.ny, g.hy)
-        pos[2, p] = _inside(z + f * dz, g.lo_z, g.nz, g.hz)
+        _move_one(pos, p, du, dv, dw, g, limit)
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _move_parallel(pos, du, dv, dw, g: MacGrid, limit):
+    """:func:`_move` on the thread pool."""
+    for p in prange(pos.shape[1]):
+        _move_one(pos, p, du, dv, dw, g, limit)
 
 
 def correct_volume(
@@ -288,5 +351,6 @@ def correct_volume(
         known_faces(cells, axis, known)
         extrapolate(d, known, DISPLACEMENT_LAYERS)
         fill_ghosts(d, axis, g)
-    _move(pos, *faces, g, float(max_move) * min(g.hx, g.hy, g.hz))
+    move = _move_parallel if pos.shape[1] >= PARALLEL_MIN else _move
+    move(pos, *faces, g, float(max_move) * min(g.hx, g.hy, g.hz))
     return report
