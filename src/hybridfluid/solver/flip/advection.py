@@ -7,8 +7,8 @@ around the box, trilinear sampling of the MAC faces, and RK2 advection.
   along the grid axes) their mean and marks it known, ``layers`` times. Sweeps are Jacobi
   (every mean from the faces known before the sweep): the result does not depend on the
   visiting order. Each sweep visits only the band next to the previous sweep's new faces
-  (3 layers of 3 components at 50k particles: 3.3 -> 1.6 ms, the same bits as the full-grid
-  sweeps).
+  as lists of index triples (3 layers of one component at 50k particles: 1.1 -> 0.3 ms, the
+  same bits as the full-grid sweeps).
 - **Obstacles** (solid cells, :mod:`.solids`): a face between a fluid and a solid cell is
   known (its normal velocity 0, from the projection) and extends into the air like any
   other; the faces inside an obstacle (between two solid cells) are unknown, so they take
@@ -60,11 +60,6 @@ def known_faces(cells, axis, known):
                     known[PAD + i, PAD + j, PAD + k + 1] = 1
 
 
-@njit(cache=True, nogil=True, inline="always")
-def _flat(i, j, k, sy, sz):
-    return (i * sy + j) * sz + k
-
-
 @njit(cache=True, nogil=True)
 def extrapolate(u, known, layers):
     """Extend ``u`` from its known faces into the unknown ones, ``layers`` sweeps (in place;
@@ -76,26 +71,33 @@ def extrapolate(u, known, layers):
     written: no face reads one written in the same sweep, so the visiting order changes
     nothing, and each mean adds its neighbours in the order of the full-grid sweep."""
     sx, sy, sz = u.shape
-    n = sx * sy * sz
-    front = np.empty(n, dtype=np.int64)
     nf = 0
     for i in range(sx):
         for j in range(sy):
             for k in range(sz):
                 if known[i, j, k] != 0:
                     known[i, j, k] = 1
-                    front[nf] = _flat(i, j, k, sy, sz)
                     nf += 1
-    band = np.empty(n, dtype=np.int64)
-    means = np.empty(n)
+    if layers <= 0 or nf == 0:
+        return
+    # the front (the faces the last sweep made known) and the band, as index triples: the
+    # first front is the known faces, every band distinct faces unknown at the start
+    cap = max(nf, sx * sy * sz - nf)
+    front = np.empty((cap, 3), dtype=np.int32)
+    band = np.empty((cap, 3), dtype=np.int32)
+    means = np.empty(cap)
+    nf = 0
+    for i in range(sx):
+        for j in range(sy):
+            for k in range(sz):
+                if known[i, j, k] == 1:
+                    front[nf, 0], front[nf, 1], front[nf, 2] = i, j, k
+                    nf += 1
     for _ in range(layers):
         # the band: unknown neighbours of the front, each once (marked -1 while pending)
         nb = 0
         for t in range(nf):
-            f = front[t]
-            i = f // (sy * sz)
-            j = (f // sz) % sy
-            k = f % sz
+            i, j, k = front[t, 0], front[t, 1], front[t, 2]
             for di, dj, dk in (
                 (-1, 0, 0),
                 (1, 0, 0),
@@ -107,13 +109,10 @@ def extrapolate(u, known, layers):
                 a, b, d = i + di, j + dj, k + dk
                 if 0 <= a < sx and 0 <= b < sy and 0 <= d < sz and known[a, b, d] == 0:
                     known[a, b, d] = -1
-                    band[nb] = _flat(a, b, d, sy, sz)
+                    band[nb, 0], band[nb, 1], band[nb, 2] = a, b, d
                     nb += 1
         for t in range(nb):
-            f = band[t]
-            i = f // (sy * sz)
-            j = (f // sz) % sy
-            k = f % sz
+            i, j, k = band[t, 0], band[t, 1], band[t, 2]
             s = 0.0
             c = 0
             for di, dj, dk in (
@@ -130,10 +129,7 @@ def extrapolate(u, known, layers):
                     c += 1
             means[t] = s / c  # c >= 1: a face of the front is known
         for t in range(nb):
-            f = band[t]
-            i = f // (sy * sz)
-            j = (f // sz) % sy
-            k = f % sz
+            i, j, k = band[t, 0], band[t, 1], band[t, 2]
             u[i, j, k] = means[t]
             known[i, j, k] = 1
         front, band = band, front
