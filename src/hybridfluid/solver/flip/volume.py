@@ -336,18 +336,18 @@ def correct_volume(
     if not max_move >= 0:
         raise ValueError(f"max_move {max_move!r} must be a fraction of a cell >= 0")
     shape = (g.nx, g.ny, g.nz)
-    rho = np.zeros(shape) if rho is None else rho
+    rho = np.empty(shape) if rho is None else rho
     cell_density(pos, float(mass), g, rho)
-    b = np.zeros(shape)
+    b = np.empty(shape)  # every cell written by _excess
     _excess(rho, float(rho0), cells, bool(pull_back), b)
     solve = solve_poisson if solve is None else solve
     s, report = solve(cells, g, b, tol=tol, max_iter=max_iter)
     if report.iterations == 0:
         return report
-    faces = [np.zeros(g.face_shape(axis)) for axis in range(3)]
+    faces = [np.empty(g.face_shape(axis)) for axis in range(3)]
     _displacement_faces(cells, g, s, *faces)
     for axis, d in enumerate(faces):
-        known = np.zeros(d.shape, dtype=np.int8)
+        known = np.empty(d.shape, dtype=np.int8)
         known_faces(cells, axis, known)
         extrapolate(d, known, DISPLACEMENT_LAYERS)
         fill_ghosts(d, axis, g)
