@@ -473,10 +473,13 @@ class FluidParams:
         kind="int",
         low=1,
         high=100000,
+        live_high=2000,
         group="flip",
         live=True,
         solver="flip",
-        help="The most conjugate-gradient iterations of one pressure solve.",
+        help="The most conjugate-gradient iterations of one pressure solve (and of the "
+        "volume correction's). Live (the viewer's panel) up to 2000; a scene file may ask for "
+        "up to 100000.",
     )
     # --- walls ---------------------------------------------------------------------------
     wall_stiffness: float = _param(
