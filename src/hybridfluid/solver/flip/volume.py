@@ -128,14 +128,12 @@ def _density_window(pos, mass, g: MacGrid, out, i0, i1):
                         out[i, j, k] += wx[a] * wyz
 
 
-@njit(cache=True, nogil=True, parallel=True)
-def _density_slabs(pos, mass, g: MacGrid, out, slabs):
-    """:func:`cell_density` in ``slabs`` slabs along x (at most one a cell layer)."""
+@njit(cache=True, nogil=True)
+def _x_slabs(pos, g: MacGrid, s_n):
+    """The bounds (s_n + 1, in cell layers along x) of ``s_n`` slabs as equal in particles
+    as whole layers allow, at least one layer each (serial: in the parallel kernel the
+    histogram's zeros would be a parallel loop of their own)."""
     n = pos.shape[1]
-    s_n = max(1, min(slabs, g.nx))
-    if s_n == 1:
-        _density_window(pos, mass, g, out, 0, g.nx)
-        return
     count = np.zeros(g.nx, dtype=np.int64)
     for p in range(n):
         x = _inside(pos[0, p], g.lo_x, g.nx, g.hx)
@@ -151,6 +149,17 @@ def _density_slabs(pos, mass, g: MacGrid, out, slabs):
             acc += count[c]
             c += 1
         bounds[s] = c
+    return bounds
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _density_slabs(pos, mass, g: MacGrid, out, slabs):
+    """:func:`cell_density` in ``slabs`` slabs along x (at most one a cell layer)."""
+    s_n = max(1, min(slabs, g.nx))
+    if s_n == 1:
+        _density_window(pos, mass, g, out, 0, g.nx)
+        return
+    bounds = _x_slabs(pos, g, s_n)
     for s in prange(s_n):
         _density_window(pos, mass, g, out, bounds[s], bounds[s + 1])
 
