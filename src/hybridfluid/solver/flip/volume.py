@@ -242,21 +242,37 @@ def _displacement_faces(cells, g: MacGrid, s, du, dv, dw):
     du[:] = 0.0
     dv[:] = 0.0
     dw[:] = 0.0
-    for i in range(nx + 1):
-        for j in range(ny + 1):
-            for k in range(nz + 1):
-                if 0 < i < nx and j < ny and k < nz:
+    # the faces of the fluid cells only (a face between two fluid cells is set twice, to
+    # the same value)
+    for i in range(nx):
+        for j in range(ny):
+            for k in range(nz):
+                if cells[i, j, k] != FLUID:
+                    continue
+                if i > 0:
                     ok, sa, sb = _face(cells, s, (i - 1, j, k), (i, j, k))
                     if ok:
                         du[P + i, P + j, P + k] = -(sb - sa) / g.hx
-                if i < nx and 0 < j < ny and k < nz:
+                if i + 1 < nx:
+                    ok, sa, sb = _face(cells, s, (i, j, k), (i + 1, j, k))
+                    if ok:
+                        du[P + i + 1, P + j, P + k] = -(sb - sa) / g.hx
+                if j > 0:
                     ok, sa, sb = _face(cells, s, (i, j - 1, k), (i, j, k))
                     if ok:
                         dv[P + i, P + j, P + k] = -(sb - sa) / g.hy
-                if i < nx and j < ny and 0 < k < nz:
+                if j + 1 < ny:
+                    ok, sa, sb = _face(cells, s, (i, j, k), (i, j + 1, k))
+                    if ok:
+                        dv[P + i, P + j + 1, P + k] = -(sb - sa) / g.hy
+                if k > 0:
                     ok, sa, sb = _face(cells, s, (i, j, k - 1), (i, j, k))
                     if ok:
                         dw[P + i, P + j, P + k] = -(sb - sa) / g.hz
+                if k + 1 < nz:
+                    ok, sa, sb = _face(cells, s, (i, j, k), (i, j, k + 1))
+                    if ok:
+                        dw[P + i, P + j, P + k + 1] = -(sb - sa) / g.hz
 
 
 @njit(cache=True, nogil=True, inline="always")
