@@ -116,6 +116,15 @@ def _density_window(pos, mass, g: MacGrid, out, i0, i1):
         wx = (wx0, wx1, wx2)
         wy = (wy0, wy1, wy2)
         wz = (wz0, wz1, wz2)
+        if bx >= i0 and bx + 3 <= i1 and by >= 0 and by + 3 <= g.ny:
+            # no fold along x and y, all nodes in the slab: the same sums without the tests
+            for c in range(3):
+                k = _fold(bz + c, g.nz)
+                for b in range(3):
+                    wyz = wy[b] * wz[c] * mv
+                    for a in range(3):
+                        out[bx + a, by + b, k] += wx[a] * wyz
+            continue
         ia = (_fold(bx, g.nx), _fold(bx + 1, g.nx), _fold(bx + 2, g.nx))
         for c in range(3):
             k = _fold(bz + c, g.nz)
