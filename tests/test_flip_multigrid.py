@@ -10,9 +10,9 @@ from __future__ import annotations
 import numba
 import numpy as np
 import pytest
-import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from flip_reference import poisson_matrix
 from hybridfluid.solver.flip import mac_grid
 from hybridfluid.solver.flip.multigrid import mg_precondition, solve_poisson_mg
 from hybridfluid.solver.flip.projection import (
@@ -50,32 +50,6 @@ def _residual_numpy(cells, g, q, b, extra=None):
             open_ = lab[nb] != SOLID
             aq += np.where(open_, (q - np.where(lab[nb] == FLUID, qp[nb], 0.0)) / h**2, 0.0)
     return np.where(cells == FLUID, b - aq, 0.0)
-
-
-def _matrix(cells, g, extra=None):
-    """The system as a SciPy sparse matrix over the fluid cells (C order), assembled cell by
-    cell."""
-    fluid = np.argwhere(cells == FLUID)
-    index = {tuple(c): n for n, c in enumerate(fluid)}
-    rows, cols, vals = [], [], []
-    inv = (1 / g.hx**2, 1 / g.hy**2, 1 / g.hz**2)
-    for n, c in enumerate(fluid):
-        diag = 0.0 if extra is None else extra[tuple(c)]
-        for a in range(3):
-            for step in (-1, 1):
-                nb = list(c)
-                nb[a] += step
-                if not 0 <= nb[a] < cells.shape[a] or cells[tuple(nb)] == SOLID:
-                    continue
-                diag += inv[a]
-                if cells[tuple(nb)] == FLUID:
-                    rows.append(n)
-                    cols.append(index[tuple(nb)])
-                    vals.append(-inv[a])
-        rows.append(n)
-        cols.append(n)
-        vals.append(diag)
-    return sp.csr_matrix((vals, (rows, cols)), shape=(len(fluid),) * 2), fluid
 
 
 def _compare(cells, g, b, extra=None, tol=1e-9):
@@ -122,7 +96,7 @@ def test_it_matches_mic0_with_the_ghost_fluids_extra_diagonal(rng):
     # and against a direct solve of the matrix with the extra diagonal assembled by hand
     b = _rhs(cells, rng)
     q, report = solve_poisson_mg(cells, g, b, tol=1e-10, max_iter=200, extra_diag=extra)
-    a, fluid = _matrix(cells, g, extra)
+    a, fluid = poisson_matrix(cells, g, extra)
     q_ref = spla.spsolve(a.tocsc(), b[tuple(fluid.T)])
     np.testing.assert_allclose(q[tuple(fluid.T)], q_ref, rtol=0, atol=1e-7 * np.abs(q_ref).max())
 
@@ -195,7 +169,7 @@ def test_grids_of_any_size_against_a_direct_solve(rng, dims):
     q, report = solve_poisson_mg(cells, g, b, tol=1e-10, max_iter=100)
     assert report.converged
     if (cells == FLUID).any():
-        a, fluid = _matrix(cells, g)
+        a, fluid = poisson_matrix(cells, g)
         q_ref = spla.spsolve(a.tocsc(), b[tuple(fluid.T)])
         np.testing.assert_allclose(q[tuple(fluid.T)], q_ref, rtol=1e-8, atol=1e-12)
 

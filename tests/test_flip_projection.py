@@ -8,9 +8,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from flip_reference import poisson_matrix
 from hybridfluid.solver.flip import PAD, mac_grid
 from hybridfluid.solver.flip.projection import (
     AIR,
@@ -38,33 +38,6 @@ def _blob(g):
     return np.where(sphere | (c[1] < 0.2), FLUID, AIR).astype(np.int8)
 
 
-def _matrix(cells, g, extra=None):
-    """The module's system, assembled independently as a SciPy sparse matrix (plus the
-    ghost fluid's ``extra`` diagonal)."""
-    fluid = np.argwhere(cells == FLUID)
-    index = {tuple(c): n for n, c in enumerate(fluid)}
-    rows, cols, vals = [], [], []
-    inv = (1 / g.hx**2, 1 / g.hy**2, 1 / g.hz**2)
-    dims = (g.nx, g.ny, g.nz)
-    for n, c in enumerate(fluid):
-        diag = 0.0
-        for a in range(3):
-            for step in (-1, 1):
-                nb = list(c)
-                nb[a] += step
-                if not 0 <= nb[a] < dims[a] or cells[tuple(nb)] == SOLID:
-                    continue
-                diag += inv[a]
-                if cells[tuple(nb)] == FLUID:
-                    rows.append(n)
-                    cols.append(index[tuple(nb)])
-                    vals.append(-inv[a])
-        rows.append(n)
-        cols.append(n)
-        vals.append(diag + (0.0 if extra is None else extra[tuple(c)]))
-    return sp.csr_matrix((vals, (rows, cols)), shape=(len(fluid),) * 2), fluid
-
-
 def test_mark_cells_marks_the_cells_holding_particles():
     g = mac_grid([0, 0, 0], [1, 1, 1], 0.25)
     pos = np.array([[0.1, 0.6], [0.1, 0.9], [0.1, 0.3]])
@@ -86,7 +59,7 @@ def test_the_solve_matches_a_direct_sparse_solve_and_leaves_no_divergence(rng):
     q, report = project(cells, g, u, v, w, tol=1e-9, max_iter=500)
     assert report.converged and report.residual <= 1e-9
     assert 0 < report.iterations < 150, report  # MIC(0): far fewer than the 3,840 cells
-    a, fluid = _matrix(cells, g)
+    a, fluid = poisson_matrix(cells, g)
     q_ref = spla.spsolve(a.tocsc(), -div0[tuple(fluid.T)])
     np.testing.assert_allclose(q[tuple(fluid.T)], q_ref, rtol=1e-6, atol=1e-9 * np.abs(q_ref).max())
     div = np.zeros_like(div0)
@@ -142,7 +115,7 @@ def test_mic0_keeps_the_iterations_low_as_the_grid_refines(rng, cell):
 def _factor(precon, cells, g, extra=None):
     """L = F E^-1 + E (Bridson 2015, 5.3) as a dense matrix over the fluid cells, in the
     factor's x-fastest order: F the strict lower triangle of A, E = diag(1 / precon)."""
-    a, fluid = _matrix(cells, g, extra)
+    a, fluid = poisson_matrix(cells, g, extra)
     order = np.lexsort((fluid[:, 0], fluid[:, 1], fluid[:, 2]))  # k, then j, then i
     a = a.toarray()[np.ix_(order, order)]
     e = 1.0 / precon[tuple(fluid[order].T)]
@@ -240,7 +213,7 @@ def test_the_ghost_fluid_solve_matches_a_direct_solve_stays_spd_and_leaves_no_di
     divergence(u, v, w, g, div0)
     extra = np.zeros(cells.shape)
     ghost_fluid_diagonal(cells, g, phi, extra)
-    a, fluid = _matrix(cells, g, extra)
+    a, fluid = poisson_matrix(cells, g, extra)
     dense = a.toarray()
     np.testing.assert_allclose(dense, dense.T, rtol=0, atol=0)
     eig = np.linalg.eigvalsh(dense)
@@ -333,7 +306,7 @@ def test_a_fluid_cell_walled_in_by_solid_keeps_q_zero_and_the_rest_solves(rng, s
     b[7, 7, 7] = 0.0
     q, report = solve(cells, g, b, tol=1e-8, max_iter=500)
     assert report.converged and q[7, 7, 7] == 0.0
-    A, _ = _matrix(cells, g)  # rows: the fluid cells in C order
+    A, _ = poisson_matrix(cells, g)  # rows: the fluid cells in C order
     flat = np.flatnonzero(cells.ravel() == FLUID)
     keep = flat != np.ravel_multi_index((7, 7, 7), cells.shape)
     ref = spla.spsolve(A[keep][:, keep].tocsc(), b.ravel()[flat[keep]])

@@ -8,9 +8,9 @@ from __future__ import annotations
 import numba
 import numpy as np
 import pytest
-import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from flip_reference import poisson_matrix
 from hybridfluid.solver.flip import PAD, mac_grid
 from hybridfluid.solver.flip.projection import AIR, FLUID, SOLID, divergence, mark_cells, project
 from hybridfluid.solver.flip.solids import mark_solids, push_out
@@ -68,32 +68,6 @@ def test_mark_cells_keeps_the_solid_cells_solid():
     assert (old == FLUID).sum() == 3 and (old == SOLID).sum() == 0
 
 
-def _matrix(cells, g):
-    """The Poisson system on the fluid cells (solid neighbours left out, air at q = 0)."""
-    fluid = np.argwhere(cells == FLUID)
-    index = {tuple(c): n for n, c in enumerate(fluid)}
-    rows, cols, vals = [], [], []
-    inv = (1 / g.hx**2, 1 / g.hy**2, 1 / g.hz**2)
-    dims = (g.nx, g.ny, g.nz)
-    for n, c in enumerate(fluid):
-        diag = 0.0
-        for a in range(3):
-            for step in (-1, 1):
-                nb = list(c)
-                nb[a] += step
-                if not 0 <= nb[a] < dims[a] or cells[tuple(nb)] == SOLID:
-                    continue
-                diag += inv[a]
-                if cells[tuple(nb)] == FLUID:
-                    rows.append(n)
-                    cols.append(index[tuple(nb)])
-                    vals.append(-inv[a])
-        rows.append(n)
-        cols.append(n)
-        vals.append(diag)
-    return sp.csr_matrix((vals, (rows, cols)), shape=(len(fluid),) * 2), fluid
-
-
 def test_a_flow_past_a_box_obstacle_has_no_flow_through_its_faces_and_no_divergence(rng):
     # a uniform stream plus noise in a tank with a box and a sphere in it, air on top: after
     # the projection no face of a solid cell carries flow and the fluid is divergence-free,
@@ -146,7 +120,7 @@ def test_a_flow_past_a_box_obstacle_has_no_flow_through_its_faces_and_no_diverge
     u0[P : P + g.nx + 1, P : P + g.ny, P : P + g.nz][touch_u] = 0.0
     div0 = np.zeros_like(div)
     divergence(u0, v0, w0, g, div0)
-    a, fluid = _matrix(cells, g)
+    a, fluid = poisson_matrix(cells, g)
     q_ref = spla.spsolve(a.tocsc(), -div0[tuple(fluid.T)])
     np.testing.assert_allclose(q[tuple(fluid.T)], q_ref, rtol=1e-6, atol=1e-9 * np.abs(q_ref).max())
     assert np.abs(div0[cells == FLUID]).max() > 10.0  # the obstacle's faces made divergence

@@ -47,7 +47,7 @@ from __future__ import annotations
 import numpy as np
 from numba import get_num_threads, njit, prange
 
-from .advection import CLAMP_MARGIN, extrapolate, fill_ghosts, known_faces
+from .advection import CLAMP_MARGIN, _trilinear, extrapolate, fill_ghosts, known_faces
 from .mac import PAD, MacGrid
 from .numba import _weights
 from .projection import AIR, FLUID, SOLID, SolveReport, solve_poisson
@@ -282,29 +282,6 @@ def _displacement_faces(cells, g: MacGrid, s, du, dv, dw):
                     ok, sa, sb = _face(cells, s, (i, j, k), (i, j, k + 1))
                     if ok:
                         dw[P + i, P + j, P + k + 1] = -(sb - sa) / g.hz
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _trilinear(u, axis, x, y, z, g):
-    """The trilinear interpolation of the stored face array ``u`` of component ``axis`` at
-    (x, y, z) inside the box, as the advection samples velocities."""
-    sx = (x - g.lo_x) / g.hx - (0.0 if axis == 0 else 0.5)
-    sy = (y - g.lo_y) / g.hy - (0.0 if axis == 1 else 0.5)
-    sz = (z - g.lo_z) / g.hz - (0.0 if axis == 2 else 0.5)
-    i = int(np.floor(sx))
-    j = int(np.floor(sy))
-    k = int(np.floor(sz))
-    fx, fy, fz = sx - i, sy - j, sz - k
-    i += PAD
-    j += PAD
-    k += PAD
-    c00 = u[i, j, k] * (1.0 - fx) + u[i + 1, j, k] * fx
-    c10 = u[i, j + 1, k] * (1.0 - fx) + u[i + 1, j + 1, k] * fx
-    c01 = u[i, j, k + 1] * (1.0 - fx) + u[i + 1, j, k + 1] * fx
-    c11 = u[i, j + 1, k + 1] * (1.0 - fx) + u[i + 1, j + 1, k + 1] * fx
-    c0 = c00 * (1.0 - fy) + c10 * fy
-    c1 = c01 * (1.0 - fy) + c11 * fy
-    return c0 * (1.0 - fz) + c1 * fz
 
 
 @njit(cache=True, nogil=True, inline="always")
