@@ -96,8 +96,8 @@ def test_reference_files_are_shipped_with_their_headers():
 
 @pytest.mark.parametrize("name", list(CASES))
 def test_case_scene_loads_and_resolves(name):
-    scene_name = f"validate_{name}"
-    assert scene_name in builtin_scene_names()
+    scene_name = CASES[name].scene_name  # validate_NAME, or another case's scene
+    assert scene_name.startswith("validate_") and scene_name in builtin_scene_names()
     base = load_scene(scene_name)
     flip = name.startswith("flip_")  # the FLIP/APIC solver's cases: no boundary particles
     assert base.params["solver"] == ("flip" if flip else "accurate")

@@ -187,9 +187,11 @@ class CaseResult:
         if self.error is not None:
             what = f"did not finish: {self.error}"
         else:
+            # a case with nothing to check (a report) lists its headline figures
+            shown = self.checked or [m for m in self.metrics if m.short]
             what = ", ".join(
                 f"{m.short or m.name} {m.value_text()}"
                 + ("" if m.passed is not False else f" > {_number(m.tolerance, m.unit)}")
-                for m in self.checked
+                for m in shown
             )
         return f"{self.name}: {self.verdict} ({what}) {self.wall_seconds:.1f} s"

@@ -16,6 +16,7 @@ from .base import QUICK_FRACTION, Case, particles_for
 from .dam_break import GATE_DELAY_MAX as GATE_DELAY_MAX  # outside __all__, as before
 from .dam_break import DamBreakCase
 from .dam_break import gate_delay as gate_delay  # outside __all__, as before
+from .flip_convergence import FlipConvergenceCase
 from .flip_volume import FlipVolumeCase
 from .hydrostatic import FlipHydrostaticCase, HydrostaticCase
 from .obstacle import ObstacleCase
@@ -26,6 +27,7 @@ __all__ = [
     "QUICK_FRACTION",
     "Case",
     "DamBreakCase",
+    "FlipConvergenceCase",
     "FlipHydrostaticCase",
     "FlipVolumeCase",
     "HydrostaticCase",
@@ -77,4 +79,5 @@ CASES: dict[str, Case] = {
         FlipVolumeCase(),
     )
 }
+CASES["flip_convergence"] = FlipConvergenceCase(CASES["flip_dam_break_n2"])
 """The validation cases by name, in the order `hybridfluid validate` runs them."""
