@@ -266,3 +266,20 @@ def test_a_live_switch_is_replayed_from_a_checkpoint():
     b.step(4)
     assert b.params.solver == "flip"
     assert a.read_state().pos.tobytes() == b.read_state().pos.tobytes()
+
+
+def test_a_checkpoint_file_carries_the_affine_matrices(tmp_path):
+    # run --resume's file (io/checkpoint.py) holds them as solver_affine
+    from hybridfluid.io.checkpoint import read_checkpoint, write_checkpoint
+
+    scene = hf.load_scene("dam_break", particles=1500, solver="flip")
+    a = hf.Simulation(scene)
+    a.step(5)
+    write_checkpoint(tmp_path, a.checkpoint(), frames=1, next_frame=1)
+    a.step(5)
+    cp = read_checkpoint(tmp_path)
+    assert cp["solver"]["affine"].shape == (3, 3, a.n)
+    b = hf.Simulation(scene)
+    b.restore(cp)
+    b.step(5)
+    assert a.read_state().pos.tobytes() == b.read_state().pos.tobytes()
