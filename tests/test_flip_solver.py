@@ -92,6 +92,10 @@ def test_no_particle_enters_an_obstacle_and_the_flow_goes_around_it():
         "params": {"solver": "flip", "time_step": 1 / 240},
     }
     sim = hf.Simulation(scene_from_dict(data))
+    # PBF has no obstacles: a live switch to it is refused as the scene loader refuses it
+    with pytest.raises(ParamError, match="switch live to 'pbf'.*has obstacles: they need"):
+        sim.set_params(solver="pbf")
+    assert sim.params.solver == "flip"
     inside = 0
     for _ in range(30):
         sim.step(4)

@@ -16,7 +16,7 @@ import numpy as np
 from .backends import make_backend
 from .kernels import lattice_kernel_sum
 from .params import PARAM_SPECS, FluidParams, ParamError, unknown_key_message
-from .scenes import Scene, h_over_spacing_problem, load_scene, resolve
+from .scenes import Scene, geometry_problem, h_over_spacing_problem, load_scene, resolve
 from .solver import Geometry, PBFLimits, StepLimits, Substep, solver_class
 from .state import ParticleState
 
@@ -303,10 +303,9 @@ class Simulation:
                 f"solver cannot switch live from {old.name!r} to {new.name!r}: they differ "
                 f"in boundary particles; {reset}"
             )
-        if self.scene.obstacles and not new.obstacles:
-            raise ParamError(f"solver {new.name!r} does not run this scene's obstacles")
-        if any(self.scene.periodic) and not new.periodic:
-            raise ParamError(f"solver {new.name!r} does not run this scene's periodic axes")
+        problem = geometry_problem(self.scene, values)
+        if problem is not None:
+            raise ParamError(f"solver cannot switch live to {new.name!r}: {problem}")
         solver = new(self._backend, params, self._geometry)
         solver.check_params(params)
         return solver

@@ -49,7 +49,12 @@ from .model import SCENE_SPECS, FluidRegion, Obstacle, Resolved, Scene, SceneErr
 from .parse import MAX_COORDINATE, MAX_REGION_SPEED, MIN_LENGTH
 from .parse import scene_from_dict as scene_from_dict
 from .resolution import resolve
-from .solver_rules import H_OVER_SPACING, density_kernel, h_over_spacing_problem
+from .solver_rules import (
+    H_OVER_SPACING,
+    density_kernel,
+    geometry_problem,
+    h_over_spacing_problem,
+)
 
 __all__ = [
     "H_OVER_SPACING",
@@ -68,6 +73,7 @@ __all__ = [
     "builtin_scene_names",
     "density_kernel",
     "estimate_memory",
+    "geometry_problem",
     "h_over_spacing_problem",
     "load_scene",
     "memory_limit",

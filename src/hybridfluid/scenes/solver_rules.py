@@ -47,26 +47,32 @@ def _check_h_over_spacing(where: str, h: float, s: float, margin: float = 1.0) -
         raise SceneError(f"{where}: {problem}")
 
 
-def _check_geometry(scene: Scene, params: dict[str, Any]) -> None:
-    """Obstacles and periodic axes need a solver that runs them (its class's ``obstacles``
-    and ``periodic``); obstacles run as boundary particles need boundary = 'particles'."""
+def geometry_problem(scene: Scene, params: dict[str, Any]) -> str | None:
+    """What keeps solver ``params["solver"]`` from running the scene's obstacles and
+    periodic axes (its class's ``obstacles`` and ``periodic``; obstacles run as boundary
+    particles need boundary = 'particles'), or None: the check of the loader and of a live
+    solver switch (``Simulation.set_params``)."""
     cls = solver_class(params["solver"])
     name = params["solver"]
     if scene.obstacles and not cls.obstacles:
         able = " or ".join(repr(n) for n, c in SOLVERS.items() if c.obstacles)
-        raise SceneError(
-            f"scene {scene.name!r} has obstacles: they need solver = {able}, not {name!r}"
-        )
+        return f"scene {scene.name!r} has obstacles: they need solver = {able}, not {name!r}"
     if any(scene.periodic) and not cls.periodic:
         able = " or ".join(repr(n) for n, c in SOLVERS.items() if c.periodic)
-        raise SceneError(
-            f"scene {scene.name!r} has periodic axes: they need solver = {able}, not {name!r}"
-        )
+        return f"scene {scene.name!r} has periodic axes: they need solver = {able}, not {name!r}"
     if scene.obstacles and cls.obstacles == "particles" and not uses_boundary_particles(params):
-        raise SceneError(
+        return (
             f"scene {scene.name!r} has obstacles: solver {name!r} runs them as boundary "
             f"particles, which need boundary = 'particles', not {params['boundary']!r}"
         )
+    return None
+
+
+def _check_geometry(scene: Scene, params: dict[str, Any]) -> None:
+    """:func:`geometry_problem` as a SceneError."""
+    problem = geometry_problem(scene, params)
+    if problem is not None:
+        raise SceneError(problem)
 
 
 def density_kernel(solver: str) -> str:
