@@ -7,11 +7,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from ...scenes import Scene
 from ...solver.flip import mac_grid
 from ...solver.flip.volume import cell_density
 from ..model import Metric, Panel, Plot, Series
 from .base import QUICK_FRACTION, Case, _blow_up_types, _finish_settings, _Stepper
+from .obstacle import ObstacleCase, leaks
 
 
 def grid_volume(x: np.ndarray, lo, hi, cell: float, spacing: float) -> tuple[float, float]:
@@ -56,12 +56,9 @@ class FlipVolumeCase(Case):
         "sample (every 0.05 s)."
     )
 
-    def characteristic_length(self, scene: Scene) -> float:
-        r = scene.regions[0]
-        return r.hi[1] - r.lo[1]
-
-    def length_text(self, scene: Scene) -> str:
-        return f"2a = {self.characteristic_length(scene):.5g} m (the column's height)"
+    # the obstacle case's tank and column: its characteristic length (the column's height)
+    characteristic_length = ObstacleCase.characteristic_length
+    length_text = ObstacleCase.length_text
 
     def list_line(self) -> str:
         return "FLIP/APIC 3D dam break onto obstacles, 10 s: volume within 1 %, no leaks"
@@ -73,21 +70,17 @@ class FlipVolumeCase(Case):
         cell = p.flip_cell * sim.spacing
         end = self.duration * (QUICK_FRACTION if quick else 1.0)
         samples = np.linspace(0.0, end, int(round(end / self.SAMPLE_DT)) + 1)
-        ts, vols, gaps, leaks = [], [], [], []
+        ts, vols, gaps, leaked = [], [], [], []
         stepper = _Stepper(sim, tick)
         try:
             for t in samples:
                 stepper.to(float(t))
                 x = sim.read_state().x.astype(np.float64)
-                sd = np.full(len(x), np.inf)
-                for ob in scene.obstacles:
-                    sd = np.minimum(sd, ob.signed_distance(x))
-                out_box = np.any((x < lo) | (x > hi), axis=1)
                 v, gap = grid_volume(x, lo, hi, cell, sim.spacing)
                 ts.append(sim.time)
                 vols.append(v)
                 gaps.append(gap)
-                leaks.append(int(np.count_nonzero((sd < 0.0) | out_box)))
+                leaked.append(leaks(scene, x)[0])
         except _blow_up_types() as exc:
             result.error = str(exc)
         _finish_settings(settings, sim)
@@ -130,7 +123,7 @@ class FlipVolumeCase(Case):
             ),
             Metric(
                 name="leaks: fluid particles inside an obstacle or outside the tank",
-                value=float(max(leaks)) if leaks else None,
+                value=float(max(leaked)) if leaked else None,
                 tolerance=0.0,
                 short="leaks",
                 definition=f"the largest count over the {len(ts)} samples",
@@ -153,7 +146,7 @@ class FlipVolumeCase(Case):
             "t_s": np.array(ts),
             "volume_drift_percent": drift,
             "interior_gaps_percent": gap_pct,
-            "leaks": np.array(leaks, dtype=np.float64),
+            "leaks": np.array(leaked, dtype=np.float64),
         }
         result.plots.append(
             Plot(

@@ -11,6 +11,20 @@ from ..model import Metric, Panel, Plot, Series, Shape
 from .base import QUICK_FRACTION, Case, _blow_up_types, _finish_settings, _Stepper
 
 
+def leaks(scene: Scene, x: np.ndarray) -> tuple[int, np.ndarray]:
+    """How many of the fluid particles ``x`` (N, 3) are inside an obstacle of ``scene``
+    (``Obstacle.signed_distance < 0``) or outside its tank along an axis that is not
+    periodic, and each particle's signed distance to the nearest obstacle (inf without
+    obstacles)."""
+    lo, hi = np.array(scene.domain_lo), np.array(scene.domain_hi)
+    closed = ~np.array(scene.periodic)
+    sd = np.full(len(x), np.inf)
+    for ob in scene.obstacles:
+        sd = np.minimum(sd, ob.signed_distance(x))
+    out_box = np.any(((x < lo) | (x > hi)) & closed, axis=1)
+    return int(np.count_nonzero((sd < 0.0) | out_box)), sd
+
+
 class ObstacleCase(Case):
     """A 3D dam break onto obstacles: no leaks, density, energy."""
 
@@ -49,12 +63,11 @@ class ObstacleCase(Case):
         gvec = np.array(p.gravity, dtype=np.float64)
         m = p.particle_mass
         lo, hi = np.array(scene.domain_lo), np.array(scene.domain_hi)
-        closed = ~np.array(scene.periodic)
         end = self.duration * (QUICK_FRACTION if quick else 1.0)
         frames = np.linspace(0.0, end, int(round(end / self.FRAME_DT)) + 1)
         snap_t = [float(frames[np.abs(frames - end * f).argmin()]) for f in (0.3, 0.6, 1.0)]
         snaps = []
-        ts, leaks, min_d, dens, e_tot = [], [], [], [], []
+        ts, leaked, min_d, dens, e_tot = [], [], [], [], []
         e_pot0 = None
         stepper = _Stepper(sim, tick)
         try:
@@ -63,12 +76,9 @@ class ObstacleCase(Case):
                 st = sim.read_state()
                 x = st.x.astype(np.float64)
                 v = st.v.astype(np.float64)
-                sd = np.full(len(x), np.inf)
-                for ob in scene.obstacles:
-                    sd = np.minimum(sd, ob.signed_distance(x))
-                out_box = np.any(((x < lo) | (x > hi)) & closed, axis=1)
+                count, sd = leaks(scene, x)
                 ts.append(sim.time)
-                leaks.append(int(np.count_nonzero((sd < 0.0) | out_box)))
+                leaked.append(count)
                 min_d.append(float(sd.min()) / sim.spacing)
                 # the density of the initial lattice is the solver's business until the
                 # first step has summed it: measure from the first step on
@@ -90,7 +100,7 @@ class ObstacleCase(Case):
         result.metrics += [
             Metric(
                 name="leaks: fluid particles inside an obstacle or outside the tank",
-                value=float(max(leaks)) if leaks else None,
+                value=float(max(leaked)) if leaked else None,
                 tolerance=0.0,
                 short="leaks",
                 definition=f"the largest count over the {len(ts)} frames (every "
@@ -141,7 +151,7 @@ class ObstacleCase(Case):
         ]
         result.tables["frames"] = {
             "t_s": ts_a,
-            "leaks": np.array(leaks, dtype=np.float64),
+            "leaks": np.array(leaked, dtype=np.float64),
             "min_distance_over_spacing": np.array(min_d),
             "density_error_mean_percent": dens_a,
             "energy_change_over_Epot0_percent": energy,
@@ -182,7 +192,7 @@ class ObstacleCase(Case):
                         "leaks",
                         "t (s)",
                         "particles",
-                        [Series("leaks", ts_a, np.array(leaks, float), "line", "C3")],
+                        [Series("leaks", ts_a, np.array(leaked, float), "line", "C3")],
                     ),
                     Panel(
                         "density error",
