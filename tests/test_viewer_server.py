@@ -377,9 +377,15 @@ def test_handshake_welcome_and_frames(static_dir: Path) -> None:
             assert 0 < status["rtf"] < status["steps_per_s"] * sim.params.time_step * 1.001
             assert 0 <= status["density_error"] <= status["density_error_max"] < 0.2
 
+            # the density of a known state, the column one batch after rest: left running,
+            # the frame came at whatever time the waits above took (0.5 to 0.95 s on a quiet
+            # machine), and by 0.9 s the surge splashes and a lone droplet reads ~260 kg/m^3
+            await acked(ws, "control", "p", action="pause")
+            await acked(ws, "control", "r", action="reset")
+            await acked(ws, "control", "s", action="step")
             await send(ws, "view", colour_by="density", id="c")
             assert (await next_event(ws, "ack"))["ref"] == "c"
-            f = await next_frame(ws, where=lambda f: f.colour_mode == "density")
+            f = await next_frame(ws, where=lambda f: f.colour_mode == "density" and f.time > 0)
             # kg/m^3: near the rest density inside, lower at the free surface
             assert abs(np.median(f.colour) - 1000.0) < 100.0
             assert np.all((f.colour > 300.0) & (f.colour < 1500.0))
