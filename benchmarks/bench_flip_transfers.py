@@ -50,7 +50,7 @@ def main() -> None:
         g = mac_grid(scene.domain_lo, scene.domain_hi, 2 * r.spacing)
         order = np.zeros(pos.shape[1], np.int64)
         start = np.zeros(g.n_cells + 1, np.int64)
-        sort_by_cell(pos, g, order, start)
+        sort_by_cell(pos, np.arange(pos.shape[1]), g, order, start)
         pos = np.ascontiguousarray(pos[:, order])
         rng = np.random.default_rng(0)
         vel = rng.normal(size=pos.shape[1])

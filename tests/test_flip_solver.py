@@ -22,7 +22,7 @@ def flip_scene(particles=4000, *, hi=(0.4, 0.4, 0.2), fill_lo=(0, 0, 0), fill_hi
         "particles": particles,
         "domain": {"hi": list(hi)},
         "fluid": [{"shape": "box", "lo": list(fill_lo), "hi": list(fill_hi or hi)}],
-        "params": {"solver": "flip", "time_step": 1 / 240, **params},
+        "params": {"solver": "flip", "flip_time_step": 1 / 240, **params},
     }
     return scene_from_dict(data)
 
@@ -32,12 +32,19 @@ def flip_scene(particles=4000, *, hi=(0.4, 0.4, 0.2), fill_lo=(0, 0, 0), fill_hi
 
 def test_a_blob_in_free_fall_falls_as_the_closed_form_says():
     # a cube of fluid far from the walls: the projection leaves a uniform velocity alone,
-    # so after n steps v = n g dt (f32 state: to its rounding)
+    # so after n steps v = n g dt (f32 state: to its rounding). The step is flip_time_step:
+    # the SPH solvers' time_step is not FLIP's
     scene = flip_scene(
-        1000, hi=(1.0, 1.0, 1.0), fill_lo=(0.4, 0.6, 0.4), fill_hi=(0.6, 0.8, 0.6), precision="f64"
+        1000,
+        hi=(1.0, 1.0, 1.0),
+        fill_lo=(0.4, 0.6, 0.4),
+        fill_hi=(0.6, 0.8, 0.6),
+        precision="f64",
+        time_step=1e-3,
     )
     sim = hf.Simulation(scene)
-    dt = sim.params.time_step
+    dt = sim.params.flip_time_step
+    assert dt == 1 / 240
     sim.step(20)
     n = sim.steps
     assert sim.time == pytest.approx(n * dt)
@@ -89,7 +96,7 @@ def test_no_particle_enters_an_obstacle_and_the_flow_goes_around_it():
             {"shape": "box", "lo": [0.3, 0.0, 0.0], "hi": [0.36, 0.06, 0.2]},
             {"shape": "sphere", "center": [0.45, 0.12, 0.1], "radius": 0.05},
         ],
-        "params": {"solver": "flip", "time_step": 1 / 240},
+        "params": {"solver": "flip", "flip_time_step": 1 / 240},
     }
     sim = hf.Simulation(scene_from_dict(data))
     # PBF has no obstacles: a live switch to it is refused as the scene loader refuses it
@@ -188,7 +195,8 @@ def test_a_dropped_call_drops_its_affine_matrices_too():
         ("flip_blend", 1.5, "flip_blend"),
         ("flip_transfer", "pic", "flip_transfer"),
         ("flip_tolerance", 0.0, "flip_tolerance"),
-        ("flip_cfl", 5.0, "flip_cfl"),
+        ("flip_cfl", 6.0, "flip_cfl"),
+        ("flip_time_step", 0.5, "flip_time_step"),
         ("flip_max_iterations", 0, "flip_max_iterations"),
     ],
 )

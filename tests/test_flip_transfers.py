@@ -34,7 +34,7 @@ def _particles(rng, n=400):
 def _sorted(pos, g):
     order = np.zeros(pos.shape[1], dtype=np.int64)
     start = np.zeros(g.n_cells + 1, dtype=np.int64)
-    sort_by_cell(pos, g, order, start)
+    sort_by_cell(pos, np.arange(pos.shape[1]), g, order, start)
     return order, start
 
 

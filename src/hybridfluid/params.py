@@ -421,15 +421,30 @@ class FluidParams:
         "per cell. Set in the scene and reset.",
     )
     flip_cfl: float = _param(
-        1.0,
+        2.0,
         low=0.05,
-        high=2.0,
+        high=5.0,
         group="flip",
         live=True,
         solver="flip",
         help="The FLIP step's CFL number in cells: dt <= flip_cfl cell / |v|max (and "
-        "time_step, and sqrt(flip_cfl cell / |g|) from rest), so no particle crosses more "
-        "than that many cells in a step (the velocity is extrapolated far enough into air).",
+        "flip_time_step, and sqrt(flip_cfl cell / |g|) from rest), so no particle crosses more "
+        "than that many cells in a step (the velocity is extrapolated 2 + ceil(flip_cfl) "
+        "faces into air, far enough for it). Measured on the 50k dam break against steps of "
+        "1/240 s: the front 1-2 % (under a cell) ahead at 2, the default, 2.5 % at 3.",
+    )
+    flip_time_step: float = _param(
+        1.0 / 60.0,
+        unit="s",
+        low=1e-5,
+        high=0.1,
+        group="flip",
+        live=True,
+        log=True,
+        solver="flip",
+        help="The longest FLIP step, s (the SPH solvers' is time_step): the step is this, "
+        "shortened where flip_cfl cells / |v|max is shorter. The pressure solve is implicit, "
+        "so nothing else bounds it; the default is one displayed frame at 60 frames/s.",
     )
     flip_tolerance: float = _param(
         1e-4,
@@ -538,9 +553,9 @@ class FluidParams:
         group="time",
         live=True,
         log=True,
+        solver="wcsph,pbf,accurate",
         help="WCSPH: the fixed step, or the upper bound of the CFL step. PBF: the step, "
-        "shortened only where cfl_number h / |v|max is shorter. FLIP: the step, shortened "
-        "where flip_cfl cells / |v|max is shorter.",
+        "shortened only where cfl_number h / |v|max is shorter. (FLIP's is flip_time_step.)",
     )
     cfl_number: float = _param(
         0.4,

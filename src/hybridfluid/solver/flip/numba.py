@@ -68,13 +68,18 @@ def _cell(x, lo, h, n):
 
 
 @njit(cache=True, nogil=True)
-def sort_by_cell(pos, g, order, start):
-    """Counting sort of the particles (``pos`` (3, N)) by MAC cell, x fastest: ``order[k]``
-    is the particle in slot k (each cell in particle order), ``start[c]:start[c + 1]`` the
-    slots of cell c (``start`` has n_cells + 1 entries). Positions outside the box count in
-    the nearest cell."""
+def sort_by_cell(pos, ids, g, order, start):
+    """Counting sort of the particles (``pos`` (3, N), particle ids ``ids`` (N), a
+    permutation of 0..N-1) by MAC cell, x fastest, and within a cell by particle id:
+    ``order[k]`` is the row in slot k, ``start[c]:start[c + 1]`` the slots of cell c
+    (``start`` has n_cells + 1 entries). Positions outside the box count in the nearest
+    cell. The order depends on the positions and ids only, not on the order the rows come
+    in (as :func:`hybridfluid.grid.counting_sort`): a substep sorted from the previous
+    substep's order and one sorted from the user's state give the same slots, so the
+    transfers' sums, and the run to the bit, do not depend on where a call began."""
     n = pos.shape[1]
     cell = np.empty(n, dtype=np.int64)
+    by_id = np.empty(n, dtype=np.int64)
     start[:] = 0
     for p in range(n):
         cx = _cell(pos[0, p], g.lo_x, g.hx, g.nx)
@@ -83,10 +88,12 @@ def sort_by_cell(pos, g, order, start):
         c = (cz * g.ny + cy) * g.nx + cx
         cell[p] = c
         start[c + 1] += 1
+        by_id[ids[p]] = p
     for c in range(start.shape[0] - 1):
         start[c + 1] += start[c]
     fill = start[:-1].copy()
-    for p in range(n):
+    for j in range(n):
+        p = by_id[j]
         c = cell[p]
         order[fill[c]] = p
         fill[c] += 1
@@ -428,7 +435,7 @@ class Stages:
             geo = self.geometry
             self.pipe = self._pipeline(g, geo.boxes, geo.spheres, surface="density")
         src, dst = b.sort_source()
-        order = self.pipe.order(src.pos)
+        order = self.pipe.order(src.pos, src.ids)
         n = len(order)
         xs, vs, aff = np.empty((3, n)), np.empty((3, n)), np.empty((3, 3, n))
         apic = params.flip_transfer == "apic"

@@ -29,7 +29,7 @@ class FlipLimits:
     force: float
     """sqrt(flip_cfl cell / |g|): from rest, gravity moves a particle at most that far."""
     cap: float
-    """time_step."""
+    """flip_time_step."""
     dt: float
 
     def as_dict(self) -> dict[str, float]:
@@ -39,12 +39,13 @@ class FlipLimits:
 
 def flip_step_limits(params: FluidParams, vmax: float, cell: float) -> FlipLimits:
     """The FLIP step for the top speed ``vmax`` on cells ``cell`` m wide (the smallest
-    side): time_step, capped by the CFL limits."""
+    side): flip_time_step, capped by the CFL limits."""
     cfl = params.flip_cfl
     speed = cfl * cell / vmax if vmax > 0 else math.inf
     g = math.sqrt(sum(c * c for c in params.gravity))
     force = math.sqrt(cfl * cell / g) if g > 0 else math.inf
-    return FlipLimits(speed, force, params.time_step, min(params.time_step, speed, force))
+    cap = params.flip_time_step
+    return FlipLimits(speed, force, cap, min(cap, speed, force))
 
 
 @dataclass
@@ -161,7 +162,7 @@ class FLIP(SolverDefaults):
             )
         reasons.append(
             f"a particle was moved faster than max_speed = {params.max_speed:.3g} m/s in one "
-            f"step (dt = {dt:.3g} s): lower time_step or flip_cfl (now {params.flip_cfl:g}), "
+            f"step (dt = {dt:.3g} s): lower flip_time_step or flip_cfl (now {params.flip_cfl:g}), "
             f"or raise max_speed"
         )
         return "; ".join(reasons)
@@ -174,6 +175,6 @@ class FLIP(SolverDefaults):
         )
         return (
             f"FLIP/APIC hybrid, {transfer} transfer, cells of {params.flip_cell:g} spacings, "
-            f"dt <= {params.time_step:.3g} s (CFL {params.flip_cfl:g} cells), pressure "
+            f"dt <= {params.flip_time_step:.3g} s (CFL {params.flip_cfl:g} cells), pressure "
             f"tolerance {params.flip_tolerance:g} 1/s"
         )

@@ -128,11 +128,13 @@ class Pipeline:
         self.cells = np.zeros((g.nx, g.ny, g.nz), dtype=np.int8)
         self.start = np.zeros(g.n_cells + 1, dtype=np.int64)
 
-    def order(self, pos: np.ndarray) -> np.ndarray:
-        """The particles' order by cell (a stable counting sort: the same order for the
-        same positions)."""
-        order = np.zeros(pos.shape[1], dtype=np.int64)
-        sort_by_cell(pos, self.g, order, self.start)
+    def order(self, pos: np.ndarray, ids: np.ndarray | None = None) -> np.ndarray:
+        """The rows' order by cell, within a cell by particle id (``ids``: the rows'
+        particle ids; None: row i is particle i): the same order for the same particles in
+        whatever order the rows come."""
+        n = pos.shape[1]
+        order = np.zeros(n, dtype=np.int64)
+        sort_by_cell(pos, np.arange(n) if ids is None else ids, self.g, order, self.start)
         return order
 
     def run(

@@ -66,6 +66,25 @@ def _settings(sim: Any, resolution: int, length_text: str, backend: str) -> dict
         "backend": backend,
         "precision": p.precision,
         "solver": p.solver,
+    }
+    if p.solver == "flip":
+        out.update(
+            {
+                "flip_transfer": p.flip_transfer,
+                "flip_cell (spacings)": p.flip_cell,
+                "rest_density (kg/m^3)": p.rest_density,
+                "gravity (m/s^2)": list(p.gravity),
+                "flip_cfl (cells)": p.flip_cfl,
+                "flip_time_step (s)": p.flip_time_step,
+                "flip_tolerance (1/s)": p.flip_tolerance,
+                "flip_pressure_solver": p.flip_pressure_solver,
+                "flip_volume_correction": p.flip_volume_correction,
+            }
+        )
+        if p.flip_transfer == "flip":
+            out["flip_blend"] = p.flip_blend
+        return out
+    out |= {
         "boundary": p.boundary,
         "smoothing_length h (m)": p.smoothing_length,
         "h / spacing": p.smoothing_length / sim.spacing,
