@@ -235,21 +235,28 @@ def velocity(
 @wp.kernel
 def mac_keys(
     pos: wp.array(dtype=wp.vec3),
+    ids: wp.array(dtype=wp.int32),
     g: Mac,
     keys: wp.array(dtype=wp.int32),
     vals: wp.array(dtype=wp.int32),
+    row_of: wp.array(dtype=wp.int32),
 ):
-    """Each row's MAC cell, x fastest (:func:`.numba.sort_by_cell`), and the row itself: the
-    stable sort that follows keeps each cell in row order, as the counting sort does."""
+    """Each particle's MAC cell (x fastest, as :func:`.numba.sort_by_cell` numbers them),
+    written at the particle's id: the stable sort that follows orders each cell by
+    particle id whatever order the rows are in, so the slots (and every sum over them)
+    depend on the state only, not on how the substeps were batched into calls."""
     k = wp.tid()
+    i = ids[k]
     c = cell_of(pos[k], g)
-    keys[k] = (c[2] * g.n[1] + c[1]) * g.n[0] + c[0]
-    vals[k] = k
+    keys[i] = (c[2] * g.n[1] + c[1]) * g.n[0] + c[0]
+    vals[i] = i
+    row_of[i] = k
 
 
 @wp.kernel
 def gather_particles(
     vals: wp.array(dtype=wp.int32),
+    row_of: wp.array(dtype=wp.int32),
     src_pos: wp.array(dtype=wp.vec3),
     src_vel: wp.array(dtype=wp.vec3),
     src_ids: wp.array(dtype=wp.int32),
@@ -260,13 +267,14 @@ def gather_particles(
     dst_ids: wp.array(dtype=wp.int32),
     dst_aff: wp.array(dtype=wp.mat33),
 ):
-    """Slot s of the new buffers from row vals[s] of the old ones (FLIP's particles carry
-    no affine matrix: zeros unless ``apic``)."""
+    """Slot s of the new buffers from the old row of particle vals[s] (FLIP's particles
+    carry no affine matrix: zeros unless ``apic``)."""
     s = wp.tid()
-    k = vals[s]
+    i = vals[s]
+    k = row_of[i]
     dst_pos[s] = src_pos[k]
     dst_vel[s] = src_vel[k]
-    dst_ids[s] = src_ids[k]
+    dst_ids[s] = i
     if apic != 0:
         dst_aff[s] = src_aff[k]
     else:
@@ -1156,6 +1164,7 @@ class Stages:
         self._aff = [wp.zeros(n, dtype=wp.mat33, device=d) for _ in range(2)]
         self._keys = wp.zeros(2 * n, dtype=wp.int32, device=d)
         self._vals = wp.zeros(2 * n, dtype=wp.int32, device=d)
+        self._row_of = wp.zeros(n, dtype=wp.int32, device=d)
         self._ids = None
         self.times: dict[str, float] = {}
         self.timing = False
@@ -1190,11 +1199,13 @@ class Stages:
 
     def sort(self, src, dst, src_aff, dst_aff, apic: bool) -> None:
         """The rows of ``src`` (and their matrices ``src_aff``) into ``dst`` by MAC cell, a
-        stable radix sort: each cell in ``src``'s row order, the slots of the Numba
-        backend's counting sort."""
+        stable radix sort of keys written at the particles' ids: each cell in particle-id
+        order (:func:`mac_keys`; the Numba backend's counting sort keeps each cell in row
+        order instead: the same slots when the rows are in id order, at a call's first
+        substep)."""
         a = self.arrays
         n = self.backend.n
-        self._launch(mac_keys, n, [src.pos, a.mac, self._keys, self._vals])
+        self._launch(mac_keys, n, [src.pos, src.ids, a.mac, self._keys, self._vals, self._row_of])
         bits = max(1, (a.g.n_cells - 1).bit_length())
         wp.utils.radix_sort_pairs(self._keys, self._vals, n, end_bit=bits)
         self._launch(
@@ -1202,6 +1213,7 @@ class Stages:
             n,
             [
                 self._vals,
+                self._row_of,
                 src.pos,
                 src.vel,
                 src.ids,
