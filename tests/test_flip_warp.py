@@ -13,11 +13,12 @@ here, each stopped at the same tolerance):
   RK2 and the push-out on the same (float32) input to 1e-5 of the largest value (1e-6 m
   for positions); the volume correction's density to 1e-5, its moves to 5 % of the largest
   (the two solves stop at 1e-3 in different places);
-- whole runs: a 2,000-particle dam break to t = 0.3 s (~75 substeps): per-particle positions
-  after 10 substeps to 1e-4 m (float32 rounding amplified by the solves, measured ~1e-5),
-  then the centre of mass to 2e-3 m and the front to 2 % of the box (single particles
-  have diverged chaotically), the mean density (the volume) to 1 %, every solve converged,
-  no particle out of the box; an obstacle scene: no particle inside an obstacle;
+- whole runs: a 2,000-particle dam break to t = 0.5 s (30 substeps): every particle's
+  position to 5e-5 m after 10 substeps and 2e-4 m at the end (measured 5.7e-6 and 2.8e-5:
+  float32 rounding and the solves' different stops, grown by the flow), the centre of mass
+  to 1e-5 m, the front to 1e-4 m, the mean density (the volume) to 1e-4, every solve
+  converged, no particle out of the box, the carried APIC matrices to 5 %; an obstacle
+  scene: no particle inside an obstacle; flip_max_iterations caps and counts the solves;
 - on the CPU device a run repeats bit for bit and does not depend on how it was batched;
   FLIP's refusals (periodic axes, f64) hold on this backend.
 """
@@ -329,31 +330,49 @@ def test_dam_break_agrees_with_numba():
         sim.step(10)
     early = float(np.abs(a.state.x - b.state.x).max())
     for sim in (a, b):
-        sim.advance_to(0.3)
+        sim.advance_to(0.5)
     xa, xb = a.read_state().x.astype(np.float64), b.read_state().x.astype(np.float64)
     lo, hi = b.domain
+    late = float(np.abs(xa - xb).max())
     com = float(np.abs(xa.mean(0) - xb.mean(0)).max())
     front = abs(xa[:, 0].max() - xb[:, 0].max())
     rho_a, rho_b = float(a.state.rho.mean()), float(b.state.rho.mean())
     solves = b.pressure_solve
     print(
         f"FLIP dam break, {b.n} particles, Warp CPU vs Numba: 10 substeps max |dx| "
-        f"{early:.3g} m; t = 0.3 s ({b.steps} vs {a.steps} substeps): centre of mass "
-        f"{com:.3g} m, front {front:.3g} m, mean density {rho_b:.1f} vs {rho_a:.1f}; Warp "
-        f"solves: most iterations {solves.most_iterations}, last {solves.last}, volume "
-        f"{solves.last_volume}"
+        f"{early:.3g} m; t = 0.5 s ({b.steps} vs {a.steps} substeps): max |dx| {late:.3g} m, "
+        f"centre of mass {com:.3g} m, front {front:.3g} m, mean density {rho_b:.2f} vs "
+        f"{rho_a:.2f}; Warp solves: most iterations {solves.most_iterations}, last "
+        f"{solves.last}, volume {solves.last_volume}"
     )
-    assert early < 1e-4
-    assert com < 2e-3
-    assert front < 0.02 * (hi[0] - lo[0])
-    assert abs(rho_b - rho_a) < 0.01 * rho_a
+    # measured: 5.7e-6 m after 10 substeps, 2.8e-5 m at 0.5 s; the centre of mass 8e-7 m,
+    # the front 4e-7 m, the mean density 4e-4 kg/m^3 apart. The bounds are ~7x those: what
+    # float32 rounding (1e-7 m a coordinate, 1e-6 of a face velocity) and the two solves'
+    # different stops within flip_tolerance (velocity ~ tol h = 7e-6 m/s) grow to in 30
+    # substeps; a real disagreement (a wrong face, a missed wall) moves particles by mm
+    assert early < 5e-5
+    assert late < 2e-4
+    assert com < 1e-5 and front < 1e-4
+    assert abs(rho_b - rho_a) < 1e-4 * rho_a
+    assert a.steps == b.steps
     assert solves.solves == b.steps and solves.unconverged == 0
     assert solves.volume_unconverged == 0
     assert np.all(xb >= lo) and np.all(xb <= hi)
-    assert xb[:, 0].max() > 0.6  # the front has left the column (0.3 m wide at the start)
+    assert xb[:, 0].max() > 1.2  # the front has crossed most of the tank (1.6 m)
     aff_a = a.checkpoint()["solver"]["affine"]
     aff_b = b.checkpoint()["solver"]["affine"]  # carried, by particle, on the host
-    assert aff_b.shape == aff_a.shape and np.abs(aff_b).max() > 1.0
+    assert np.abs(aff_b).max() > 1.0
+    close_to_max(aff_a, aff_b, 0.05, "APIC matrices")
+
+
+def test_flip_max_iterations_is_honoured_and_counted():
+    sim = hf.Simulation(dam(1000), backend="warp")
+    sim.set_params(flip_max_iterations=2, flip_tolerance=1e-8)
+    sim.step(3)
+    ps = sim.pressure_solve
+    assert ps.solves == 3 and ps.unconverged == 3 and not ps.last.converged
+    assert ps.last.iterations == 2 and ps.last.residual > 1e-8
+    assert ps.volume_unconverged == 3 and ps.last_volume.iterations == 2
 
 
 def test_no_particle_enters_an_obstacle():

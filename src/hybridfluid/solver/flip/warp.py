@@ -10,12 +10,17 @@ One substep (:meth:`Stages.substep`), every array on the device:
     u -= grad q -> extrapolate into air -> ghost nodes -> grid-to-particle -> RK2 advection
     -> volume correction (a second solve) -> obstacle push-out -> rho, p at the particles
 
-- **Particle to grid** is a scatter with ``wp.atomic_add``: each particle adds its 27
-  weighted masses and momenta per component. On a CUDA device the atomics' order varies,
-  so float32 sums (and so a run) are **not bit-identical run to run on a GPU**; on Warp's
-  CPU device kernels run on one thread in slot order, and runs repeat bit for bit there
-  (tested). The Numba backend's scatter sums each node in slot order: the two backends
-  agree to float32 rounding, not bit for bit.
+- **Sort**: a stable radix sort of MAC-cell keys written at the particles' ids, so each
+  cell is in particle-id order and the slots depend on the state only (not on how the
+  substeps were batched into calls).
+- **Particle to grid** (and the density on the grid) is a scatter with
+  ``wp.atomic_add``: each particle adds its 27 weighted masses and momenta per component.
+  On a CUDA device the atomics' order varies, so the float32 sums (and so a run) are **not
+  bit-identical run to run on a GPU** (Warp's ``DeterministicMode.RUN_TO_RUN`` module
+  option would make them so, at a cost not measured here: no GPU). On Warp's CPU device
+  a kernel runs its threads in order on one core: a run repeats bit for bit there, and
+  for any batching of its substeps into calls (tested). The Numba backend's scatter sums
+  each node in slot order in float64: the two agree to float32 rounding, not bit for bit.
 - **The pressure solve** is ``warp.optim.linear.cg`` with Warp's Jacobi preconditioner
   (``preconditioner(A, "diag")``) over a ``warp.sparse`` BSR matrix of 1 x 1 blocks with
   one row per cell: the ghost-fluid matrix of :mod:`.projection` on the fluid cells, the
@@ -34,7 +39,16 @@ One substep (:meth:`Stages.substep`), every array on the device:
 - **APIC's matrices** stay on the device between substeps (two buffers, swapped as the
   particle buffers are): :class:`DeviceAffine` hands them to the solver and converts to
   the host's (3, 3, N) float64 array only when the solver stores them (``end_step``,
-  once per call); :attr:`Stages.ids` downloads the new order's particle ids likewise.
+  once per call; the call's first substep uploads them back); :attr:`Stages.ids`
+  downloads the new order's particle ids likewise.
+
+Measured on Warp's CPU device (one thread; 2-core machine at load ~1.8), 20,280-particle
+dam break: 210 ms a substep against the Numba backend's 11.6 ms, the pressure solve 109 ms
+(75 Jacobi-CG iterations against multigrid's 8) and the volume correction 77 ms (48
+against 4) of it; P2G 4.3 ms, extrapolation 11.7 ms. float32 is enough for the solve at
+these sizes: the true residual's largest entry ends at 1e-5 to 8e-5 1/s for
+flip_tolerance 1e-4 (a float32 floor would show as solves stopping at
+flip_max_iterations, which the report counts). No GPU figures yet.
 """
 
 from __future__ import annotations
