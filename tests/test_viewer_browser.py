@@ -387,6 +387,42 @@ def test_switching_the_solver_live_keeps_the_particles_and_shows_its_parameters(
     wait_until(lambda: runner.running, "the simulation to run again")
 
 
+def test_an_on_reset_parameter_waits_for_reset_which_reloads_the_scene_with_it(
+    page: Page, viewer: ServerThread
+) -> None:
+    runner = viewer.runner
+    pause(page, runner)
+    page.locator('[data-param="solver"] select').select_option("flip")
+    wait_until(lambda: runner.sim.params.solver == "flip", "solver flip in the simulation")
+    row = page.locator('[data-param="flip_cell"]').first
+    page.wait_for_function(
+        "() => { const e = document.querySelector('[data-param=\"flip_cell\"]');"
+        " return e && e.offsetParent !== null; }",
+        timeout=WAIT_MS,
+    )
+    assert "on Reset" in row.inner_text()
+    cell = runner.sim.params.flip_cell
+    box = page.locator('[data-param="flip_cell"] input').first
+    box.fill("3")
+    box.press("Enter")
+    # nothing is sent until Reset: the grid is built at the reset
+    page.wait_for_timeout(300)
+    assert runner.sim.params.flip_cell == cell and runner.sim.params.solver == "flip"
+    sim = runner.sim
+    button(page, "Reset").click()
+    # Reset reloads the scene with the value, and with the solver in use (a live switch's)
+    wait_until(lambda: runner.sim is not sim, "the scene reloaded")
+    assert runner.sim.params.flip_cell == 3.0 and runner.sim.params.solver == "flip"
+    assert runner.sim.time == 0.0 and runner.sim.scene.name == SCENE
+    page.wait_for_function("hf.state().params.flip_cell === 3", timeout=WAIT_MS)
+    # the control shows the value in force; a plain Reset now goes back to the scene's start
+    assert box.input_value() == "3"
+    sim = runner.sim
+    button(page, "Reset").click()
+    wait_until(lambda: runner.sim.time == 0.0, "the reset")
+    assert runner.sim is sim  # no reload: nothing changed
+
+
 def test_hovering_over_the_fluid_pushes_the_particles_near_the_ray(
     page: Page, viewer: ServerThread, monkeypatch: pytest.MonkeyPatch
 ) -> None:

@@ -502,6 +502,7 @@ def _fuzz_message(rng: random.Random, k: int) -> tuple[str | bytes, str | None]:
     elif kind == "load_scene":
         msg["scene"] = rng.choice(SCENES_FUZZED) if good else _junk(rng)
         msg["particles"] = rng.choice([None, rng.randint(100, 1200)]) if good else _junk(rng)
+        msg["params"] = rng.choice([None, {"xsph_c": 0.05}]) if good else _junk(rng)
     elif kind == "view":
         msg["colour_by"] = rng.choice(protocol.COLOUR_MODES) if good else _junk(rng)
     elif kind == "ping":

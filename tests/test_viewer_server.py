@@ -558,6 +558,25 @@ def test_load_scene_switches_and_keeps_the_command_line_overrides(static_dir: Pa
             # particles: null takes the command line's count
             await acked(a, "load_scene", "l2", scene="dam_break", particles=None)
             assert runner.sim.scene.particles == PARTICLES and runner.sim.n == n_before
+            # params override the scene's, the reset-only ones too (the panel's "on Reset")
+            await acked(
+                a, "load_scene", "l3", scene="dam_break", params={"solver": "flip", "flip_cell": 3}
+            )
+            assert runner.sim.params.solver == "flip" and runner.sim.params.flip_cell == 3.0
+            assert runner.sim.params.viscosity == 3.0
+            event = await next_event(b, "scene", where=lambda e: e["params"]["solver"] == "flip")
+            assert event["params"]["flip_cell"] == 3.0
+            # a bad one is refused by name, and the scene in use stays
+            sim = runner.sim
+            for params, named in (
+                ({"flip_cell": 9}, "flip_cell"),
+                ({"no_such": 1}, "no_such"),
+                ({"substeps": 1000}, "substeps"),  # a live one: its live range
+                ([1, 2], "params must be an object"),
+            ):
+                event = await reply(a, "load_scene", "bad", scene="drop", params=params)
+                assert event["type"] == "error" and named in event["message"], event
+            assert runner.sim is sim
             await a.close()
             await b.close()
 

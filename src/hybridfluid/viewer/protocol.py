@@ -26,7 +26,11 @@ checks them against and the server dispatches on):
     push        {origin, direction, velocity}   pointer forcing along a camera ray (world
                                                 units; the server scales velocity by
                                                 pointer_strength and uses pointer_radius)
-    load_scene  {scene, particles|null}         a built-in scene, optionally resized
+    load_scene  {scene, particles|null, params|null}
+                                                a built-in scene, optionally resized, with
+                                                params overriding its own (the reset-only
+                                                ones too: the panel's "on Reset" values;
+                                                live ones in their live range)
     view        {colour_by: speed|density|pressure|plain}   this client's colouring
     record      {action: start|stop}            start or finish a session file (the run
                                                 since its last reset, then everything that
@@ -409,6 +413,26 @@ def _parse_push(msg: dict, scene_names: Sequence[str]) -> dict[str, Any]:
     }
 
 
+def _scene_params(msg: dict) -> dict[str, Any] | None:
+    """load_scene's ``params``: None, or {name: value} of known parameters, each in its
+    range (a live one in its live range, as set_params takes it)."""
+    params = msg.get("params")
+    if params is None:
+        return None
+    if not isinstance(params, dict):
+        raise ProtocolError("load_scene: params must be an object {name: value} or null")
+    clean = {}
+    for name, value in params.items():
+        spec = PARAM_SPECS.get(name)
+        if spec is None:
+            raise ProtocolError(f"load_scene: unknown parameter {name!r}")
+        try:
+            clean[name] = validate_value(name, value, live=spec.live)
+        except ParamError as exc:
+            raise ProtocolError(f"load_scene: {exc}") from None
+    return clean
+
+
 def _parse_load_scene(msg: dict, scene_names: Sequence[str]) -> dict[str, Any]:
     name = _one_of(msg, "load_scene", "scene", scene_names)
     particles = msg.get("particles")
@@ -420,7 +444,7 @@ def _parse_load_scene(msg: dict, scene_names: Sequence[str]) -> dict[str, Any]:
         raise ProtocolError(
             f"load_scene: particles must be a whole number in [100, {MAX_PARTICLES}]"
         )
-    return {"scene": name, "particles": particles}
+    return {"scene": name, "particles": particles, "params": _scene_params(msg)}
 
 
 def _parse_view(msg: dict, scene_names: Sequence[str]) -> dict[str, Any]:
@@ -459,7 +483,7 @@ COMMANDS: dict[str, Command] = {
         Command("set_params", ("params",), _parse_set_params, by_runner=True),
         Command("control", ("action",), _parse_control, by_runner=True),
         Command("push", ("origin", "direction", "velocity"), _parse_push, by_runner=True),
-        Command("load_scene", ("scene", "particles"), _parse_load_scene, by_runner=True),
+        Command("load_scene", ("scene", "particles", "params"), _parse_load_scene, by_runner=True),
         Command("view", ("colour_by",), _parse_view, by_runner=False),
         Command("record", ("action",), _parse_record, by_runner=True),
         Command("ping", ("t",), _parse_ping, by_runner=False),

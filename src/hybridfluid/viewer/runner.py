@@ -306,12 +306,17 @@ class SimRunner:
         )
 
     def load_scene(
-        self, name: str | Path, *, particles: int | None = None
+        self,
+        name: str | Path,
+        *,
+        particles: int | None = None,
+        params: dict[str, Any] | None = None,
     ) -> concurrent.futures.Future:
         """Replace the simulation by a new scene (built in the simulation thread, with the
-        command line's overrides; ``particles`` replaces theirs when given). A bad scene
-        raises and keeps the old one. Publishes the new state, emits a ``scene`` event."""
-        return self._submit(lambda: self._do_load_scene(name, particles))
+        command line's overrides; ``particles`` and ``params`` (parameter values) replace
+        theirs when given). A bad scene raises and keeps the old one. Publishes the new
+        state, emits a ``scene`` event."""
+        return self._submit(lambda: self._do_load_scene(name, particles, params))
 
     def start_recording(self) -> concurrent.futures.Future:
         """Start writing a session file (in ``record_dir``, named after the scene and the
@@ -691,8 +696,10 @@ class SimRunner:
         )
         return hit
 
-    def _do_load_scene(self, name: str | Path, particles: int | None) -> dict[str, Any]:
-        overrides = dict(self._overrides)
+    def _do_load_scene(
+        self, name: str | Path, particles: int | None, params: dict[str, Any] | None = None
+    ) -> dict[str, Any]:
+        overrides = dict(self._overrides) | (params or {})
         if particles is not None:
             overrides["particles"] = particles
         scene = load_scene(name, **overrides)

@@ -581,7 +581,9 @@ class ViewerServer:
         )
 
     def _on_load_scene(self, client: _Client, request: dict[str, Any]) -> _Pending:
-        return self.runner.load_scene(request["scene"], particles=request["particles"])
+        return self.runner.load_scene(
+            request["scene"], particles=request["particles"], params=request["params"]
+        )
 
     def _on_view(self, client: _Client, request: dict[str, Any]) -> None:
         client.mode = request["colour_by"]

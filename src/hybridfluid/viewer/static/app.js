@@ -104,8 +104,11 @@ const panel = new Panel({
     state.colourBy = mode;
     send({ type: 'view', colour_by: mode });
   },
-  loadScene: (scene, particles) => {
-    const id = send({ type: 'load_scene', scene, particles: particles ?? null }, { withId: true });
+  loadScene: (scene, particles, params) => {
+    const id = send(
+      { type: 'load_scene', scene, particles: particles ?? null, params: params ?? null },
+      { withId: true },
+    );
     if (id != null) sceneRequests.add(id);
   },
   control: (action) => send({ type: 'control', action }),

@@ -155,7 +155,7 @@ function addNumberRow(folder, name, { low, high, log, get, set }) {
 
 export class Panel {
   /**
-   * actions: setParams(partial) -> id|null, view(mode), loadScene(name, particles|null),
+   * actions: setParams(partial) -> id|null, view(mode), loadScene(name, particles|null, params?),
    * control(action), record(action), particleSize(factor).
    */
   constructor(actions) {
@@ -167,6 +167,7 @@ export class Panel {
     this.throttles = {};
     this.editedAt = {};
     this.pendingIds = new Map(); // set_params id -> names, to undo a refused change
+    this.resetEdited = new Set(); // reset-only parameters edited since the scene came
     this.view = { particleSize: 1.0, colourBy: 'speed', scene: '', particles: 20000 };
     this.running = false;
     this.recording = false;
@@ -180,6 +181,7 @@ export class Panel {
     this.controllers = {};
     this.editedAt = {};
     this.pendingIds.clear();
+    this.resetEdited.clear();
     this.specs = welcome.specs || [];
     this.server = structuredClone(welcome.params || {});
     this.values = structuredClone(welcome.params || {});
@@ -244,10 +246,10 @@ export class Panel {
       .onChange((mode) => this.actions.view(mode));
     this.colourCtrl.domElement.title = 'What the colours show (the legend gives the range)';
 
-    // --- parameters, from the specs
+    // --- parameters, from the specs (the reset-only ones marked "on Reset": Reset applies
+    // them, reloading the scene)
     const folders = {};
     for (const spec of this.specs) {
-      if (!spec.live) continue; // the others need a reset: not sliders
       if (!(spec.name in this.values)) continue;
       const folder = folders[spec.group] ??= gui.addFolder(spec.group);
       this.addSpec(folder, spec);
@@ -292,32 +294,40 @@ export class Panel {
       return;
     }
     const ctrls = [];
-    const throttle = new Throttle((value) => this.send(name, value), SEND_INTERVAL_MS);
-    this.throttles[name] = throttle;
-    const changed = () => {
-      this.editedAt[name] = performance.now();
-      throttle.call(structuredClone(this.values[name]));
-    };
-    const finished = () => {
-      this.editedAt[name] = performance.now();
-      throttle.flush(structuredClone(this.values[name]));
-    };
+    let changed;
+    let finished;
+    if (spec.live) {
+      const throttle = new Throttle((value) => this.send(name, value), SEND_INTERVAL_MS);
+      this.throttles[name] = throttle;
+      changed = () => {
+        this.editedAt[name] = performance.now();
+        throttle.call(structuredClone(this.values[name]));
+      };
+      finished = () => {
+        this.editedAt[name] = performance.now();
+        throttle.flush(structuredClone(this.values[name]));
+      };
+    } else {
+      // a reset-only parameter: kept here until Reset reloads the scene with it
+      changed = finished = () => { this.resetEdited.add(name); };
+    }
+    const text = spec.live ? label(spec) : `${label(spec)} (on Reset)`;
     if (spec.kind === 'float') {
-      const c = addNumberRow(folder, label(spec), {
+      const c = addNumberRow(folder, text, {
         low: spec.low, high: top(spec), log: spec.log,
         get: () => this.values[name], set: (v) => { this.values[name] = v; },
       });
       ctrls.push(c.onChange(changed).onFinishChange(finished));
     } else if (spec.kind === 'int') {
       const c = folder.add(this.values, name, spec.low ?? undefined, top(spec) ?? undefined, 1)
-        .name(label(spec));
+        .name(text);
       ctrls.push(c.onChange(changed).onFinishChange(finished));
     } else if (spec.kind === 'bool') {
-      ctrls.push(folder.add(this.values, name).name(label(spec)).onChange(finished));
+      ctrls.push(folder.add(this.values, name).name(text).onChange(finished));
     } else if (spec.kind === 'choice') {
-      ctrls.push(folder.add(this.values, name, spec.choices).name(label(spec)).onChange(finished));
+      ctrls.push(folder.add(this.values, name, spec.choices).name(text).onChange(finished));
     } else if (spec.kind === 'vec3') {
-      const sub = folder.addFolder(label(spec));
+      const sub = folder.addFolder(text);
       sub.domElement.title = tooltip(spec);
       ['x', 'y', 'z'].forEach((axis, i) => {
         const c = addNumberRow(sub, axis, {
@@ -332,7 +342,8 @@ export class Panel {
       return;
     }
     for (const c of ctrls) {
-      c.domElement.title = tooltip(spec);
+      c.domElement.title = spec.live ? tooltip(spec)
+        : `${tooltip(spec)}\nApplied by Reset (reloads the scene with it)`;
       c.domElement.dataset.param = name;
     }
     this.controllers[name] = ctrls;
@@ -378,7 +389,8 @@ export class Panel {
       // someone else's value: the next edit must be sent even if it repeats our last one
       const t = this.throttles[name];
       if (t && t.sent !== undefined && !sameValue(t.sent, value)) t.sent = undefined;
-      const editing = !force && now - (this.editedAt[name] ?? -Infinity) < EDIT_HOLD_MS;
+      const editing = !force && (now - (this.editedAt[name] ?? -Infinity) < EDIT_HOLD_MS
+        || this.resetEdited.has(name)); // an "on Reset" value waits for Reset
       if (editing || sameValue(this.values[name], value)) continue;
       this.values[name] = structuredClone(value);
       this.refresh(name);
@@ -388,8 +400,16 @@ export class Panel {
     if (this.folders && solver !== undefined && solver !== this.solver) this.showSolver(solver);
   }
 
-  /** Show `scene` (its name and particle count) in the scene controls. */
+  /**
+   * Show `scene` (its name and particle count) in the scene controls, and the server's values
+   * of the "on Reset" parameters (a refused reload keeps the old scene and its values).
+   */
   showScene(scene) {
+    for (const name of this.resetEdited) {
+      if (name in this.server) this.values[name] = structuredClone(this.server[name]);
+      this.refresh(name);
+    }
+    this.resetEdited.clear();
     if (!scene) return;
     this.view.scene = scene.name;
     this.view.particles = scene.particles ?? scene.n ?? this.view.particles;
@@ -404,6 +424,7 @@ export class Panel {
     this.showScene(scene);
     for (const t of Object.values(this.throttles)) t.forget();
     this.editedAt = {};
+    this.resetEdited.clear();
     this.setParams(params, { force: true });
     if (params && 'solver' in params && params.solver !== this.solver) this.showSolver(params.solver);
     if (running !== undefined) this.setRunning(running);
@@ -426,10 +447,22 @@ export class Panel {
     this.colourCtrl?.updateDisplay();
   }
 
-  /** Reset: a changed particle count reloads the scene with it; otherwise control reset. */
+  /**
+   * Reset: a changed particle count or "on Reset" parameter reloads the scene with them (and
+   * with the solver in use, which a live switch may have changed: an "on Reset" value is for
+   * it); otherwise control reset.
+   */
   reset() {
     const count = this.view.particles;
-    if (this.countEdited && count !== this.sceneParticles) {
+    const countChanged = this.countEdited && count !== this.sceneParticles;
+    const params = {};
+    for (const name of this.resetEdited) {
+      if (!sameValue(this.values[name], this.server[name])) params[name] = structuredClone(this.values[name]);
+    }
+    if (Object.keys(params).length) {
+      if (this.server.solver !== undefined) params.solver = this.server.solver;
+      this.actions.loadScene(this.view.scene, countChanged ? count : null, params);
+    } else if (countChanged) {
       this.actions.loadScene(this.view.scene, count);
     } else {
       this.actions.control('reset');
