@@ -217,12 +217,6 @@ def test_the_cell_size_is_fixed_at_the_reset_and_the_live_ones_take_effect():
     assert sim.params.flip_transfer == "flip" and sim.last_limits.dt <= 1 / 240
 
 
-def test_flip_on_warp_is_refused_by_name():
-    pytest.importorskip("warp", reason="warp-lang is not installed")
-    with pytest.raises(ParamError, match="solver 'flip' runs on the numba backend"):
-        hf.Simulation(flip_scene(500), backend="warp")
-
-
 def test_a_solve_that_runs_out_of_iterations_is_counted():
     sim = hf.Simulation(hf.load_scene("dam_break", particles=2000, solver="flip"))
     sim.set_params(flip_max_iterations=2, flip_tolerance=1e-8)

@@ -34,7 +34,6 @@ import hybridfluid as hf  # noqa: E402
 from hybridfluid.backends import BackendError, cuda_device_present  # noqa: E402
 from hybridfluid.backends.warp_backend import WarpBackend  # noqa: E402
 from hybridfluid.scenes import SceneError, scene_from_dict  # noqa: E402
-from hybridfluid.solver import FLIP  # noqa: E402
 from hybridfluid.solver.base import Geometry  # noqa: E402
 from hybridfluid.solver.flip import mac_grid  # noqa: E402
 from hybridfluid.solver.flip import warp as flip_warp  # noqa: E402
@@ -54,15 +53,6 @@ from hybridfluid.solver.flip.volume import cell_density, correct_volume  # noqa:
 from hybridfluid.state import ParticleState  # noqa: E402
 
 F32 = np.float32
-
-
-@pytest.fixture(autouse=True)
-def _warp_registered(monkeypatch):
-    """TEMPORARY, until ``solver/flip/solver.py`` lists the backend (``backends = ("numba",
-    "warp")``): register it for this file's tests only. Once it is listed this does
-    nothing; delete it then."""
-    if "warp" not in FLIP.backends:
-        monkeypatch.setattr(FLIP, "backends", (*FLIP.backends, "warp"))
 
 
 def close_to_max(a, b, rel: float, what: str = "") -> None:

@@ -26,8 +26,12 @@ Kugelstadt, Longva, Thuerey & Bender 2019).
 - ``surface.py``: the union-of-spheres level set (measured against the density surface the
   solver uses: see :data:`~.step.SURFACES`).
 
-Not built: the Warp backend's kernels (``backends = ("numba",)``: warp is refused by name),
-periodic axes, viscosity (the fluid is inviscid; walls are free-slip).
+- ``warp.py``: the Warp backend's kernels of the whole substep (float32; P2G by atomics, the
+  pressure solve by ``warp.optim.linear.cg`` with a Jacobi preconditioner on a
+  ``warp.sparse`` matrix), checked against the Numba stages on Warp's CPU device
+  (``tests/test_flip_warp.py``).
+
+Not built: periodic axes, viscosity (the fluid is inviscid; walls are free-slip).
 """
 
 from __future__ import annotations

@@ -75,10 +75,11 @@ class PressureSolves:
 
 
 class FLIP(SolverDefaults):
-    """The FLIP/APIC solver over one backend (Numba: ``solver/flip/numba.py``)."""
+    """The FLIP/APIC solver over one backend (Numba: ``solver/flip/numba.py``; Warp:
+    ``solver/flip/warp.py``)."""
 
     name = "flip"
-    backends = ("numba",)
+    backends = ("numba", "warp")
     obstacles = "cells"
 
     def __init__(self, backend, params: FluidParams, geometry: Geometry | None = None) -> None:
