@@ -2,7 +2,7 @@
 
 Usage (from the repository root, with the project's environment)::
 
-    python benchmarks/bench_gpu.py                      # 100k, 1M, 4M; WCSPH, then PBF
+    python benchmarks/bench_gpu.py                      # 100k, 1M, 4M; WCSPH, PBF, FLIP
     python benchmarks/bench_gpu.py --sizes 1M --solvers wcsph --stages
     python benchmarks/bench_gpu.py --json out.json      # the rows, also as JSON
     python benchmarks/bench_gpu.py --cpu                # a smoke run on Warp's CPU device
@@ -13,7 +13,8 @@ h = 2 x spacing derived as for any size; WCSPH with the Tait EOS, PBF with the s
 call compiles the kernels for this GPU, or loads them from Warp's cache: its time is
 printed apart), then substeps in chunks until ``--seconds`` of wall time, with
 ``wp.synchronize_device`` before the clock starts and after each chunk. The rate is
-particles x substeps / wall seconds, the substeps including what the solvers read back
+particles x substeps / wall seconds, and the real-time factor simulated seconds / wall
+seconds (FLIP's steps are several times longer than the SPH solvers'), the substeps including what the solvers read back
 each step (the top acceleration and speed). No state is copied to the host inside the
 timed region: ``Simulation.step`` leaves it on the device.
 
@@ -121,7 +122,9 @@ def bench(n: int, solver: str, args, wp) -> dict:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--sizes", default=None, help="particle counts (default 100k,1M,4M)")
-    ap.add_argument("--solvers", default="wcsph,pbf", help="comma-separated (default both)")
+    ap.add_argument(
+        "--solvers", default="wcsph,pbf,flip", help="comma-separated (default all three)"
+    )
     ap.add_argument("--seconds", type=float, default=2.0, help="timed wall seconds per case")
     ap.add_argument("--warmup", type=int, default=5, help="untimed substeps first")
     ap.add_argument("--chunk", type=int, default=10, help="substeps per timed chunk")
@@ -162,7 +165,8 @@ def main(argv: list[str] | None = None) -> int:
             rows.append(row)
             print(
                 f"{solver:6s} {row['particles']:>9,d} particles: "
-                f"{row['particle_steps_per_s']:.3g} particle-steps/s "
+                f"{row['particle_steps_per_s']:.3g} particle-steps/s, real-time factor "
+                f"{row['sim_seconds'] / row['wall_s']:.3g} "
                 f"({row['ms_per_substep']:.3f} ms/substep, {row['substeps']} substeps in "
                 f"{row['wall_s']:.2f} s; warm-up {row['warmup_s']:.1f} s, build "
                 f"{row['build_s']:.1f} s; density error mean {row['density_error_mean']:.2%} "
