@@ -102,6 +102,33 @@ def test_a_command_is_applied_within_a_substep_of_a_long_batch(tmp_path: Path) -
         runner.stop()
 
 
+def test_a_push_ends_a_long_batch_and_its_own_batch_shows_it_after_a_display_frame(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # only the push rule may end these batches (the budget lifted: 1000 substeps, 40 s+)
+    monkeypatch.setattr(runner_module, "BATCH_BUDGET_S", 60.0)
+    runner = heavy_runner(tmp_path)
+    try:
+        runner.start().result(WAIT_S)
+        in_a_batch(runner)  # a few substeps in: more than PUSH_BATCH_S
+        seq0 = runner.latest()[0]
+        started = time.perf_counter()
+        runner.push(origin=[0.15, 0.79, 0.2], direction=[0, -1, 0], velocity=[1, 0, 0]).result(
+            WAIT_S
+        )
+        applied = time.perf_counter() - started
+        one = substep_seconds(runner)
+        # applied after the substep in progress (before: the batch's end, 40 s and more)
+        assert applied < 3 * one + 1.0, (applied, one)
+        # the batch that applied it publishes after its first substep past PUSH_BATCH_S
+        wait_until(lambda: runner.latest()[0] >= seq0 + 2, "the push's frame")
+        shown = time.perf_counter() - started
+        assert shown < 6 * one + 1.0, (shown, one)
+        assert runner.sim.steps < 1000
+    finally:
+        runner.stop()
+
+
 def test_frames_keep_coming_whatever_substeps_is(tmp_path: Path) -> None:
     runner = heavy_runner(tmp_path)
     try:

@@ -14,8 +14,11 @@ when a command other than a push arrives, or when it has run for :data:`BATCH_BU
 wall time: so a command is applied within one substep of its arrival, and frames keep coming
 at least every budget whatever ``substeps`` and ``pbf_iterations`` are (a scene file may ask
 for 1000 substeps a frame; the panel offers fewer, :attr:`ParamSpec.live_high`). Pushes do
-not end a batch (a hovering mouse sends 60 a second): they wait for the batch's end, at most
-the budget, and at most :data:`~hybridfluid.simulation.MAX_PENDING_PUSHES` of them wait:
+not end a batch at once (a hovering mouse sends 60 a second): they wait for the batch's end,
+which comes after the substep in progress once the batch has run a display frame
+(:data:`PUSH_BATCH_S`), and the batch that applies them is that long too, so that the frame
+showing a push follows it by about two substeps; at most
+:data:`~hybridfluid.simulation.MAX_PENDING_PUSHES` of them wait:
 a newer one drops the oldest still queued (its Future resolves to False), so a flood of
 pushes costs a bounded queue, while a swipe's pushes within one batch all act. A Step is
 ``params.substeps`` substeps in batches of the same kind; a start, pause, reset, scene load
@@ -90,6 +93,16 @@ where one substep takes longer). Where 4 substeps fit in it (a 20k PBF substep t
 not (23 ms on 2026-12-18) they are cut to 2 or 3. ``benchmarks/bench_viewer.py --budgets
 0.05,inf`` measures what it costs: there, 14-15 frames/s against 6-10 with no budget, push
 latency 82-110 ms against 110-176 ms (medians), steps/s within the machine's noise."""
+
+PUSH_BATCH_S = 1.0 / 60.0
+"""A push's batches are cut to one display frame's wall time: a push queued behind a batch
+ends it after the substep in progress once the batch has run this long, and the batch that
+applies a push ends (and publishes the frame that shows it) after the first substep that
+reaches it. So a push shows after the substep in progress and one more, not after the rest
+of a 50 ms batch and another whole batch. A hovering mouse (60 pushes a second) makes the
+batches about a display frame long: more frames encoded where a substep is short.
+Measured with ``benchmarks/bench_viewer.py --sizes 50000`` (push latency, medians, load ~1):
+126 -> 72 ms for FLIP, 112 -> 63-76 ms for PBF."""
 
 _Entry = tuple[Callable[[], Any], concurrent.futures.Future]
 
@@ -446,14 +459,15 @@ class SimRunner:
                     if self._stopping:
                         break
                     commands = list(self._commands)
+                    pushed = bool(self._queued_pushes)
                     self._commands.clear()
                     self._queued_pushes.clear()
                     self._interrupt = False
                 self._apply_commands(commands)
                 if self._running:
-                    self._advance(self.sim.params.substeps)
+                    self._advance(self.sim.params.substeps, pushed=pushed)
                 elif self._step_left:
-                    taken, ok = self._advance(self._step_left)
+                    taken, ok = self._advance(self._step_left, pushed=pushed)
                     self._step_left = self._step_left - taken if ok else 0
                     if not self._step_left:
                         self._end_step(ok)
@@ -523,19 +537,27 @@ class SimRunner:
         else:
             fut.set_result(result)
 
-    def _advance(self, substeps: int) -> tuple[int, bool]:
+    def _advance(self, substeps: int, *, pushed: bool = False) -> tuple[int, bool]:
         """One batch of at most ``substeps`` substeps, ended early after the substep in
-        progress when a command (not a push) is queued or :data:`BATCH_BUDGET_S` is spent;
-        then publish. On a blow-up pause and emit the event. Returns (substeps taken,
-        success)."""
+        progress when a command (not a push) is queued or :data:`BATCH_BUDGET_S` is spent,
+        or once it has run :data:`PUSH_BATCH_S` with a push queued, or ``pushed`` (the
+        batch applies a push); then publish. On a blow-up pause and emit the event.
+        Returns (substeps taken, success)."""
         sim = self.sim
         t0 = sim.time
         stamp = (sim.steps, sim.time)
         started = self._batch_started = _time.perf_counter()
-        deadline = started + BATCH_BUDGET_S
+        deadline = started + (PUSH_BATCH_S if pushed else BATCH_BUDGET_S)
+        push_deadline = started + PUSH_BATCH_S
 
         def stop() -> bool:
-            return self._interrupt or self._stopping or _time.perf_counter() >= deadline
+            now = _time.perf_counter()
+            return (
+                self._interrupt
+                or self._stopping
+                or now >= deadline
+                or (bool(self._queued_pushes) and now >= push_deadline)
+            )
 
         try:
             taken = sim.step(substeps, stop=stop)
