@@ -34,7 +34,14 @@ from numba import njit, prange
 from .mac import PAD, MacGrid
 from .projection import FLUID, SOLID
 
-__all__ = ["advect", "extrapolate", "fill_ghosts", "known_faces", "sample", "zero_solid_faces"]
+__all__ = [
+    "advect",
+    "extrapolate",
+    "fill_ghosts",
+    "known_faces",
+    "sample",
+    "zero_solid_faces",
+]
 
 CLAMP_MARGIN = 1e-6
 """The clamp keeps particles this fraction of a cell inside the walls."""
@@ -232,19 +239,72 @@ def sample(pos, u, v, w, g: MacGrid, out):
         out[0, p], out[1, p], out[2, p] = _velocity(u, v, w, x, y, z, g)
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _flat_strides(u0, u1, u2):
+    """The three stored arrays flattened (views: they are C-contiguous) and their (y·z, z)
+    strides in elements, (3, 2)."""
+    st = np.empty((3, 2), dtype=np.int64)
+    st[0, 0], st[0, 1] = u0.shape[1] * u0.shape[2], u0.shape[2]
+    st[1, 0], st[1, 1] = u1.shape[1] * u1.shape[2], u1.shape[2]
+    st[2, 0], st[2, 1] = u2.shape[1] * u2.shape[2], u2.shape[2]
+    return u0.reshape(-1), u1.reshape(-1), u2.reshape(-1), st
+
+
 @njit(cache=True, nogil=True, parallel=True)
 def advect(pos, u, v, w, g: MacGrid, dt):
     """Move ``pos`` (3, N) through the faces' velocity by the midpoint rule, in place, and
     clamp it into the box."""
+    uf, vf, wf, st = _flat_strides(u, v, w)
     for p in prange(pos.shape[1]):
-        x = _inside(pos[0, p], g.lo_x, g.nx, g.hx)
-        y = _inside(pos[1, p], g.lo_y, g.ny, g.hy)
-        z = _inside(pos[2, p], g.lo_z, g.nz, g.hz)
-        a, b, c = _velocity(u, v, w, x, y, z, g)
-        xm = _inside(x + 0.5 * dt * a, g.lo_x, g.nx, g.hx)
-        ym = _inside(y + 0.5 * dt * b, g.lo_y, g.ny, g.hy)
-        zm = _inside(z + 0.5 * dt * c, g.lo_z, g.nz, g.hz)
-        a, b, c = _velocity(u, v, w, xm, ym, zm, g)
-        pos[0, p] = _inside(x + dt * a, g.lo_x, g.nx, g.hx)
-        pos[1, p] = _inside(y + dt * b, g.lo_y, g.ny, g.hy)
-        pos[2, p] = _inside(z + dt * c, g.lo_z, g.nz, g.hz)
+        _advect_particle(p, pos, uf, vf, wf, st, g, dt)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _velocity_flat(uf, vf, wf, st, x, y, z, g):
+    """:func:`_velocity` on the flattened arrays (:func:`~.numba._flat_strides`)."""
+    return (
+        _trilinear_flat(uf, st[0, 0], st[0, 1], 0, x, y, z, g),
+        _trilinear_flat(vf, st[1, 0], st[1, 1], 1, x, y, z, g),
+        _trilinear_flat(wf, st[2, 0], st[2, 1], 2, x, y, z, g),
+    )
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _advect_particle(p, pos, uf, vf, wf, st, g, dt):
+    """:func:`advect` of particle ``p``."""
+    x = _inside(pos[0, p], g.lo_x, g.nx, g.hx)
+    y = _inside(pos[1, p], g.lo_y, g.ny, g.hy)
+    z = _inside(pos[2, p], g.lo_z, g.nz, g.hz)
+    a, b, c = _velocity_flat(uf, vf, wf, st, x, y, z, g)
+    xm = _inside(x + 0.5 * dt * a, g.lo_x, g.nx, g.hx)
+    ym = _inside(y + 0.5 * dt * b, g.lo_y, g.ny, g.hy)
+    zm = _inside(z + 0.5 * dt * c, g.lo_z, g.nz, g.hz)
+    a, b, c = _velocity_flat(uf, vf, wf, st, xm, ym, zm, g)
+    pos[0, p] = _inside(x + dt * a, g.lo_x, g.nx, g.hx)
+    pos[1, p] = _inside(y + dt * b, g.lo_y, g.ny, g.hy)
+    pos[2, p] = _inside(z + dt * c, g.lo_z, g.nz, g.hz)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _trilinear_flat(uf, syz, zs, axis, x, y, z, g):
+    """:func:`_trilinear` on the flattened stored array ``uf`` (strides ``syz``, ``zs``):
+    the same arithmetic, one index computation instead of three per node."""
+    ox = 0.0 if axis == 0 else 0.5
+    oy = 0.0 if axis == 1 else 0.5
+    oz = 0.0 if axis == 2 else 0.5
+    sx = (x - g.lo_x) / g.hx - ox
+    sy = (y - g.lo_y) / g.hy - oy
+    sz = (z - g.lo_z) / g.hz - oz
+    i = int(np.floor(sx))
+    j = int(np.floor(sy))
+    k = int(np.floor(sz))
+    fx, fy, fz = sx - i, sy - j, sz - k
+    q = (i + PAD) * syz + (j + PAD) * zs + (k + PAD)
+    c00 = uf[q] * (1.0 - fx) + uf[q + syz] * fx
+    c10 = uf[q + zs] * (1.0 - fx) + uf[q + syz + zs] * fx
+    c01 = uf[q + 1] * (1.0 - fx) + uf[q + syz + 1] * fx
+    c11 = uf[q + zs + 1] * (1.0 - fx) + uf[q + syz + zs + 1] * fx
+    c0 = c00 * (1.0 - fy) + c10 * fy
+    c1 = c01 * (1.0 - fy) + c11 * fy
+    return c0 * (1.0 - fz) + c1 * fz
+
