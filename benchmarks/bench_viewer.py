@@ -1,7 +1,8 @@
 """Viewer benchmark: the real server streaming a running simulation to one WebSocket client.
 
 Usage: ``python benchmarks/bench_viewer.py [--sizes 20000,50000] [--seconds 5]
-[--trials 7] [--scene dam_break] [--set key=value ...] [--browser] [--budgets 0.05,inf]``.
+[--trials 7] [--scene dam_break] [--set key=value ...] [--backend numba|warp|auto] [--browser]
+[--budgets 0.05,inf]``.
 Prints one table row per size (and per batch budget).
 
 ``--budgets`` runs each size once per wall-time budget of a batch
@@ -70,6 +71,7 @@ import aiohttp
 import numpy as np
 
 from hybridfluid import Simulation, load_scene
+from hybridfluid.backends import resolve_backend
 from hybridfluid.bench import parse_sizes
 from hybridfluid.cli import parse_overrides
 from hybridfluid.render import CHROMIUM_ARGS as RENDER_CHROMIUM_ARGS
@@ -211,11 +213,16 @@ async def push_latency(
 
 
 async def measure(
-    size: int, scene: str, seconds: float, trials: int, overrides: dict[str, Any]
+    size: int,
+    scene: str,
+    seconds: float,
+    trials: int,
+    overrides: dict[str, Any],
+    backend: str = "numba",
 ) -> tuple[Row, Any]:
-    """Serve ``scene`` at ``size`` particles (and ``overrides``) and measure it; returns the
-    row and the still running server (for the page's figures)."""
-    runner = SimRunner(scene, overrides={**overrides, "particles": size})
+    """Serve ``scene`` at ``size`` particles (and ``overrides``) on ``backend`` and measure
+    it; returns the row and the still running server (for the page's figures)."""
+    runner = SimRunner(scene, overrides={**overrides, "particles": size}, backend=backend)
     row = Row(particles=runner.sim.n, substeps=runner.sim.params.substeps)
     server = ServerThread(ViewerServer(runner, token=TOKEN)).start()
     try:
@@ -337,6 +344,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scene", default="dam_break")
     ap.add_argument("--browser", action="store_true", help="also open the page in Chromium")
     ap.add_argument(
+        "--backend",
+        default="numba",
+        choices=("numba", "warp", "auto"),
+        help="the simulation's backend (default numba; warp: a CUDA GPU, or Warp's CPU device)",
+    )
+    ap.add_argument(
         "--budgets",
         type=lambda text: [float(b) for b in text.split(",")],
         default=None,
@@ -354,7 +367,8 @@ def main(argv: list[str] | None = None) -> int:
     overrides = parse_overrides(args.overrides)
 
     log("compiling the kernels...")
-    warm = Simulation(load_scene(args.scene, **{**overrides, "particles": 500}))
+    backend = resolve_backend(args.backend, solver=overrides.get("solver", "pbf"))
+    warm = Simulation(load_scene(args.scene, **{**overrides, "particles": 500}), backend=backend)
     warm.push([0.1, 5.0, 0.1], [0.0, -1.0, 0.0], [1.0, 0.0, 0.0])
     warm.step(2)
     rows = []
@@ -367,7 +381,7 @@ def main(argv: list[str] | None = None) -> int:
                 f"{args.trials} push trials"
             )
             row, server = asyncio.run(
-                measure(size, args.scene, args.seconds, args.trials, overrides)
+                measure(size, args.scene, args.seconds, args.trials, overrides, backend)
             )
             row.budget = budget
             try:
@@ -379,7 +393,7 @@ def main(argv: list[str] | None = None) -> int:
             rows.append(row)
     print(format_table(rows))
     print(
-        f"(RTF 1 = real time; scene {args.scene}"
+        f"(RTF 1 = real time; scene {args.scene}, backend {backend}"
         + "".join(f", {k}={v}" for k, v in overrides.items())
         + f"; frames carry {protocol.FRAME_HEADER.size} "
         f"header bytes + 8 per particle; latency: push sent -> first frame showing it)"
