@@ -307,4 +307,3 @@ def _trilinear_flat(uf, syz, zs, axis, x, y, z, g):
     c0 = c00 * (1.0 - fy) + c10 * fy
     c1 = c01 * (1.0 - fy) + c11 * fy
     return c0 * (1.0 - fz) + c1 * fz
-
