@@ -78,31 +78,60 @@ def _label(cells, i, j, k):
 def _coarsen(cells, extra, coarse, coarse_extra):
     """``coarse``: the labels of the grid coarsened by 2 (FLUID if any child is, else AIR if
     any is, else SOLID; a child outside the box counts as none), ``coarse_extra`` the sum of
-    the fluid children's ``extra`` over 8."""
+    the fluid children's ``extra`` over 8. One pass over the fine cells in their order: each
+    coarse cell sums its children in (i, j, k) order."""
     nx, ny, nz = cells.shape
+    # 1: some fluid child, 2: some air child (none: solid)
+    seen = np.zeros(coarse.shape, dtype=np.int8)
+    coarse_extra[:] = 0.0
+    for i in range(nx):
+        for j in range(ny):
+            for k in range(nz):
+                c = cells[i, j, k]
+                ci, cj, ck = i >> 1, j >> 1, k >> 1
+                if c == FLUID:
+                    seen[ci, cj, ck] |= 1
+                    coarse_extra[ci, cj, ck] += extra[i, j, k]
+                elif c == AIR:
+                    seen[ci, cj, ck] |= 2
     cx, cy, cz = coarse.shape
     for ci in range(cx):
         for cj in range(cy):
             for ck in range(cz):
-                fluid = False
-                air = False
-                e = 0.0
-                for i in range(2 * ci, min(2 * ci + 2, nx)):
-                    for j in range(2 * cj, min(2 * cj + 2, ny)):
-                        for k in range(2 * ck, min(2 * ck + 2, nz)):
-                            c = cells[i, j, k]
-                            if c == FLUID:
-                                fluid = True
-                                e += extra[i, j, k]
-                            elif c == AIR:
-                                air = True
-                if fluid:
+                f = seen[ci, cj, ck]
+                if f & 1:
                     coarse[ci, cj, ck] = FLUID
-                elif air:
-                    coarse[ci, cj, ck] = AIR
+                    coarse_extra[ci, cj, ck] /= 8.0
                 else:
-                    coarse[ci, cj, ck] = SOLID
-                coarse_extra[ci, cj, ck] = e / 8.0 if fluid else 0.0
+                    coarse[ci, cj, ck] = AIR if f & 2 else SOLID
+
+
+@njit(cache=True, nogil=True)
+def _or_into(out, a):
+    """out |= a (same sizes; a plain index loop, which LLVM vectorises)."""
+    for m in range(out.size):
+        out[m] |= a[m]
+
+
+@njit(cache=True, nogil=True)
+def _dilate(a, width, stride, span, n):
+    """``a`` (flat) OR-dilated by ``width`` along the axis of ``stride`` (``n`` cells along
+    it, ``span`` = n * stride the flat length of one run of it), the cells within
+    ``width`` of its ends set (outside the box counts as not fluid). Whole shifted ranges
+    of the flat array: what a shift wraps in at a run's end lands only on the cells that
+    are then set."""
+    out = a.copy()
+    size = a.size
+    for d in range(1, min(width, n) + 1):
+        off = d * stride
+        _or_into(out[: size - off], a[off:])
+        _or_into(out[off:], a[: size - off])
+    edge = min(width, n) * stride
+    for base in range(0, size, span):
+        for t in range(edge):
+            out[base + t] = 1
+            out[base + span - 1 - t] = 1
+    return out
 
 
 @njit(cache=True, nogil=True)
@@ -110,40 +139,14 @@ def _near_boundary(cells, width):
     """Per cell, whether a cell that is not fluid, or outside the box, lies within
     ``width`` cells on each axis (a dilation of the non-fluid cells, one axis at a time)."""
     nx, ny, nz = cells.shape
-    near = np.zeros((nx, ny, nz), dtype=np.bool_)
-    for i in range(nx):
-        for j in range(ny):
-            for k in range(nz):
-                if i < width or i + width >= nx:
-                    near[i, j, k] = True
-                    continue
-                for a in range(i - width, i + width + 1):
-                    if cells[a, j, k] != FLUID:
-                        near[i, j, k] = True
-                        break
-    along_y = near.copy()
-    for i in range(nx):
-        for j in range(ny):
-            for k in range(nz):
-                if j < width or j + width >= ny:
-                    along_y[i, j, k] = True
-                    continue
-                for b in range(j - width, j + width + 1):
-                    if near[i, b, k]:
-                        along_y[i, j, k] = True
-                        break
-    for i in range(nx):
-        for j in range(ny):
-            for k in range(nz):
-                if k < width or k + width >= nz:
-                    near[i, j, k] = True
-                    continue
-                near[i, j, k] = False
-                for c in range(k - width, k + width + 1):
-                    if along_y[i, j, c]:
-                        near[i, j, k] = True
-                        break
-    return near
+    flat = cells.ravel()
+    a = np.empty(flat.size, dtype=np.uint8)
+    for m in range(flat.size):
+        a[m] = flat[m] != FLUID
+    a = _dilate(a, width, 1, nz, nz)
+    a = _dilate(a, width, nz, ny * nz, ny)
+    a = _dilate(a, width, ny * nz, nx * ny * nz, nx)
+    return a.reshape((nx, ny, nz))
 
 
 @njit(cache=True, nogil=True)
@@ -228,7 +231,7 @@ def _level(cells, index, n, ix2, iy2, iz2, extra, band_width):
                 at[c, 0] = i
                 at[c, 1] = j
                 at[c, 2] = k
-                in_band[c] = near[i, j, k]
+                in_band[c] = near[i, j, k] != 0
     band = np.flatnonzero(in_band).astype(np.int32)
     return nbr, diag, idiag, at, band
 
@@ -573,26 +576,36 @@ def _mgpcg(
     return it, rmax, levels
 
 
+@njit(cache=True, nogil=True)
+def _valid_extra(cells, extra):
+    """Whether ``extra`` is finite and >= 0 on every fluid cell."""
+    for i in range(cells.shape[0]):
+        for j in range(cells.shape[1]):
+            for k in range(cells.shape[2]):
+                if cells[i, j, k] == FLUID:
+                    e = extra[i, j, k]
+                    if not (np.isfinite(e) and e >= 0.0):
+                        return False
+    return True
+
+
 def _checked(cells, g: MacGrid, b, extra_diag):
-    """The arguments as the kernels take them: labels int8, b and extra_diag float64, 0 off
-    the fluid (``ValueError`` for another shape or an ``extra_diag`` that is negative or not
-    finite on a fluid cell)."""
+    """The arguments as the kernels take them: labels int8, b and extra_diag float64
+    (zeros for None; the kernels read both on the fluid cells only); ``ValueError`` for
+    another shape or an ``extra_diag`` that is negative or not finite on a fluid cell."""
     shape = (g.nx, g.ny, g.nz)
     cells = np.ascontiguousarray(cells, dtype=np.int8)
     b = np.asarray(b, dtype=np.float64)
     if cells.shape != shape or b.shape != shape:
         raise ValueError(f"cells {cells.shape} and b {b.shape} must be the grid's {shape}")
-    fluid = cells == FLUID
     if extra_diag is None:
-        extra = np.zeros(shape)
-    else:
-        extra = np.asarray(extra_diag, dtype=np.float64)
-        if extra.shape != shape:
-            raise ValueError(f"extra_diag {extra.shape} must be the grid's {shape}")
-        if not (np.all(np.isfinite(extra[fluid])) and np.all(extra[fluid] >= 0.0)):
-            raise ValueError("extra_diag must be finite and >= 0 on the fluid cells")
-        extra = np.where(fluid, extra, 0.0)
-    return cells, np.where(fluid, b, 0.0), extra
+        return cells, b, np.zeros(shape)
+    extra = np.asarray(extra_diag, dtype=np.float64)
+    if extra.shape != shape:
+        raise ValueError(f"extra_diag {extra.shape} must be the grid's {shape}")
+    if not _valid_extra(cells, extra):
+        raise ValueError("extra_diag must be finite and >= 0 on the fluid cells")
+    return cells, b, extra
 
 
 def solve_poisson_mg(cells, g: MacGrid, b, *, tol: float, max_iter: int, extra_diag=None):
