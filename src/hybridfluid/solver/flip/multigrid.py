@@ -41,7 +41,7 @@ MIC(0)'s 21-35, 2.2-3.2x faster (3.4-4.6 ms against 8.0-10.3, 13.2-15.7 ms again
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from numba import njit, uintp
 from numba.typed import List
 
 from .mac import MacGrid
@@ -276,25 +276,30 @@ _W = (
 @njit(cache=True, nogil=True, inline="always")
 def _coupled(nbr, ix2, iy2, iz2, u, c):
     """Cell c's off-diagonal part of A applied to u, negated: the sum over the fluid
-    neighbours of 1/h_a^2 times their u (the dummy's u is 0)."""
+    neighbours of 1/h_a^2 times their u (the dummy's u is 0). ``c`` and the neighbours'
+    numbers index as unsigned (``uintp``), here and in the kernels below: Numba then leaves
+    out its test for a negative index, which made the sweeps 2x slower (the numbers are
+    never negative)."""
     return (
-        ix2 * (u[nbr[c, 0]] + u[nbr[c, 1]])
-        + iy2 * (u[nbr[c, 2]] + u[nbr[c, 3]])
-        + iz2 * (u[nbr[c, 4]] + u[nbr[c, 5]])
+        ix2 * (u[uintp(nbr[c, 0])] + u[uintp(nbr[c, 1])])
+        + iy2 * (u[uintp(nbr[c, 2])] + u[uintp(nbr[c, 3])])
+        + iz2 * (u[uintp(nbr[c, 4])] + u[uintp(nbr[c, 5])])
     )
 
 
 @njit(cache=True, nogil=True)
 def _apply(nbr, diag, ix2, iy2, iz2, q, out):
     """out = A q on the fluid cells."""
-    for c in range(diag.size):
+    for m in range(diag.size):
+        c = uintp(m)
         out[c] = diag[c] * q[c] - _coupled(nbr, ix2, iy2, iz2, q, c)
 
 
 @njit(cache=True, nogil=True)
 def _residual(nbr, diag, ix2, iy2, iz2, q, b, r):
     """r = b - A q on the fluid cells."""
-    for c in range(diag.size):
+    for m in range(diag.size):
+        c = uintp(m)
         r[c] = b[c] - diag[c] * q[c] + _coupled(nbr, ix2, iy2, iz2, q, c)
 
 
@@ -303,7 +308,7 @@ def _sweep_range(nbr, idiag, ix2, iy2, iz2, u, b, lo, hi, forward):
     """Gauss-Seidel over the cells numbered lo .. hi - 1 (one colour: the order among them
     is immaterial, a cell couples only to the other colour's)."""
     for m in range(lo, hi):
-        c = m if forward else hi - 1 - (m - lo)
+        c = uintp(m if forward else hi - 1 - (m - lo))
         u[c] = (b[c] + _coupled(nbr, ix2, iy2, iz2, u, c)) * idiag[c]
 
 
@@ -313,7 +318,7 @@ def _sweep_band(nbr, idiag, ix2, iy2, iz2, u, b, band, forward):
     ``forward`` False (the adjoint sweep)."""
     n = band.size
     for m in range(n):
-        c = band[m] if forward else band[n - 1 - m]
+        c = uintp(band[uintp(m if forward else n - 1 - m)])
         u[c] = (b[c] + _coupled(nbr, ix2, iy2, iz2, u, c)) * idiag[c]
 
 
@@ -322,10 +327,11 @@ def _restrict(par, r, rc):
     """rc = P^T r / 8 (P: :func:`_prolong_add`'s interpolation; each coarse cell's weights
     sum to 1), summed in the fine cells' order."""
     rc[:] = 0.0
-    for c in range(par.shape[0]):
+    for m in range(par.shape[0]):
+        c = uintp(m)
         v = r[c] * 0.125
         for s in range(8):
-            rc[par[c, s]] += _W[s] * v
+            rc[uintp(par[c, s])] += _W[s] * v
     rc[rc.size - 1] = 0.0
 
 
@@ -333,10 +339,11 @@ def _restrict(par, r, rc):
 def _prolong_add(par, uc, u):
     """u += P uc: the trilinear interpolation of the coarse cell centres' values (the
     dummy's 0: no fluid there) to the fine cell centres."""
-    for c in range(par.shape[0]):
+    for m in range(par.shape[0]):
+        c = uintp(m)
         s = 0.0
         for t in range(8):
-            s += _W[t] * uc[par[c, t]]
+            s += _W[t] * uc[uintp(par[c, t])]
         u[c] += s
 
 
@@ -493,7 +500,8 @@ def _dot(a, b, n):
     """The serial sum of a * b over the first n values (one order, whatever the thread
     count)."""
     s = 0.0
-    for c in range(n):
+    for m in range(n):
+        c = uintp(m)
         s += a[c] * b[c]
     return s
 
@@ -502,8 +510,8 @@ def _dot(a, b, n):
 def _max_abs(a, n):
     """max |a| over the first n values."""
     s = 0.0
-    for c in range(n):
-        v = abs(a[c])
+    for m in range(n):
+        v = abs(a[uintp(m)])
         if v > s:
             s = v
     return s
@@ -551,7 +559,8 @@ def _mgpcg(
         it += 1
         _apply(nbr, diag, ix2, iy2, iz2, s, az)
         alpha = sigma / _dot(s, az, n)
-        for c in range(n):
+        for m in range(n):
+            c = uintp(m)
             q[c] += alpha * s[c]
             r[c] -= alpha * az[c]
         rmax = _max_abs(r, n)
@@ -564,7 +573,8 @@ def _mgpcg(
         _vcycle(hier, ul, rhs, res, bsweeps, rbsweeps)
         sigma_new = _dot(z, r, n)
         beta = sigma_new / sigma
-        for c in range(n):
+        for m in range(n):
+            c = uintp(m)
             s[c] = z[c] + beta * s[c]
         sigma = sigma_new
     if not restart:
