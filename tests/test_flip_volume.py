@@ -304,3 +304,29 @@ def test_the_densitys_slabs_and_the_parallel_move_change_no_bit(rng, slabs):
     _move(a, *faces, g, 0.01)
     _move_parallel(b, *faces, g, 0.01)
     assert a.tobytes() == b.tobytes()
+
+
+@pytest.mark.parametrize("axis", [0, 1, 2])
+def test_the_one_layer_extension_is_the_extrapolations_one_sweep_bit_for_bit(rng, axis):
+    # the displacement's extension into air: one Jacobi sweep as extrapolate makes it (means
+    # of the known neighbours in its order), after the ghost nodes are filled the same
+    # array, for fluid cells on the walls, in the corners and in scattered single cells
+    from hybridfluid.solver.flip.advection import extrapolate, fill_ghosts, known_faces
+    from hybridfluid.solver.flip.volume import _extend_one_layer
+
+    g = mac_grid([0.0, 0.0, 0.0], [0.5, 0.3, 0.2], 0.025)
+    cells = np.where(rng.random((g.nx, g.ny, g.nz)) < 0.1, 1, 0).astype(np.int8)
+    cells[:4, :5, :] = 1  # a block in the corner
+    cells[-1, -1, -1] = 1
+    cells[5:7, 2:4, 2:4] = 2  # solid
+    u = rng.normal(0.0, 1.0, g.face_shape(axis))
+    known = np.zeros(u.shape, dtype=np.int8)
+    known_faces(cells, axis, known)
+    a, b = u.copy(), u.copy()
+    extrapolate(a, known.copy(), 1)
+    _extend_one_layer(b, known.copy())
+    assert not np.array_equal(a, u)  # it extends something
+    assert a[1:-1, 1:-1, 1:-1].tobytes() == b[1:-1, 1:-1, 1:-1].tobytes()
+    fill_ghosts(a, axis, g)
+    fill_ghosts(b, axis, g)
+    assert a.tobytes() == b.tobytes()

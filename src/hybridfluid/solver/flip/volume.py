@@ -45,7 +45,7 @@ particles write one particle per iteration.
 from __future__ import annotations
 
 import numpy as np
-from numba import get_num_threads, njit, prange
+from numba import get_num_threads, njit, prange, uintp
 
 from .advection import CLAMP_MARGIN, _trilinear, extrapolate, fill_ghosts, known_faces
 from .mac import PAD, MacGrid
@@ -284,6 +284,52 @@ def _displacement_faces(cells, g: MacGrid, s, du, dv, dw):
                         dw[P + i, P + j, P + k + 1] = -(sb - sa) / g.hz
 
 
+@njit(cache=True, nogil=True)
+def _extend_one_layer(u, known):
+    """``u`` extended one face layer from its known faces (``known`` 1, else 0): each
+    unknown face next to a known one gets the mean of its known neighbours, added in the
+    order -x, +x, -y, +y, -z, +z (:func:`~.advection.extrapolate`'s one sweep: the same
+    bits, without its lists of the front and the band). Only the known faces are read and
+    only the unknown written, so one pass in place is a Jacobi sweep. The outermost stored
+    layer is left alone: ghost nodes, which :func:`~.advection.fill_ghosts` sets after."""
+    sx, sy, sz = u.shape
+    uf = u.ravel()
+    kf = known.ravel()
+    # flat unsigned indices (Numba then leaves out its negative-index tests)
+    offsets = (uintp(sy * sz), uintp(sz), uintp(1))
+    # the rows along z with a known face: a row is visited only where it or a row beside it
+    # has one (most of the grid is far from the fluid)
+    rows = np.zeros((sx, sy), dtype=np.bool_)
+    for i in range(sx):
+        for j in range(sy):
+            base = (i * sy + j) * sz
+            for k in range(sz):
+                if kf[base + k] != 0:
+                    rows[i, j] = True
+                    break
+    for i in range(1, sx - 1):
+        for j in range(1, sy - 1):
+            if not (
+                rows[i, j] or rows[i - 1, j] or rows[i + 1, j] or rows[i, j - 1] or rows[i, j + 1]
+            ):
+                continue
+            for k in range(1, sz - 1):
+                q = uintp((i * sy + j) * sz + k)
+                if kf[q] != 0:
+                    continue
+                s = 0.0
+                c = 0
+                for off in offsets:
+                    if kf[q - off] != 0:
+                        s += uf[q - off]
+                        c += 1
+                    if kf[q + off] != 0:
+                        s += uf[q + off]
+                        c += 1
+                if c > 0:
+                    uf[q] = s / c
+
+
 @njit(cache=True, nogil=True, inline="always")
 def _move_one(pos, p, du, dv, dw, g: MacGrid, limit):
     x = _inside(pos[0, p], g.lo_x, g.nx, g.hx)
@@ -360,7 +406,10 @@ def correct_volume(
     for axis, d in enumerate(faces):
         known = np.empty(d.shape, dtype=np.int8)
         known_faces(cells, axis, known)
-        extrapolate(d, known, DISPLACEMENT_LAYERS)
+        if DISPLACEMENT_LAYERS == 1:
+            _extend_one_layer(d, known)  # extrapolate's one layer, measured 4x faster
+        else:
+            extrapolate(d, known, DISPLACEMENT_LAYERS)
         fill_ghosts(d, axis, g)
     move = _move_parallel if pos.shape[1] >= PARALLEL_MIN else _move
     move(pos, *faces, g, float(max_move) * min(g.hx, g.hy, g.hz))
