@@ -36,6 +36,7 @@ from .projection import FLUID, SOLID
 
 __all__ = [
     "advect",
+    "extend_all",
     "extrapolate",
     "fill_ghosts",
     "known_faces",
@@ -175,14 +176,21 @@ def fill_ghosts(u, axis, g: MacGrid):
         PAD + n[1] + (1 if axis == 1 else 0) - 1,
         PAD + n[2] + (1 if axis == 2 else 0) - 1,
     )
+    # every ghost node reads an inner one: the visiting order changes nothing; an inner row
+    # (i and j inside) has ghost nodes only at its two ends along z
+    khi = inner_hi[2]
     for i in range(sx):
         ci = min(max(i, PAD), inner_hi[0])
         for j in range(sy):
             cj = min(max(j, PAD), inner_hi[1])
-            for k in range(sz):
-                ck = min(max(k, PAD), inner_hi[2])
-                if ci != i or cj != j or ck != k:
-                    u[i, j, k] = u[ci, cj, ck]
+            if ci != i or cj != j:
+                for k in range(sz):
+                    u[i, j, k] = u[ci, cj, min(max(k, PAD), khi)]
+            else:
+                for k in range(PAD):
+                    u[i, j, k] = u[i, j, PAD]
+                for k in range(khi + 1, sz):
+                    u[i, j, k] = u[i, j, khi]
     if axis == 0:
         u[PAD, :, :] = 0.0
         u[PAD + g.nx, :, :] = 0.0
@@ -192,6 +200,23 @@ def fill_ghosts(u, axis, g: MacGrid):
     else:
         u[:, :, PAD] = 0.0
         u[:, :, PAD + g.nz] = 0.0
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def extend_all(cells, u, v, w, ku, kv, kw, layers, g: MacGrid, obstacles):
+    """The three components' velocity beyond the fluid, one component a task:
+    :func:`known_faces` into ``ku, kv, kw``, :func:`extrapolate` ``layers`` sweeps, with
+    ``obstacles`` :func:`zero_solid_faces`, then :func:`fill_ghosts`. The components share
+    nothing but the read-only ``cells``: the bits of the three serial calls, for any thread
+    count."""
+    us = (u, v, w)
+    ks = (ku, kv, kw)
+    for axis in prange(3):
+        known_faces(cells, axis, ks[axis])
+        extrapolate(us[axis], ks[axis], layers)
+        if obstacles:
+            zero_solid_faces(cells, axis, us[axis])
+        fill_ghosts(us[axis], axis, g)
 
 
 @njit(cache=True, nogil=True, inline="always")

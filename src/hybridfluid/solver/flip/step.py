@@ -20,7 +20,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .advection import advect, extrapolate, fill_ghosts, known_faces, zero_solid_faces
+from .advection import advect, extend_all
 from .mac import MacGrid
 from .multigrid import solve_poisson_mg
 from .numba import g2p, p2g_all, sort_by_cell
@@ -125,6 +125,7 @@ class Pipeline:
         self.old = [np.zeros(g.face_shape(a)) for a in range(3)]
         self.masses = [np.zeros(g.face_shape(a)) for a in range(3)]
         self.known = [np.zeros(g.face_shape(a), dtype=np.int8) for a in range(3)]
+        self.known_old = [np.zeros(g.face_shape(a), dtype=np.int8) for a in range(3)]
         self.cells = np.zeros((g.nx, g.ny, g.nz), dtype=np.int8)
         self.start = np.zeros(g.n_cells + 1, dtype=np.int64)
 
@@ -190,12 +191,10 @@ class Pipeline:
         solve = solve_poisson_mg if pressure_solver == "multigrid" else solve_poisson
         q, report = project(cells, g, *faces, tol=tol, max_iter=max_iter, phi=phi, solve=solve)
         t = self._lap("pressure projection", t)
-        for axis, u in enumerate(faces):
-            known_faces(cells, axis, known[axis])
-            if not apic:
-                mask = known[axis].copy()
-                self._extend(old[axis], axis, mask, layers)
-            self._extend(u, axis, known[axis], layers)
+        # the three components in parallel (extend_all); FLIP's old grid the same way
+        if not apic:
+            extend_all(cells, *old, *self.known_old, layers, g, self.has_obstacles)
+        extend_all(cells, *faces, *known, layers, g, self.has_obstacles)
         t = self._lap("extrapolation", t)
         v_new = np.zeros((3, n))
         a_new = np.zeros((3, 3, n))
@@ -243,14 +242,6 @@ class Pipeline:
         now = perf_counter()
         self.times[stage] = self.times.get(stage, 0.0) + (now - since)
         return now
-
-    def _extend(self, u: np.ndarray, axis: int, known: np.ndarray, layers: int) -> None:
-        """The velocity beyond the fluid: extrapolated into air (and obstacles), the faces
-        between a solid cell and an open one stopped, the ghost nodes filled."""
-        extrapolate(u, known, layers)
-        if self.has_obstacles:
-            zero_solid_faces(self.cells, axis, u)
-        fill_ghosts(u, axis, self.g)
 
 
 def substep(
