@@ -29,7 +29,7 @@ around the box, trilinear sampling of the MAC faces, and RK2 advection.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit, prange
+from numba import njit, prange, uintp
 
 from .mac import PAD, MacGrid
 from .projection import FLUID, SOLID
@@ -324,11 +324,13 @@ def _trilinear_flat(uf, syz, zs, axis, x, y, z, g):
     j = int(np.floor(sy))
     k = int(np.floor(sz))
     fx, fy, fz = sx - i, sy - j, sz - k
-    q = (i + PAD) * syz + (j + PAD) * zs + (k + PAD)
-    c00 = uf[q] * (1.0 - fx) + uf[q + syz] * fx
-    c10 = uf[q + zs] * (1.0 - fx) + uf[q + syz + zs] * fx
-    c01 = uf[q + 1] * (1.0 - fx) + uf[q + syz + 1] * fx
-    c11 = uf[q + zs + 1] * (1.0 - fx) + uf[q + syz + zs + 1] * fx
+    # unsigned: Numba leaves out its negative-index test
+    q = uintp((i + PAD) * syz + (j + PAD) * zs + (k + PAD))
+    dx, dy = uintp(syz), uintp(zs)
+    c00 = uf[q] * (1.0 - fx) + uf[q + dx] * fx
+    c10 = uf[q + dy] * (1.0 - fx) + uf[q + dx + dy] * fx
+    c01 = uf[q + 1] * (1.0 - fx) + uf[q + dx + 1] * fx
+    c11 = uf[q + dy + 1] * (1.0 - fx) + uf[q + dx + dy + 1] * fx
     c0 = c00 * (1.0 - fy) + c10 * fy
     c1 = c01 * (1.0 - fy) + c11 * fy
     return c0 * (1.0 - fz) + c1 * fz
