@@ -426,6 +426,14 @@ class Stages:
         self.geometry = geometry
         self.pipe = None
         self.ids = np.zeros(0, dtype=np.int64)
+        self._work: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        """The float64 work arrays (positions, velocities, affine matrices in slot order),
+        kept between substeps (each substep's are copied out before the next)."""
+        self._outs: list = []
+        """Two :class:`~hybridfluid.solver.flip.step.StepBuffers` sets, one a substep in
+        turn: a substep's outputs (its affine matrices, which the next substep gathers
+        from) stay valid through the next substep."""
+        self._turn = 0
 
     def substep(self, params, g: MacGrid, dt: float, affine: np.ndarray, spacing: float):
         """Advance the current particles by ``dt`` on grid ``g`` (``affine``: their APIC
@@ -433,7 +441,7 @@ class Stages:
         :class:`~hybridfluid.solver.flip.step.StepOut` (the new affine matrices in the new
         order, the solves' reports). Fills the backend's ``p`` (Pa, from the grid) and
         ``rho`` (from the particles on the grid) in the new order."""
-        from .step import extrapolation_layers
+        from .step import StepBuffers, extrapolation_layers
 
         b = self.backend
         if self.pipe is None or self.pipe.g != g:
@@ -442,7 +450,12 @@ class Stages:
         src, dst = b.sort_source()
         order = self.pipe.order(src.pos, src.ids)
         n = len(order)
-        xs, vs, aff = np.empty((3, n)), np.empty((3, n)), np.empty((3, 3, n))
+        if self._work is None or self._work[0].shape[1] != n:
+            self._work = (np.empty((3, n)), np.empty((3, n)), np.empty((3, 3, n)))
+            self._outs = [StepBuffers.empty(n), StepBuffers.empty(n)]
+        xs, vs, aff = self._work
+        into = self._outs[self._turn]
+        self._turn = 1 - self._turn
         apic = params.flip_transfer == "apic"
         # FLIP's particles carry no affine matrix
         _gather(order, src.pos, src.vel, src.ids, affine, apic, xs, vs, aff, dst.ids)
@@ -463,6 +476,7 @@ class Stages:
             volume=params.flip_volume_correction,
             outputs=True,
             pressure_solver=params.flip_pressure_solver,
+            into=into,
         )
         dst.pos[...] = xs
         dst.vel[...] = out.vel

@@ -29,7 +29,14 @@ from .solids import mark_solids, push_out
 from .surface import liquid_phi
 from .volume import cell_density, correct_volume, to_particles
 
-__all__ = ["EXTRAPOLATION_LAYERS", "Pipeline", "StepOut", "extrapolation_layers", "substep"]
+__all__ = [
+    "EXTRAPOLATION_LAYERS",
+    "Pipeline",
+    "StepBuffers",
+    "StepOut",
+    "extrapolation_layers",
+    "substep",
+]
 
 EXTRAPOLATION_LAYERS = 3
 """Face layers the grid velocity is extended into air at a CFL of one cell: the B-spline
@@ -59,6 +66,25 @@ class StepOut(NamedTuple):
     volume: SolveReport | None = None
     rho: np.ndarray | None = None
     p: np.ndarray | None = None
+
+
+class StepBuffers(NamedTuple):
+    """Arrays for :meth:`Pipeline.run` to write the particles' outputs into instead of new
+    ones (their contents overwritten; the :class:`StepOut` it returns holds them): the
+    velocities ``vel`` (3, N) and affine matrices ``aff`` (3, 3, N), the density ``rho`` and
+    pressure ``p`` (N, written with ``outputs``). A caller that keeps one run's outputs
+    while the next runs passes another set (the Numba stages alternate two): a run never
+    reads them, so the same set over again is safe too once its outputs are copied out."""
+
+    vel: np.ndarray
+    aff: np.ndarray
+    rho: np.ndarray
+    p: np.ndarray
+
+    @classmethod
+    def empty(cls, n: int) -> StepBuffers:
+        """A set for ``n`` particles (float64, uninitialised)."""
+        return cls(np.empty((3, n)), np.empty((3, 3, n)), np.empty(n), np.empty(n))
 
 
 VOLUME_TOLERANCE = 1e-3
@@ -156,6 +182,7 @@ class Pipeline:
         volume: bool = False,
         outputs: bool = False,
         pressure_solver: str = "mic0",
+        into: StepBuffers | None = None,
     ) -> StepOut:
         """One substep on particles in cell order (``xs`` moved in place; ``aff`` read only
         for APIC: FLIP's particles carry none). ``blend``: FLIP's share of the PIC/FLIP
@@ -163,7 +190,8 @@ class Pipeline:
         ``rho0`` after the advection (:func:`~.volume.correct_volume`, particles of
         ``mass``); ``outputs``: the density and pressure at the particles;
         ``pressure_solver``: 'multigrid' (:func:`~.multigrid.solve_poisson_mg`) or 'mic0'
-        (:func:`~.projection.solve_poisson`)."""
+        (:func:`~.projection.solve_poisson`); ``into``: the arrays for the outputs
+        (:class:`StepBuffers`; None: new ones)."""
         g = self.g
         n = xs.shape[1]
         faces, old, known = self.faces, self.old, self.known
@@ -196,8 +224,9 @@ class Pipeline:
             extend_all(cells, *old, *self.known_old, layers, g, self.has_obstacles)
         extend_all(cells, *faces, *known, layers, g, self.has_obstacles)
         t = self._lap("extrapolation", t)
-        v_new = np.zeros((3, n))
-        a_new = np.zeros((3, 3, n))
+        # g2p writes every entry (FLIP's affine matrices are zeroed below)
+        bufs = StepBuffers.empty(n) if into is None else into
+        v_new, a_new = bufs.vel, bufs.aff
         for axis, u in enumerate(faces):
             g2p(axis, xs, u, g, v_new[axis], a_new[axis])
         if not apic:
@@ -231,7 +260,7 @@ class Pipeline:
             if rho_c is None:
                 rho_c = np.zeros(cells.shape)
                 cell_density(xs, mass, g, rho_c)
-            rho_p, p_p = np.zeros(n), np.zeros(n)
+            rho_p, p_p = bufs.rho, bufs.p
             to_particles(rho_c, g, xs, rho_p)
             to_particles(q * (rho0 / dt), g, xs, p_p, 0.5)
         self._lap("outputs", t)
