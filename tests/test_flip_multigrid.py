@@ -241,3 +241,41 @@ def test_far_fewer_iterations_than_mic0_on_a_larger_grid(rng):
     print(f"{fluid} fluid cells: MIC(0)-PCG {mic.iterations}, MG-PCG {mg.iterations} iterations")
     assert mic.converged and mg.converged
     assert 3 * mg.iterations <= mic.iterations, (mic, mg)
+
+
+def _band_numpy(cells, width):
+    """Whether a cell that is not fluid, or outside the box, lies within ``width`` cells on
+    each axis: every shift of the labels padded with solid, NumPy."""
+    n = cells.shape
+    pad = np.pad(cells != FLUID, width, constant_values=True)
+    near = np.zeros(n, dtype=bool)
+    for a in range(2 * width + 1):
+        for b in range(2 * width + 1):
+            for c in range(2 * width + 1):
+                near |= pad[a : a + n[0], b : b + n[1], c : c + n[2]]
+    return near
+
+
+@pytest.mark.parametrize("dims", [(9, 7, 5), (2, 3, 1), (16, 1, 4)])
+@pytest.mark.parametrize("width", [1, 2])
+def test_the_boundary_band_and_the_coarsening_against_numpy(rng, dims, width):
+    # the kernels' shifted ranges of the flat labels (the band) and one pass over the fine
+    # cells (the coarse labels, the extra diagonal's sums in the children's order)
+    from hybridfluid.solver.flip.multigrid import _coarsen, _near_boundary
+
+    cells = rng.choice(np.array([AIR, FLUID, FLUID, FLUID, SOLID], dtype=np.int8), dims)
+    assert np.array_equal(_near_boundary(cells, width) != 0, _band_numpy(cells, width))
+    extra = rng.random(dims)
+    coarse_shape = tuple((d + 1) // 2 for d in dims)
+    coarse = np.full(coarse_shape, -1, dtype=np.int8)
+    coarse_extra = np.full(coarse_shape, np.nan)
+    _coarsen(cells, extra, coarse, coarse_extra)
+    for ci in np.ndindex(coarse_shape):
+        kids = tuple(slice(2 * c, 2 * c + 2) for c in ci)
+        labels = cells[kids].ravel()
+        expect = FLUID if FLUID in labels else AIR if AIR in labels else SOLID
+        assert coarse[ci] == expect
+        e = 0.0
+        for lab, x in zip(labels, extra[kids].ravel(), strict=True):
+            e += x if lab == FLUID else 0.0
+        assert coarse_extra[ci] == (e / 8.0 if expect == FLUID else 0.0)
