@@ -79,28 +79,23 @@ def extrapolate(u, known, layers):
     written: no face reads one written in the same sweep, so the visiting order changes
     nothing, and each mean adds its neighbours in the order of the full-grid sweep."""
     sx, sy, sz = u.shape
+    # the front (the faces the last sweep made known) and the band, as index triples: the
+    # first front is the known faces, every band distinct faces unknown at the start (one
+    # pass marks and lists the known faces)
+    cap = sx * sy * sz
+    front = np.empty((cap, 3), dtype=np.int32)
     nf = 0
     for i in range(sx):
         for j in range(sy):
             for k in range(sz):
                 if known[i, j, k] != 0:
                     known[i, j, k] = 1
+                    front[nf, 0], front[nf, 1], front[nf, 2] = i, j, k
                     nf += 1
     if layers <= 0 or nf == 0:
         return
-    # the front (the faces the last sweep made known) and the band, as index triples: the
-    # first front is the known faces, every band distinct faces unknown at the start
-    cap = max(nf, sx * sy * sz - nf)
-    front = np.empty((cap, 3), dtype=np.int32)
-    band = np.empty((cap, 3), dtype=np.int32)
-    means = np.empty(cap)
-    nf = 0
-    for i in range(sx):
-        for j in range(sy):
-            for k in range(sz):
-                if known[i, j, k] == 1:
-                    front[nf, 0], front[nf, 1], front[nf, 2] = i, j, k
-                    nf += 1
+    band = np.empty((cap - nf, 3), dtype=np.int32)
+    means = np.empty(cap - nf)
     for _ in range(layers):
         # the band: unknown neighbours of the front, each once (marked -1 while pending)
         nb = 0
@@ -115,8 +110,12 @@ def extrapolate(u, known, layers):
                 (0, 0, 1),
             ):
                 a, b, d = i + di, j + dj, k + dk
-                if 0 <= a < sx and 0 <= b < sy and 0 <= d < sz and known[a, b, d] == 0:
-                    known[a, b, d] = -1
+                # unsigned once checked: Numba leaves out its negative-index test
+                if 0 <= a < sx and 0 <= b < sy and 0 <= d < sz:
+                    ua, ub, ud = uintp(a), uintp(b), uintp(d)
+                    if known[ua, ub, ud] != 0:
+                        continue
+                    known[ua, ub, ud] = -1
                     band[nb, 0], band[nb, 1], band[nb, 2] = a, b, d
                     nb += 1
         for t in range(nb):
@@ -132,9 +131,11 @@ def extrapolate(u, known, layers):
                 (0, 0, 1),
             ):
                 a, b, d = i + di, j + dj, k + dk
-                if 0 <= a < sx and 0 <= b < sy and 0 <= d < sz and known[a, b, d] == 1:
-                    s += u[a, b, d]
-                    c += 1
+                if 0 <= a < sx and 0 <= b < sy and 0 <= d < sz:
+                    ua, ub, ud = uintp(a), uintp(b), uintp(d)
+                    if known[ua, ub, ud] == 1:
+                        s += u[ua, ub, ud]
+                        c += 1
             means[t] = s / c  # c >= 1: a face of the front is known
         for t in range(nb):
             i, j, k = band[t, 0], band[t, 1], band[t, 2]
