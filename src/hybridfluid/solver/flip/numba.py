@@ -87,15 +87,16 @@ def sort_by_cell(pos, ids, g, order, start):
         cz = _cell(pos[2, p], g.lo_z, g.hz, g.nz)
         c = (cz * g.ny + cy) * g.nx + cx
         cell[p] = c
-        start[c + 1] += 1
-        by_id[ids[p]] = p
+        # unsigned indices: Numba leaves out its negative-index test
+        start[uintp(c + 1)] += 1
+        by_id[uintp(ids[p])] = p
     for c in range(start.shape[0] - 1):
         start[c + 1] += start[c]
     fill = start[:-1].copy()
     for j in range(n):
         p = by_id[j]
-        c = cell[p]
-        order[fill[c]] = p
+        c = uintp(cell[p])
+        order[uintp(fill[c])] = p
         fill[c] += 1
 
 
@@ -401,7 +402,7 @@ def _gather(order, pos, vel, ids, affine, apic, xs, vs, aff, out_ids):
     dtype): positions, velocities, APIC's affine matrices (0 unless ``apic``), particle
     ids."""
     for k in prange(order.shape[0]):
-        i = order[k]
+        i = uintp(order[k])  # unsigned: no negative-index test
         for a in range(3):
             xs[a, k] = pos[a, i]
             vs[a, k] = vel[a, i]
