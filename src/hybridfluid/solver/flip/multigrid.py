@@ -31,11 +31,15 @@ fluid only. CG stops on max |r| <= ``tol`` as MIC(0)-PCG does, then checks the t
 b - A q: where rounding has let CG's updated residual drift below it, CG restarts from the
 true one, so the report is the true residual of the q returned.
 
-Every kernel is serial Numba (``nogil``): the results are the same bits whatever the
-thread count. Measured (``benchmarks/bench_flip_pressure.py``, a dam break's 6,750 and
-24,334 fluid cells, tol 1e-4 and 1e-6, load ~5 on 2 cores): 8-12 iterations against
-MIC(0)'s 21-35, 2.2-3.2x faster (3.4-4.6 ms against 8.0-10.3, 13.2-15.7 ms against
-37.9-50.1).
+Every kernel is serial Numba (``nogil``): the results are the same bits whatever the thread
+count. The sweeps, products and transfers index with unsigned numbers (Numba then leaves
+out its negative-index test: 2x faster sweeps). Parallel sweeps (one colour a parallel
+loop: the same bits) were measured and left out: on 2 cores no faster at 6,500 fluid cells,
+5-10 % at 25,000, and 40-120x slower (medians) while another process held a core (each
+V-cycle is ~25 parallel loops, each waiting for a descheduled thread). Measured
+(``benchmarks/bench_flip_pressure.py``, a dam break's 6,750 and 24,334 fluid cells, tol
+1e-4 and 1e-6, load ~2 on 2 cores): 8-11 iterations against MIC(0)'s 21-35, 3.2-4.6x faster
+(2.2-2.9 ms against 7.5-9.3, 8.5-9.9 ms against 38.7-45.8).
 """
 
 from __future__ import annotations
