@@ -21,7 +21,10 @@ per node; the scatter, 27 nodes per particle. The substep uses the scatter, in p
 y and z), one a thread, and each slab scatters every particle that reaches its nodes (a
 particle near a slab's edge is visited by both, each writing its own nodes): no two tasks
 write one node, each node still sums its particles in slot order, so the bits are the
-serial scatter's for any thread count.
+serial scatter's for any thread count. A slab scatters the three components together
+(:func:`_scatter_window3`): each particle's weights along an axis computed once for the
+nodes on cell faces and once for those at cell centres, 6 evaluations instead of 9 (the
+same values; 50k particles 9.1 -> 7.9 ms on one thread).
 
 **Grid to particle**: v_pa = sum_i w_ip u_i and c_pa = D^-1 sum_i w_ip u_i (x_i - x_p),
 D^-1 = diag(4 / h_b^2) (APIC's affine vector of component a: the row a of C_p).
@@ -198,6 +201,80 @@ def g2p(axis, pos, u, g: MacGrid, vel, aff):
         aff[2, p] = cz * dz2
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _scatter_particle(u, m, window, bx, wx, by, wy, bz, wz, ox, oy, oz, vp, a, px, py, pz, mass, g):
+    """One particle's 27 contributions to one component (its nodes' offsets ``ox, oy, oz``,
+    base nodes and weights ``bx, wx`` ... along each axis, its velocity component ``vp`` and
+    affine vector ``a``) added to ``u`` (momentum) and ``m`` (mass) at the nodes inside
+    ``window`` (:func:`_scatter_window`); the others skipped, their weights never
+    computed."""
+    j0, j1, k0, k1 = window[0], window[1], window[2], window[3]
+    a0, a1, a2 = a
+    # x outermost, z innermost: the stored arrays' order (one contribution per node and
+    # particle, so the order within a particle changes no sum)
+    jb = by + PAD
+    kb = bz + PAD
+    if jb >= j0 and jb + 3 <= j1 and kb >= k0 and kb + 3 <= k1:
+        # all 27 nodes in the window: the same sums without the tests (17 % faster)
+        for i in range(3):
+            gi = bx + i
+            tx = a0 * (g.lo_x + (gi + ox) * g.hx - px)
+            for j in range(3):
+                gj = by + j
+                txy = tx + a1 * (g.lo_y + (gj + oy) * g.hy - py)
+                wxy = wx[i] * wy[j]
+                for k in range(3):
+                    gk = bz + k
+                    lin = txy + a2 * (g.lo_z + (gk + oz) * g.hz - pz)
+                    wm = wxy * wz[k] * mass
+                    # unsigned indices: no negative-index test (6 % faster)
+                    ii, jj, kk = uintp(gi + PAD), uintp(gj + PAD), uintp(gk + PAD)
+                    m[ii, jj, kk] += wm
+                    u[ii, jj, kk] += wm * (vp + lin)
+        return
+    for i in range(3):
+        gi = bx + i
+        tx = a0 * (g.lo_x + (gi + ox) * g.hx - px)
+        for j in range(3):
+            gj = by + j
+            jj = gj + PAD
+            if jj < j0 or jj >= j1:
+                continue
+            # ((a0 dx + a1 dy) + a2 dz) and ((wx wy) wz), as the gather adds them
+            txy = tx + a1 * (g.lo_y + (gj + oy) * g.hy - py)
+            wxy = wx[i] * wy[j]
+            for k in range(3):
+                gk = bz + k
+                kk = gk + PAD
+                if kk < k0 or kk >= k1:
+                    continue
+                lin = txy + a2 * (g.lo_z + (gk + oz) * g.hz - pz)
+                # a zero weight adds +-0: no sum changes, as the gather's skip
+                wm = wxy * wz[k] * mass
+                ii = uintp(gi + PAD)
+                m[ii, uintp(jj), uintp(kk)] += wm
+                u[ii, uintp(jj), uintp(kk)] += wm * (vp + lin)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _window_zero(u, m, window):
+    for i in range(u.shape[0]):
+        for j in range(window[0], window[1]):
+            for k in range(window[2], window[3]):
+                u[i, j, k] = 0.0
+                m[i, j, k] = 0.0
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _window_divide(u, m, window):
+    """The window's momentum over its mass: the velocity (0 where no particle reaches)."""
+    for i in range(u.shape[0]):
+        for j in range(window[0], window[1]):
+            for k in range(window[2], window[3]):
+                mi = m[i, j, k]
+                u[i, j, k] = u[i, j, k] / mi if mi > 0.0 else 0.0
+
+
 @njit(cache=True, nogil=True)
 def _scatter_window(axis, pos, vel, aff, mass, g: MacGrid, u, m, slots, window):
     """The scatter of component ``axis`` into the stored nodes of ``window`` (j0, j1, k0,
@@ -210,72 +287,59 @@ def _scatter_window(axis, pos, vel, aff, mass, g: MacGrid, u, m, slots, window):
     ox = 0.0 if axis == 0 else 0.5
     oy = 0.0 if axis == 1 else 0.5
     oz = 0.0 if axis == 2 else 0.5
-    j0, j1, k0, k1 = window[0], window[1], window[2], window[3]
-    for i in range(u.shape[0]):
-        for j in range(j0, j1):
-            for k in range(k0, k1):
-                u[i, j, k] = 0.0
-                m[i, j, k] = 0.0
+    _window_zero(u, m, window)
     for r in range(slots.shape[0]):
         for p in range(slots[r, 0], slots[r, 1]):
             px, py, pz = pos[0, p], pos[1, p], pos[2, p]
             bx, wx0, wx1, wx2 = _weights((px - g.lo_x) / g.hx - ox)
             by, wy0, wy1, wy2 = _weights((py - g.lo_y) / g.hy - oy)
             bz, wz0, wz1, wz2 = _weights((pz - g.lo_z) / g.hz - oz)
-            wx = (wx0, wx1, wx2)
-            wy = (wy0, wy1, wy2)
-            wz = (wz0, wz1, wz2)
-            vp = vel[p]
-            a0, a1, a2 = aff[0, p], aff[1, p], aff[2, p]
-            # x outermost, z innermost: the stored arrays' order (one contribution per node
-            # and particle, so the order within a particle changes no sum)
-            jb = by + PAD
-            kb = bz + PAD
-            if jb >= j0 and jb + 3 <= j1 and kb >= k0 and kb + 3 <= k1:
-                # all 27 nodes in the window: the same sums without the tests (17 % faster)
-                for a in range(3):
-                    gi = bx + a
-                    tx = a0 * (g.lo_x + (gi + ox) * g.hx - px)
-                    for b in range(3):
-                        gj = by + b
-                        txy = tx + a1 * (g.lo_y + (gj + oy) * g.hy - py)
-                        wxy = wx[a] * wy[b]
-                        for c in range(3):
-                            gk = bz + c
-                            lin = txy + a2 * (g.lo_z + (gk + oz) * g.hz - pz)
-                            wm = wxy * wz[c] * mass
-                            # unsigned indices: no negative-index test (6 % faster)
-                            ii, jj, kk = uintp(gi + PAD), uintp(gj + PAD), uintp(gk + PAD)
-                            m[ii, jj, kk] += wm
-                            u[ii, jj, kk] += wm * (vp + lin)
-                continue
-            for a in range(3):
-                gi = bx + a
-                tx = a0 * (g.lo_x + (gi + ox) * g.hx - px)
-                for b in range(3):
-                    gj = by + b
-                    jj = gj + PAD
-                    if jj < j0 or jj >= j1:
-                        continue
-                    # ((a0 dx + a1 dy) + a2 dz) and ((wx wy) wz), as the gather adds them
-                    txy = tx + a1 * (g.lo_y + (gj + oy) * g.hy - py)
-                    wxy = wx[a] * wy[b]
-                    for c in range(3):
-                        gk = bz + c
-                        kk = gk + PAD
-                        if kk < k0 or kk >= k1:
-                            continue
-                        lin = txy + a2 * (g.lo_z + (gk + oz) * g.hz - pz)
-                        # a zero weight adds +-0: no sum changes, as the gather's skip
-                        wm = wxy * wz[c] * mass
-                        ii = uintp(gi + PAD)
-                        m[ii, uintp(jj), uintp(kk)] += wm
-                        u[ii, uintp(jj), uintp(kk)] += wm * (vp + lin)
-    for i in range(u.shape[0]):
-        for j in range(j0, j1):
-            for k in range(k0, k1):
-                mi = m[i, j, k]
-                u[i, j, k] = u[i, j, k] / mi if mi > 0.0 else 0.0
+            _scatter_particle(
+                u, m, window, bx, (wx0, wx1, wx2), by, (wy0, wy1, wy2), bz, (wz0, wz1, wz2),
+                ox, oy, oz, vel[p], (aff[0, p], aff[1, p], aff[2, p]), px, py, pz, mass, g,
+            )  # fmt: skip
+    _window_divide(u, m, window)
+
+
+@njit(cache=True, nogil=True)
+def _scatter_window3(pos, vel, aff, mass, g: MacGrid, u0, u1, u2, m0, m1, m2, slots, windows):
+    """:func:`_scatter_window` of the three components at once (``windows`` (3, 4), one a
+    component): each particle's weights along an axis computed once for the nodes on cell
+    faces (its own component's) and once for those at cell centres (the others'), the
+    values :func:`_scatter_window` computes (t - 0 is t); every node's sum as there: the
+    same bits (12 % faster on one thread at 50k)."""
+    _window_zero(u0, m0, windows[0])
+    _window_zero(u1, m1, windows[1])
+    _window_zero(u2, m2, windows[2])
+    for r in range(slots.shape[0]):
+        for p in range(slots[r, 0], slots[r, 1]):
+            px, py, pz = pos[0, p], pos[1, p], pos[2, p]
+            tx = (px - g.lo_x) / g.hx
+            ty = (py - g.lo_y) / g.hy
+            tz = (pz - g.lo_z) / g.hz
+            fx, fx0, fx1, fx2 = _weights(tx)
+            fy, fy0, fy1, fy2 = _weights(ty)
+            fz, fz0, fz1, fz2 = _weights(tz)
+            cx, cx0, cx1, cx2 = _weights(tx - 0.5)
+            cy, cy0, cy1, cy2 = _weights(ty - 0.5)
+            cz, cz0, cz1, cz2 = _weights(tz - 0.5)
+            wfx, wfy, wfz = (fx0, fx1, fx2), (fy0, fy1, fy2), (fz0, fz1, fz2)
+            wcx, wcy, wcz = (cx0, cx1, cx2), (cy0, cy1, cy2), (cz0, cz1, cz2)
+            _scatter_particle(
+                u0, m0, windows[0], fx, wfx, cy, wcy, cz, wcz, 0.0, 0.5, 0.5, vel[0, p],
+                (aff[0, 0, p], aff[0, 1, p], aff[0, 2, p]), px, py, pz, mass, g,
+            )  # fmt: skip
+            _scatter_particle(
+                u1, m1, windows[1], cx, wcx, fy, wfy, cz, wcz, 0.5, 0.0, 0.5, vel[1, p],
+                (aff[1, 0, p], aff[1, 1, p], aff[1, 2, p]), px, py, pz, mass, g,
+            )  # fmt: skip
+            _scatter_particle(
+                u2, m2, windows[2], cx, wcx, cy, wcy, fz, wfz, 0.5, 0.5, 0.0, vel[2, p],
+                (aff[2, 0, p], aff[2, 1, p], aff[2, 2, p]), px, py, pz, mass, g,
+            )  # fmt: skip
+    _window_divide(u0, m0, windows[0])
+    _window_divide(u1, m1, windows[1])
+    _window_divide(u2, m2, windows[2])
 
 
 @njit(cache=True, nogil=True)
@@ -363,8 +427,9 @@ def _slab_slots(pos, g: MacGrid, slabs):
 
 def p2g_all(pos, vel, aff, mass, g: MacGrid, u0, u1, u2, m0, m1, m2):
     """:func:`p2g_scatter` of the three components at once, in parallel over slabs of
-    nodes (:func:`_slab_slots`, one slab a thread) and components: each task writes the
-    nodes of its own slab, scattering every particle that reaches them, in slot order. So
+    nodes (:func:`_slab_slots`, one slab a thread, its three components together): each
+    task writes the nodes of its own slab, scattering every particle that reaches them, in
+    slot order. So
     every node sums its particles in slot order as the serial scatter does: the same bits
     as three serial calls, for any thread count (the slabs change with it, the sums do
     not). ``pos`` (3, N) sorted by cell (:func:`sort_by_cell`), ``vel`` (3, N), ``aff``
@@ -376,24 +441,23 @@ def p2g_all(pos, vel, aff, mass, g: MacGrid, u0, u1, u2, m0, m1, m2):
 def _p2g_slabs(pos, vel, aff, mass, g: MacGrid, u0, u1, u2, m0, m1, m2, slabs):
     """:func:`p2g_all` in ``slabs`` slabs (at most)."""
     us = (u0, u1, u2)
-    ms = (m0, m1, m2)
     sa, bounds, slots = _slab_slots(pos, g, slabs)
     s_n = bounds.shape[0] - 1
-    windows = np.empty((3 * s_n, 4), dtype=np.int64)
-    for t in range(3 * s_n):
-        axis, s = t // s_n, t - (t // s_n) * s_n
-        shape = us[axis].shape
-        lo = 0 if s == 0 else PAD + bounds[s]
-        hi = shape[sa] if s == s_n - 1 else PAD + bounds[s + 1]
-        if sa == 1:
-            windows[t, 0], windows[t, 1], windows[t, 2], windows[t, 3] = lo, hi, 0, shape[2]
-        else:
-            windows[t, 0], windows[t, 1], windows[t, 2], windows[t, 3] = 0, shape[1], lo, hi
-    for t in prange(3 * s_n):
-        axis, s = t // s_n, t - (t // s_n) * s_n
-        _scatter_window(
-            axis, pos, vel[axis], aff[axis], mass, g, us[axis], ms[axis], slots[s], windows[t]
-        )
+    # windows[s, axis]: slab s of component axis
+    windows = np.empty((s_n, 3, 4), dtype=np.int64)
+    for s in range(s_n):
+        for axis in range(3):
+            shape = us[axis].shape
+            lo = 0 if s == 0 else PAD + bounds[s]
+            hi = shape[sa] if s == s_n - 1 else PAD + bounds[s + 1]
+            w = windows[s, axis]
+            if sa == 1:
+                w[0], w[1], w[2], w[3] = lo, hi, 0, shape[2]
+            else:
+                w[0], w[1], w[2], w[3] = 0, shape[1], lo, hi
+    # one slab a task, its three components together (the weights shared)
+    for s in prange(s_n):
+        _scatter_window3(pos, vel, aff, mass, g, u0, u1, u2, m0, m1, m2, slots[s], windows[s])
 
 
 @njit(cache=True, nogil=True, parallel=True)

@@ -3,8 +3,9 @@
     sort by cell -> particle-to-grid -> gravity -> mark cells -> project (MIC(0)-PCG)
     -> extrapolate into air -> ghost nodes -> grid-to-particle -> RK2 advection
 
-The particle-to-grid transfer is the serial scatter, one component a thread: measured 8x
-faster than the parallel gather, with the same bits (``benchmarks/bench_flip_transfers.py``).
+The particle-to-grid transfer is the scatter in parallel over slabs of nodes, the three
+components together (:func:`~.numba.p2g_all`): measured 8x faster than the parallel gather,
+with the same bits (``benchmarks/bench_flip_transfers.py``).
 
 :class:`Pipeline` holds the grid arrays of one MAC grid (allocated once, reused every
 substep); :func:`substep` runs one substep on plain arrays in particle order (the tests'
