@@ -469,8 +469,8 @@ class FluidParams:
         help="The preconditioner of the pressure solve's conjugate gradient: 'multigrid' (the "
         "default: a V-cycle after McAdams, Sifakis & Teran 2010) or 'mic0' (modified "
         "incomplete Cholesky, Bridson 2015). Measured on the dam break at 1e-4 1/s "
-        "(benchmarks/bench_flip_pressure.py): 8 iterations and 3.4 ms against 21 and 8.2 ms "
-        "at 50k particles, 9 and 13 ms against 29 and 43 ms at 200k.",
+        "(benchmarks/bench_flip_pressure.py): 8 iterations and 2.2 ms against 21 and 7.5 ms "
+        "at 50k particles, 9 and 8.5 ms against 29 and 38.7 ms at 200k.",
     )
     flip_volume_correction: bool = _param(
         True,
