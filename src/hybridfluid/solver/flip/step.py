@@ -103,7 +103,7 @@ rho / rho0 from the particles' density on the grid (the surface where a cell is 
 full; the solver's); 'spheres', the level set of the union of the particles' spheres of
 ``radius`` (:func:`~.surface.liquid_phi`). Measured in the closed tank of the
 flip_hydrostatic case (R = 20, fill height a whole number of cells): the bottom pressure
-1.8e-6 % off rho0 g H with 'density', 3.3 % with 'spheres' (radius one spacing: the
+2.3e-6 % off rho0 g H with 'density', 3.3 % with 'spheres' (radius one spacing: the
 distance to spheres is not linear between cell centres, so the interpolated surface sat
 0.6 spacing low); a resting pool of 8,000 particles settles to 0.0074 mm/s RMS in 1 s with
 'density', 0.5 with 'spheres'."""
