@@ -15,8 +15,8 @@ printed apart), then substeps in chunks until ``--seconds`` of wall time, with
 ``wp.synchronize_device`` before the clock starts and after each chunk. The rate is
 particles x substeps / wall seconds, and the real-time factor simulated seconds / wall
 seconds (FLIP's steps are several times longer than the SPH solvers'), the substeps
-including what the solvers read back each step (the top acceleration and speed). No state is copied to the host inside the
-timed region: ``Simulation.step`` leaves it on the device.
+including what the solvers read back each step (the top acceleration and speed). No state
+is copied to the host inside the timed region: ``Simulation.step`` leaves it on the device.
 
 ``--stages`` adds a second, separate pass that synchronises around every backend stage and
 prints the milliseconds each takes per substep (slower than the timed pass: it serialises).
