@@ -133,7 +133,9 @@ class _StubRunner:
     def push(self, **ray: Any) -> concurrent.futures.Future:
         return self._done("push")
 
-    def load_scene(self, name: str, *, particles: int | None) -> concurrent.futures.Future:
+    def load_scene(
+        self, name: str, *, particles: int | None, params: dict | None = None
+    ) -> concurrent.futures.Future:
         return self._done("load_scene")
 
     def start_recording(self) -> concurrent.futures.Future:

@@ -82,10 +82,11 @@ def test_solver_registry_and_param_declarations():
         assert PARAM_SPECS[name].read_by("accurate") and not PARAM_SPECS[name].read_by("pbf")
     for name in ("boundary", "viscosity_model", "artificial_alpha"):
         assert PARAM_SPECS[name].solver == "accurate", name
-    for name in ("rest_density", "gravity", "time_step"):
+    for name in ("rest_density", "gravity"):
         assert PARAM_SPECS[name].solver == "", name
         assert all(PARAM_SPECS[name].read_by(s) for s in SOLVERS)
-    for name in ("smoothing_length", "cfl_number"):  # the SPH solvers', not FLIP's
+    # the SPH solvers', not FLIP's (its step is flip_time_step, its CFL number flip_cfl)
+    for name in ("smoothing_length", "cfl_number", "time_step"):
         assert PARAM_SPECS[name].solver == "wcsph,pbf,accurate", name
     flip_names = {n for n, s in PARAM_SPECS.items() if s.solver == "flip"}
     assert flip_names == {n for n in PARAM_SPECS if n.startswith("flip_")}
