@@ -383,22 +383,28 @@ def _parse_hello(msg: dict, scene_names: Sequence[str]) -> dict[str, Any]:
     return {}
 
 
-def _parse_set_params(msg: dict, scene_names: Sequence[str]) -> dict[str, Any]:
-    params = msg.get("params")
-    if not isinstance(params, dict) or not params:
-        raise ProtocolError("set_params: params must be a non-empty object")
+def _checked_params(command: str, params: dict, *, live_only: bool) -> dict[str, Any]:
+    """``params`` {name: value}, each a known parameter in its range (a live one in its
+    live range); ``live_only``: the reset-only ones refused."""
     clean = {}
     for name, value in params.items():
         spec = PARAM_SPECS.get(name)
         if spec is None:
-            raise ProtocolError(f"set_params: unknown parameter {name!r}")
-        if not spec.live:
-            raise ProtocolError(f"set_params: {name} cannot change live (it needs a reset)")
+            raise ProtocolError(f"{command}: unknown parameter {name!r}")
+        if live_only and not spec.live:
+            raise ProtocolError(f"{command}: {name} cannot change live (it needs a reset)")
         try:
-            clean[name] = validate_value(name, value, live=True)
+            clean[name] = validate_value(name, value, live=spec.live)
         except ParamError as exc:
-            raise ProtocolError(f"set_params: {exc}") from None
-    return {"params": clean}
+            raise ProtocolError(f"{command}: {exc}") from None
+    return clean
+
+
+def _parse_set_params(msg: dict, scene_names: Sequence[str]) -> dict[str, Any]:
+    params = msg.get("params")
+    if not isinstance(params, dict) or not params:
+        raise ProtocolError("set_params: params must be a non-empty object")
+    return {"params": _checked_params("set_params", params, live_only=True)}
 
 
 def _parse_control(msg: dict, scene_names: Sequence[str]) -> dict[str, Any]:
@@ -421,16 +427,7 @@ def _scene_params(msg: dict) -> dict[str, Any] | None:
         return None
     if not isinstance(params, dict):
         raise ProtocolError("load_scene: params must be an object {name: value} or null")
-    clean = {}
-    for name, value in params.items():
-        spec = PARAM_SPECS.get(name)
-        if spec is None:
-            raise ProtocolError(f"load_scene: unknown parameter {name!r}")
-        try:
-            clean[name] = validate_value(name, value, live=spec.live)
-        except ParamError as exc:
-            raise ProtocolError(f"load_scene: {exc}") from None
-    return clean
+    return _checked_params("load_scene", params, live_only=False)
 
 
 def _parse_load_scene(msg: dict, scene_names: Sequence[str]) -> dict[str, Any]:
