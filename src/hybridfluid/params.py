@@ -431,7 +431,10 @@ class FluidParams:
         "flip_time_step, and sqrt(flip_cfl cell / |g|) from rest), so no particle crosses more "
         "than that many cells in a step (the velocity is extrapolated 2 + ceil(flip_cfl) "
         "faces into air, far enough for it). Measured on the 50k dam break against steps of "
-        "1/240 s: the front 1-2 % (under a cell) ahead at 2, the default, 2.5 % at 3.",
+        "1/240 s: the front 1-2 % (under a cell) ahead at 2, the default, 2.5 % at 3. Longer "
+        "steps pile particles up where the surge hits a wall: the largest density error "
+        "over the 20k dam break's impact 123 % at 2, 52 % at 1, 30 % with 1/240 s steps "
+        "(the mean 4 %, as PBF's; the volume correction spreads them in a few steps).",
     )
     flip_time_step: float = _param(
         1.0 / 60.0,
