@@ -50,8 +50,10 @@ batches plus a 60th of a second.
 With ``--browser`` (Debian's Chromium, headless, software WebGL) the real page is opened too,
 after the measurements above so that its rendering does not take their CPU: **page frames/s**
 (frames the page received per second) and **draws/s** (``hf.benchmark``: the page drawing
-every animation frame). On a machine without a GPU these figures are SwiftShader's, not a
-desktop browser's.
+every animation frame), and the simulation's substeps per second meanwhile, **with page**
+(the page receiving and drawing frames as they come) and **drawing** (during
+``hf.benchmark``): what live play gets with the browser sharing the cores. On a machine
+without a GPU these figures are SwiftShader's, not a desktop browser's.
 """
 
 from __future__ import annotations
@@ -109,6 +111,11 @@ class Row:
     misses: int = 0
     page_frames_per_s: float | None = None
     draws_per_s: float | None = None
+    page_steps_per_s: float | None = None
+    """Substeps per wall second while the page received frames (the browser sharing the
+    cores)."""
+    drawing_steps_per_s: float | None = None
+    """Substeps per wall second while the page drew every animation frame."""
     budget: float = math.nan
     """The batch's wall-time budget the row ran under, s."""
 
@@ -275,11 +282,15 @@ def page_figures(server: ServerThread, seconds: float, row: Row) -> None:
                 "window.hf && hf.state().connected && hf.state().frames > 0", timeout=120_000
             )
             page.wait_for_timeout(1000 * WARMUP_S)
-            f0, t0 = page.evaluate("hf.state().frames"), time.perf_counter()
+            sim = server.runner.sim
+            f0, s0, t0 = page.evaluate("hf.state().frames"), sim.steps, time.perf_counter()
             page.wait_for_timeout(1000 * seconds)
-            f1, t1 = page.evaluate("hf.state().frames"), time.perf_counter()
+            f1, s1, t1 = page.evaluate("hf.state().frames"), sim.steps, time.perf_counter()
             row.page_frames_per_s = (f1 - f0) / (t1 - t0)
+            row.page_steps_per_s = (s1 - s0) / (t1 - t0)
             row.draws_per_s = page.evaluate(f"hf.benchmark({int(1000 * seconds)})")
+            s2, t2 = sim.steps, time.perf_counter()
+            row.drawing_steps_per_s = (s2 - s1) / (t2 - t1)
         finally:
             browser.close()
 
@@ -301,7 +312,7 @@ def format_table(rows: list[Row]) -> str:
     ]
     with_page = any(r.draws_per_s is not None for r in rows)
     if with_page:
-        head += ["page frames/s", "draws/s"]
+        head += ["page frames/s", "draws/s", "sim steps/s with page, drawing"]
     body = []
     for r in rows:
         limit = 8 + protocol.FRAME_HEADER.size / r.particles
@@ -326,6 +337,9 @@ def format_table(rows: list[Row]) -> str:
             cells += [
                 "-" if r.page_frames_per_s is None else f"{r.page_frames_per_s:.1f}",
                 "-" if r.draws_per_s is None else f"{r.draws_per_s:.1f}",
+                "-"
+                if r.page_steps_per_s is None
+                else f"{r.page_steps_per_s:.0f}, {r.drawing_steps_per_s:.0f}",
             ]
         body.append(cells)
     widths = [max([len(head[i])] + [len(b[i]) for b in body]) for i in range(len(head))]
