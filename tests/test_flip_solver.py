@@ -217,6 +217,22 @@ def test_the_cell_size_is_fixed_at_the_reset_and_the_live_ones_take_effect():
     assert sim.params.flip_transfer == "flip" and sim.last_limits.dt <= 1 / 240
 
 
+def test_particles_put_outside_the_box_come_back_into_it_and_the_run_goes_on():
+    # a state set from outside (the user's arrays, a checkpoint): the grid's node indices of
+    # a position beyond the box would lie outside its arrays, so the gather clamps it
+    sim = hf.Simulation(hf.load_scene("dam_break", particles=2000, solver="flip"))
+    sim.step(1)
+    sim.state.x[0] = [-0.5, -0.3, 5.0]
+    sim.state.x[1] = [3.0, 2.0, -1.0]
+    sim.step(3)
+    st = sim.read_state()
+    lo, hi = sim.domain
+    assert np.all((st.x >= lo) & (st.x <= hi))
+    assert np.all(np.isfinite(st.x)) and np.all(np.isfinite(st.v))
+    np.testing.assert_allclose(st.x[0, [0, 1]], lo[[0, 1]], atol=0.05)  # a corner, each
+    np.testing.assert_allclose(st.x[1, [0, 1]], hi[[0, 1]], atol=0.05)
+
+
 def test_a_solve_that_runs_out_of_iterations_is_counted():
     sim = hf.Simulation(hf.load_scene("dam_break", particles=2000, solver="flip"))
     sim.set_params(flip_max_iterations=2, flip_tolerance=1e-8)

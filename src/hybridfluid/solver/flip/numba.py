@@ -35,6 +35,7 @@ from __future__ import annotations
 import numpy as np
 from numba import get_num_threads, njit, prange, uintp
 
+from .advection import CLAMP_MARGIN
 from .mac import PAD, MacGrid
 
 __all__ = ["g2p", "p2g", "p2g_all", "p2g_scatter", "sort_by_cell"]
@@ -460,15 +461,29 @@ def _p2g_slabs(pos, vel, aff, mass, g: MacGrid, u0, u1, u2, m0, m1, m2, slabs):
         _scatter_window3(pos, vel, aff, mass, g, u0, u1, u2, m0, m1, m2, slots[s], windows[s])
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _into_box(x, lo, n, h):
+    """``x`` clamped into the box as the advection clamps it (a NaN to the low side): the
+    transfers' node indices of a position outside the box would lie outside the arrays."""
+    m = CLAMP_MARGIN * h
+    low = lo + m
+    if not x >= low:
+        return low
+    return min(x, lo + n * h - m)
+
+
 @njit(cache=True, nogil=True, parallel=True)
-def _gather(order, pos, vel, ids, affine, apic, xs, vs, aff, out_ids):
+def _gather(order, pos, vel, ids, affine, apic, g: MacGrid, xs, vs, aff, out_ids):
     """Row k of the float64 work arrays from row ``order[k]`` of the buffers (the state's
-    dtype): positions, velocities, APIC's affine matrices (0 unless ``apic``), particle
-    ids."""
+    dtype): positions (clamped into the box of ``g``, as the advection leaves them: only a
+    state set from outside, or a NaN, can lie beyond), velocities, APIC's affine matrices (0
+    unless ``apic``), particle ids."""
     for k in prange(order.shape[0]):
         i = uintp(order[k])  # unsigned: no negative-index test
+        xs[0, k] = _into_box(pos[0, i], g.lo_x, g.nx, g.hx)
+        xs[1, k] = _into_box(pos[1, i], g.lo_y, g.ny, g.hy)
+        xs[2, k] = _into_box(pos[2, i], g.lo_z, g.nz, g.hz)
         for a in range(3):
-            xs[a, k] = pos[a, i]
             vs[a, k] = vel[a, i]
             for c in range(3):
                 aff[a, c, k] = affine[a, c, i] if apic else 0.0
@@ -523,7 +538,7 @@ class Stages:
         self._turn = 1 - self._turn
         apic = params.flip_transfer == "apic"
         # FLIP's particles carry no affine matrix
-        _gather(order, src.pos, src.vel, src.ids, affine, apic, xs, vs, aff, dst.ids)
+        _gather(order, src.pos, src.vel, src.ids, affine, apic, g, xs, vs, aff, dst.ids)
         rho0 = params.rest_density
         out = self.pipe.run(
             xs,
