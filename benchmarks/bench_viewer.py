@@ -381,8 +381,12 @@ def main(argv: list[str] | None = None) -> int:
     overrides = parse_overrides(args.overrides)
 
     log("compiling the kernels...")
-    backend = resolve_backend(args.backend, solver=overrides.get("solver", "pbf"))
-    warm = Simulation(load_scene(args.scene, **{**overrides, "particles": 500}), backend=backend)
+    small = load_scene(args.scene, **{**overrides, "particles": 500})
+    # "auto" as `hybridfluid view` resolves it: by the scene's solver and precision
+    backend = resolve_backend(
+        args.backend, precision=overrides.get("precision"), solver=small.params.get("solver")
+    )
+    warm = Simulation(small, backend=backend)
     warm.push([0.1, 5.0, 0.1], [0.0, -1.0, 0.0], [1.0, 0.0, 0.0])
     warm.step(2)
     rows = []

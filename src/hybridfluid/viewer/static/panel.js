@@ -424,8 +424,7 @@ export class Panel {
     this.showScene(scene);
     for (const t of Object.values(this.throttles)) t.forget();
     this.editedAt = {};
-    this.resetEdited.clear();
-    this.setParams(params, { force: true });
+    this.setParams(params, { force: true }); // showScene has dropped the "on Reset" edits
     if (params && 'solver' in params && params.solver !== this.solver) this.showSolver(params.solver);
     if (running !== undefined) this.setRunning(running);
   }
