@@ -375,12 +375,13 @@ class SimRunner:
         """The ``status`` event's numbers (without ``clients``).
 
         Rates over the last :data:`STATS_WINDOW_S` of wall time or so. A sample
-        (t, steps, simulated seconds, frames), running totals, is taken at each publish;
-        with s_0 the newest sample at least the window old (else the oldest) and s_k the
-        newest, ``steps_per_s = (steps_k - steps_0) / (t_k - t_0)``, ``frames_per_s`` alike,
+        (t, steps, simulated seconds, frames), running totals, is taken at each publish
+        (and at a start); with s_0 the newest sample at least the window old (else the
+        oldest), but never s_k itself, and s_k the newest,
+        ``steps_per_s = (steps_k - steps_0) / (t_k - t_0)``, ``frames_per_s`` alike,
         and ``rtf = (sim_k - sim_0) / (t_k - t_0)``: simulated seconds per wall second
         (1 = real time). Between publishes, not up to now: a scene that takes longer than
-        the window per frame still gets its true rate. Paused, the rates are 0.
+        the window per frame gets the rate of its newest frame. Paused, the rates are 0.
         ``density_error`` is the mean compression error max(rho/rho0 - 1, 0) (a fraction,
         0.01 = 1 %), ``density_error_max`` its maximum, both as of the last publish.
         ``batch_s``: how long the batch of substeps in progress has run, s (0 between
@@ -656,10 +657,24 @@ class SimRunner:
         self._note_frame()
 
     def _prune(self, now: float) -> None:
-        """Drop the samples before the newest one that is at least the window old."""
+        """Drop the samples before the newest one that is at least the window old, but
+        keep the newest two whatever their age: a frame that takes longer than the window
+        still gives the rate over its own interval (one sample alone gives no rate, and the
+        status line read "0 steps/s, RTF 0.0" whenever a frame took over a second)."""
         samples = self._samples
-        while len(samples) >= 2 and samples[1][0] <= now - STATS_WINDOW_S:
+        while len(samples) >= 3 and samples[1][0] <= now - STATS_WINDOW_S:
             samples.popleft()
+
+    def _restart_rates(self) -> None:
+        """Rates start afresh from now (a start, a new state): the time spent paused, or on
+        another state, is no part of them. The first sample is now, so the first batch
+        gives a rate."""
+        now = _time.perf_counter()
+        with self._stats_lock:
+            self._samples.clear()
+            self._samples.append(
+                (now, self._total_steps, self._total_sim_seconds, self._total_frames)
+            )
 
     def _describe(self) -> dict[str, Any]:
         return {"scene": scene_info(self.sim), "params": self.sim.params.to_dict()}
@@ -668,6 +683,8 @@ class SimRunner:
 
     def _do_play(self) -> None:
         self._end_step(False)
+        if not self._running:
+            self._restart_rates()
         self._running = True
         self._log("control", action="start")
 
@@ -744,8 +761,7 @@ class SimRunner:
         return str(path)
 
     def _after_new_state(self) -> None:
-        with self._stats_lock:
-            self._samples.clear()  # rates restart: the old ones belong to another state
+        self._restart_rates()  # the old rates belong to another state
         self._info = self._describe()
         self._emit(protocol.event("scene", **self.describe()))
         self._publish()

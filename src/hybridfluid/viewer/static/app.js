@@ -269,6 +269,12 @@ function fmtCount(n) {
   return Number(n).toLocaleString('en-US');
 }
 
+/** The real-time factor said plainly: '0.4× real time' (simulated seconds per second). */
+function realTime(rtf) {
+  if (rtf == null || !Number.isFinite(rtf)) return '–× real time';
+  return `${rtf >= 10 ? Math.round(rtf) : Number(rtf.toPrecision(2))}× real time`;
+}
+
 const BUSY_NOTE_S = 2; // a batch running this long gets a note in the stats line
 
 function updateStats() {
@@ -288,8 +294,7 @@ function updateStats() {
   const errMax = Array.isArray(s.density_error) ? s.density_error[1] : s.density_error_max;
   parts.push(`ρ err ${err != null ? (100 * err).toFixed(2) : '–'} %`
     + (errMax != null ? ` (max ${(100 * errMax).toFixed(1)} %)` : ''));
-  parts.push(`RTF ${s.rtf != null ? s.rtf.toPrecision(2) : '–'}`);
-  parts.push(state.running ? 'running' : 'paused');
+  parts.push(state.running ? realTime(s.rtf) : 'paused');
   // a batch running for seconds: before the first step, the kernels are being compiled
   const busy = state.connected && s.batch_s > BUSY_NOTE_S;
   $('busy').hidden = !busy;
