@@ -226,3 +226,35 @@ def test_cfl_step_follows_the_sound_speed():
     sim.step(1)
     assert sim.last_limits.dt == pytest.approx(dt1 / 4, rel=0.1)
     assert math.isfinite(sim.last_limits.acoustic)
+
+
+def test_a_follower_sees_every_batch_and_changes_no_bit(monkeypatch):
+    """sim.follow (the notebook viewer's hook): a call that steps is taken in batches, the
+    follower told after each, in the stepping thread; by the batching contract the bits are
+    those of a run without a follower."""
+    plain = small("dam_break", n=2000, solver="pbf")
+    plain.step(6)
+    plain.advance_to(0.05)
+    followed = small("dam_break", n=2000, solver="pbf")
+    monkeypatch.setattr(hf.simulation, "FOLLOW_INTERVAL_S", 0.0)  # a batch per substep
+    seen = []
+    unfollow = followed.follow(lambda sim: seen.append((sim.steps, sim.time)))
+    assert followed.step(6) == 6
+    assert [s for s, _ in seen] == [1, 2, 3, 4, 5, 6]
+    followed.advance_to(0.05)
+    assert followed.time == 0.05 == plain.time
+    assert followed.steps == plain.steps and seen[-1] == (followed.steps, 0.05)
+    np.testing.assert_array_equal(followed.state.x, plain.state.x)
+    np.testing.assert_array_equal(followed.state.v, plain.state.v)
+    # a stop() of the caller still ends the call where it says
+    calls = []
+    assert followed.step(5, stop=lambda: calls.append(1) or len(calls) == 2) == 2
+    # reset and restore tell the follower; unfollow ends it
+    seen.clear()
+    cp = followed.checkpoint()
+    followed.reset()
+    followed.restore(cp)
+    assert seen == [(0, 0.0), (cp["steps"], cp["time"])]
+    unfollow()
+    followed.step(2)
+    assert len(seen) == 2

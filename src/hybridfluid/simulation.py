@@ -33,6 +33,9 @@ LATTICE_DENSITY_RATIO = (1.0 / 3.0, 3.0)
 # max_speed must leave this much room above the free fall across the box (and twice the top
 # speed now): the blow-up detector stops a run that reaches it.
 MAX_SPEED_OVER_FREE_FALL = 10.0
+FOLLOW_INTERVAL_S = 1.0 / 30.0
+"""With a follower (:meth:`Simulation.follow`), a call that steps tells it at least this often
+(wall seconds, after the substep in progress)."""
 
 
 class BlowUpError(RuntimeError):
@@ -77,6 +80,7 @@ class Simulation:
         self.scene = scene
         self.backend_name = backend
         self._lock = threading.RLock()
+        self._followers: list[Callable[[Simulation], None]] = []
         self._resolved = resolve(scene)
         self.spacing = self._resolved.spacing
         """Initial particle spacing, m."""
@@ -84,7 +88,7 @@ class Simulation:
         vmax = float(np.sqrt((self._resolved.velocities**2).sum(axis=1).max()))
         _check_combination(self._resolved.params, self.spacing, self._box_diagonal, vmax)
         self._initial_params = self._resolved.params
-        self.reset()
+        self._reset()
 
     # --- read-only views ---------------------------------------------------------------------
 
@@ -175,6 +179,11 @@ class Simulation:
     def reset(self) -> None:
         """Back to the scene's initial state, time 0; parameters back to the scene's."""
         with self._lock:
+            self._reset()
+        self._tell_followers()
+
+    def _reset(self) -> None:
+        with self._lock:
             self._params = self._initial_params
             dtype = np.float32 if self._params.precision == "f32" else np.float64
             r = self._resolved
@@ -239,7 +248,7 @@ class Simulation:
                 f"{pos.dtype}; this simulation has {n} in {dtype}: not the same scene"
             )
         with self._lock:
-            self.reset()
+            self._reset()
             if checkpoint["params"]:
                 self.set_params(**checkpoint["params"])
             st = self._host_state(writable=True)
@@ -248,6 +257,7 @@ class Simulation:
             self._solver.carry(checkpoint.get("solver", {}))
             self._time = float(checkpoint["time"])
             self._steps = int(checkpoint["steps"])
+        self._tell_followers()
 
     def set_params(self, **live: Any) -> FluidParams:
         """Change live parameters; they take effect at the next step. Each value is
@@ -358,27 +368,75 @@ class Simulation:
 
     def step(self, n: int = 1, *, stop: Callable[[], bool] | None = None) -> int:
         """Advance ``n`` substeps; returns how many were taken. Raises :class:`BlowUpError`
-        (state left at the last good step before this call) if the simulation becomes
-        unstable.
+        (state left at the last good step before this call; with a follower, before the
+        batch that blew up) if the simulation becomes unstable.
 
         ``stop()``, when given, is asked after each substep and ends the call early when it
         says True (the viewer's runner ends a batch so when a command arrives or its time
         budget is spent). A call cut short after ``k`` substeps is, bit for bit, ``step(k)``:
         ``replay`` repeats it as that."""
-        return self._advance(n_steps=int(n), until=math.inf, stop=stop)
+        return self._advance_followed(int(n), math.inf, stop)
 
     def run(self, seconds: float, *, on_step: Callable[[Simulation], None] | None = None) -> None:
         """Advance by ``seconds`` of simulated time, landing on it exactly (the last substep
         is shortened). ``on_step(sim)`` is called after each batch of substeps."""
         end = self._time + float(seconds)
         while self._time < end:
-            self._advance(n_steps=64, until=end)
+            self._advance_followed(64, end, None)
             if on_step is not None:
                 on_step(self)
 
     def advance_to(self, t: float, *, max_steps: int = 1 << 62) -> None:
         """Advance until simulated time ``t`` (or ``max_steps`` substeps)."""
-        self._advance(n_steps=max_steps, until=float(t))
+        self._advance_followed(max_steps, float(t), None)
+
+    # --- followers (a view that shows the state while another thread steps) ----------------
+
+    def follow(self, fn: Callable[[Simulation], None]) -> Callable[[], None]:
+        """Have ``fn(sim)`` called after every batch of substeps, whichever thread steps, at
+        least every :data:`FOLLOW_INTERVAL_S` of wall time while a call steps (a call that
+        steps for longer is taken as batches, which by the batching contract changes no
+        bit), and after :meth:`reset` and :meth:`restore`. ``fn`` runs in the stepping
+        thread, between substeps, with nothing in flight: it may read the state (a view
+        encodes a frame), and must be quick. Returns a function that ends the following.
+        (The notebook viewer, :func:`hybridfluid.viewer.notebook.show`, follows so.)"""
+        with self._lock:
+            self._followers.append(fn)
+
+        def unfollow() -> None:
+            with self._lock:
+                if fn in self._followers:
+                    self._followers.remove(fn)
+
+        return unfollow
+
+    def _tell_followers(self) -> None:
+        for fn in list(self._followers):
+            fn(self)
+
+    def _advance_followed(self, n_steps: int, until: float, stop: Callable[[], bool] | None) -> int:
+        """:meth:`_advance`, in batches of at most :data:`FOLLOW_INTERVAL_S` wall seconds
+        with the followers told after each, when there are any."""
+        if not self._followers:
+            return self._advance(n_steps=n_steps, until=until, stop=stop)
+        done = 0
+        asked = False  # the caller's stop() ended the call
+        deadline = 0.0
+
+        def cut() -> bool:
+            nonlocal asked
+            if stop is not None and stop():
+                asked = True
+                return True
+            return _time.perf_counter() >= deadline
+
+        while True:
+            deadline = _time.perf_counter() + FOLLOW_INTERVAL_S
+            taken = self._advance(n_steps=n_steps - done, until=until, stop=cut)
+            done += taken
+            self._tell_followers()
+            if asked or taken == 0 or done >= n_steps or self._time >= until:
+                return done
 
     def _advance(
         self, *, n_steps: int, until: float, stop: Callable[[], bool] | None = None
