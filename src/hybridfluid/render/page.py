@@ -107,13 +107,17 @@ class StillRenderer:
         if self._errors:
             raise RuntimeError(f"the render page failed: {'; '.join(self._errors)}")
 
-    def setup(self, run: RunInfo, *, color_by: str, camera: Camera) -> dict[str, Any]:
-        """Box (its periodic faces dashed), obstacles, sphere size, colour mode and camera;
-        returns the camera used
-        ``{eye, target, fov}`` (the viewer's default framing filled in) and the canvas size."""
+    def setup(
+        self, run: RunInfo, *, color_by: str, camera: Camera, look: str | None = None
+    ) -> dict[str, Any]:
+        """Box (its periodic faces dashed), obstacles, sphere size, colour mode, camera and
+        look (``surface`` or ``particles``; None: the page's default); returns the camera
+        used ``{eye, target, fov}`` (the viewer's default framing filled in), the canvas
+        size, and ``look`` and ``lookReason`` as the page chose them."""
         used = self.page.evaluate(
             "(a) => hfStill.setup(a)",
             {
+                "look": look,
                 "lo": list(run.lo),
                 "hi": list(run.hi),
                 "spacing": run.spacing,

@@ -1,10 +1,13 @@
-// The 3D view: every particle in one THREE.Points draw call with a sphere-impostor shader,
-// the box's 12 edges (dashed where a periodic axis leaves the box open), the scene's
-// obstacles as lit grey solids, a floor grid, the pointer marker, and orbit controls.
+// The 3D view: the particles, the box's 12 edges (dashed where a periodic axis leaves the box
+// open), the scene's obstacles as lit grey solids, a floor grid, the pointer marker, and orbit
+// controls. Two looks draw the particles (FluidView.looks): 'particles', every particle in one
+// THREE.Points draw call with a sphere-impostor shader coloured by speed, density or
+// pressure; 'surface', a water surface by screen-space fluid rendering (surface.js).
 
 import * as THREE from './vendor/three/three.module.js';
 import { OrbitControls } from './vendor/three/OrbitControls.js';
 import { lut } from './colormap.js';
+import { SurfacePipeline, surfaceSupport, PASSES } from './surface.js';
 
 const VERTEX = /* glsl */ `
 attribute float colour;
@@ -37,19 +40,33 @@ void main() {
 }
 `;
 
-/** Whether WebGL runs in software here (SwiftShader, llvmpipe...), from a throwaway context. */
-function isSoftwareRenderer() {
+/**
+ * The WebGL renderer's name and whether it runs in software (SwiftShader, llvmpipe...),
+ * from a throwaway context: {software, name}.
+ */
+function rendererInfo() {
   try {
     const gl = document.createElement('canvas').getContext('webgl2');
-    if (!gl) return false;
+    if (!gl) return { software: false, name: 'no WebGL2' };
     const info = gl.getExtension('WEBGL_debug_renderer_info');
     const name = String(gl.getParameter(info ? info.UNMASKED_RENDERER_WEBGL : gl.RENDERER));
     gl.getExtension('WEBGL_lose_context')?.loseContext();
-    return /swiftshader|llvmpipe|softpipe|software/i.test(name);
+    return { software: /swiftshader|llvmpipe|softpipe|software/i.test(name), name };
   } catch {
-    return false;
+    return { software: false, name: 'unknown' };
   }
 }
+
+/** The looks, the default first where the machine allows it. */
+export const LOOKS = ['surface', 'particles'];
+// The surface look is the default on hardware WebGL while its frames take at most this long
+// (synchronised by a pixel read, the median of the first PROBE_FRAMES drawn with particles): 30 fps
+// leaves the simulation and the page's other work their share of a frame.
+const SURFACE_BUDGET_MS = 1000 / 30;
+const PROBE_FRAMES = 8;
+// The surface's spheres are larger than the beads (radius 0.5 spacing): neighbours overlap
+// into one sheet before the filter smooths it.
+const SURFACE_SPHERE = 1.5;
 
 const LIGHT = new THREE.Vector3(0.45, 0.75, 0.5).normalize(); // view space: upper right, front
 const BOX_COLOUR = 0x9aa7b8;
@@ -84,7 +101,9 @@ export class FluidView {
     this.container = container;
     // MSAA smooths the box's lines on a GPU; a software renderer (SwiftShader, as in the
     // headless tests) pays for it on every fragment, so it is left off there
-    this.software = isSoftwareRenderer();
+    const info = rendererInfo();
+    this.software = info.software;
+    this.rendererName = info.name;
     this.renderer = new THREE.WebGLRenderer({
       antialias: !this.software,
       powerPreference: 'high-performance',
@@ -147,11 +166,134 @@ export class FluidView {
     this.scene.add(this.camera);
     this.floor = new THREE.Group();
     this.scene.add(this.floor);
+    // the marker is drawn after the particles or the water, over their depth
+    this.overlay = new THREE.Scene();
     this.marker = this.makeMarker();
-    this.scene.add(this.marker);
+    this.overlay.add(this.marker);
 
+    this.surface = null;
+    this.setupLooks();
+    // the newest view, for the pages' test hooks and the benchmark: import('./render.js')
+    FluidView.current = this;
     window.addEventListener('resize', () => this.resize());
     this.resize();
+  }
+
+  // --- looks --------------------------------------------------------------------------------
+
+  /**
+   * The looks this browser can draw (this.looks), the one to start with (this.look) and why
+   * (this.lookReason): `?look=NAME` in the page's address if it names one; else the surface
+   * on hardware WebGL (checked on its first frames: see tick), particles on software WebGL.
+   */
+  setupLooks() {
+    const support = surfaceSupport(this.renderer);
+    if (support.type) {
+      this.surface = new SurfacePipeline(this.renderer, {
+        type: support.type,
+        // a software renderer pays per fragment: a quarter of the pixels for the water's passes
+        scale: this.software ? 0.5 : 1.0,
+      });
+    }
+    this.looks = this.surface ? LOOKS.slice() : ['particles'];
+    this.probe = null; // {times: [ms...]} while the default surface look is being measured
+    let asked = null;
+    try {
+      asked = new URLSearchParams(window.location.search).get('look');
+    } catch {
+      asked = null;
+    }
+    const where = `WebGL: ${this.rendererName}`;
+    if (asked && this.looks.includes(asked)) {
+      this.look = asked;
+      this.lookReason = `${asked}: asked for by the page's address (?look=${asked}; ${where})`;
+    } else if (!this.surface) {
+      this.look = 'particles';
+      this.lookReason = `particles: the water surface cannot be drawn here (${support.why}; ${where})`;
+    } else if (this.software) {
+      this.look = 'particles';
+      this.lookReason = `particles: WebGL runs in software here (${this.rendererName}), where the `
+        + 'water surface is too slow for live play; choose the surface look to see it anyway';
+    } else {
+      this.look = 'surface';
+      this.lookReason = `surface: hardware WebGL (${this.rendererName}); measuring its frames`;
+      this.probe = { times: [] };
+    }
+    this.defaultReason = this.lookReason;
+    this.chosen = false;
+    if (asked && !this.looks.includes(asked)) {
+      console.warn(`hybridfluid: ?look=${asked} is not one of ${this.looks.join(', ')};`, this.lookReason);
+    }
+    this.applyLook();
+  }
+
+  /**
+   * Switch to the look `name` (one of this.looks); returns whether it is now the look. An
+   * unknown name changes nothing and returns false. The reason says it was chosen.
+   */
+  setLook(name) {
+    if (!this.looks.includes(name)) return false;
+    this.probe = null; // a chosen look is kept
+    if (name !== this.look || !this.chosen) {
+      this.lookReason = `${name}: chosen (the default: ${this.defaultReason})`;
+    }
+    this.chosen = true;
+    this.look = name;
+    this.applyLook();
+    return true;
+  }
+
+  applyLook() {
+    this.points && (this.points.visible = true);
+    this.dirty = true;
+  }
+
+  /** The default surface look's first frames: keep it if they fit the budget, else particles. */
+  probeFrame(ms) {
+    if (this.n === 0) return;
+    this.probe.times.push(ms);
+    if (this.probe.times.length < PROBE_FRAMES) return;
+    const sorted = this.probe.times.slice().sort((a, b) => a - b);
+    const median = sorted[sorted.length >> 1];
+    const what = `${median.toFixed(1)} ms a frame at ${this.n} particles`;
+    this.probe = null;
+    if (median <= SURFACE_BUDGET_MS) {
+      this.lookReason = `surface: hardware WebGL (${this.rendererName}) draws the water in ${what}`;
+    } else {
+      this.look = 'particles';
+      this.lookReason = `particles: the water surface took ${what} on ${this.rendererName}, `
+        + `over the ${SURFACE_BUDGET_MS.toFixed(0)} ms budget; choose the surface look to see it anyway`;
+      this.applyLook();
+    }
+    this.defaultReason = this.lookReason;
+  }
+
+  /**
+   * Time `frames` forced draws of the current look, each finished (sync) before the next: {look, frames, ms (median of whole frames), passes: {name: median ms}} (passes for
+   * the surface only). For the benchmark (benchmarks/bench_look.py).
+   */
+  profile(frames = 10) {
+    const whole = [];
+    const passes = Object.fromEntries(PASSES.map((p) => [p, []]));
+    const median = (xs) => xs.slice().sort((a, b) => a - b)[xs.length >> 1];
+    if (this.surface) this.surface.profiling = this.look === 'surface';
+    try {
+      for (let i = 0; i < frames; i++) {
+        this.sync();
+        const start = performance.now();
+        this.tick(true);
+        this.sync();
+        whole.push(performance.now() - start);
+        if (this.look === 'surface') for (const p of PASSES) passes[p].push(this.surface.times[p]);
+      }
+    } finally {
+      if (this.surface) this.surface.profiling = false;
+    }
+    const result = { look: this.look, frames, ms: median(whole) };
+    if (this.look === 'surface') {
+      result.passes = Object.fromEntries(PASSES.map((p) => [p, median(passes[p])]));
+    }
+    return result;
   }
 
   // --- particles ---------------------------------------------------------------------------
@@ -216,6 +358,7 @@ export class FluidView {
 
   updateRadius() {
     this.material.uniforms.uRadius.value = 0.5 * this.spacing * this.sizeFactor;
+    if (this.surface) this.surface.sphereRadius = 0.5 * SURFACE_SPHERE * this.spacing * this.sizeFactor;
     this.dirty = true;
   }
 
@@ -261,6 +404,7 @@ export class FluidView {
       this.boxLines.add(lines);
     }
     this.scene.add(this.boxLines);
+    if (this.surface) this.surface.length = Math.max(size.x, size.y, size.z);
     // the obstacles are cut where they leave the box (they are solid inside it only)
     this.clipPlanes = [0, 1, 2].flatMap((k) => {
       const n = [0, 0, 0];
@@ -425,6 +569,7 @@ export class FluidView {
     }
     this.camera.updateProjectionMatrix();
     this.material.uniforms.uViewportHeight.value = this.canvas.height;
+    this.surface?.setSize(this.canvas.width, this.canvas.height);
     this.dirty = true;
   }
 
@@ -519,11 +664,60 @@ export class FluidView {
   // --- drawing ------------------------------------------------------------------------------
 
   /** Called every animation frame; draws only when something changed. Returns whether it drew. */
+  /**
+   * Wait until the GPU has drawn all that was asked (a one-pixel read of the screen: Chromium's
+   * gl.finish() does not wait for its GPU process).
+   */
+  sync() {
+    const gl = this.renderer.getContext();
+    this.renderer.setRenderTarget(null);
+    gl.readPixels(0, 0, 1, 1, gl.RGBA, gl.UNSIGNED_BYTE, this.syncPixel ??= new Uint8Array(4));
+  }
+
   tick(force = false) {
     if (this.controls.update()) this.dirty = true;
     if (!this.dirty && !force) return false;
-    this.renderer.render(this.scene, this.camera);
+    const renderer = this.renderer;
+    const probing = this.probe && this.look === 'surface';
+    let start = 0;
+    if (probing) {
+      this.sync();
+      start = performance.now();
+    }
+    if (this.look === 'surface') {
+      this.points.visible = false;
+      this.surface.render({
+        scene: this.scene,
+        camera: this.camera,
+        geometry: this.geometry,
+        light: this.material.uniforms.uLightDir.value,
+      });
+      this.points.visible = true;
+    } else {
+      renderer.render(this.scene, this.camera);
+    }
+    if (this.marker.visible) {
+      const autoClear = renderer.autoClear;
+      renderer.autoClear = false; // over the picture and its depth
+      renderer.render(this.overlay, this.camera);
+      renderer.autoClear = autoClear;
+    }
+    if (probing) {
+      this.sync();
+      this.probeFrame(performance.now() - start);
+    }
     this.dirty = false;
     return true;
+  }
+
+  /**
+   * The surface look's targets read back (tests): name 'depth' (the spheres' depth as drawn)
+   * or 'smoothed' (after the filter) or 'thickness', at the targets' resolution: {width,
+   * height, data: [...]} (eye distance in m, 0 where there is no water; row 0 at the bottom).
+   */
+  readSurface(name) {
+    if (!this.surface) throw new Error('the surface look is not available here');
+    const { width, height, data } = this.surface.read(name);
+    return { width, height, data: Array.from(data) };
   }
 }

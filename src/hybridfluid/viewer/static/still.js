@@ -29,12 +29,20 @@ const vec = (v) => new THREE.Vector3(v[0], v[1], v[2]);
 
 window.hfStill = {
   /**
-   * The box, particle spacing, colour mode, camera, and the scene's obstacles and periodic
-   * axes (as the viewer's scene event carries them). `camera` = {eye, target, fov}: any of
+   * The box, particle spacing, colour mode, camera, the scene's obstacles and periodic
+   * axes (as the viewer's scene event carries them), and the look (FluidView.looks; null:
+   * the view's default). `camera` = {eye, target, fov}: any of
    * them null keeps the viewer's default framing of the box for it (FluidView.frame, which
-   * uses the fov). Returns the camera actually used: {eye, target, fov}, and the renderer.
+   * uses the fov). Returns the camera actually used: {eye, target, fov}, the renderer and the
+   * look.
    */
-  setup({ lo, hi, spacing, colourMode, camera, obstacles = [], periodic = [false, false, false] }) {
+  setup({
+    lo, hi, spacing, colourMode, camera, obstacles = [], periodic = [false, false, false],
+    look = null,
+  }) {
+    if (look != null && !view.setLook(look)) {
+      throw new Error(`look ${look} is not one of ${view.looks.join(', ')} here (${view.lookReason})`);
+    }
     if (camera.fov != null) view.camera.fov = camera.fov;
     view.camera.updateProjectionMatrix();
     // frames the camera on the box: the viewer's default view
@@ -65,6 +73,8 @@ window.hfStill = {
       target: [t.x, t.y, t.z],
       fov: view.camera.fov,
       software: view.software,
+      look: view.look,
+      lookReason: view.lookReason,
       obstacles: view.describeScene().obstacles.length,
       width: view.canvas.width,
       height: view.canvas.height,
@@ -89,5 +99,7 @@ window.hfStill = {
 
 /** What the view draws besides the particles (FluidView.describeScene), for the tests. */
 window.hfStill.sceneObjects = () => view.describeScene();
+/** The view itself (the tests read its surface targets, the benchmark profiles it). */
+window.hfStill.view = () => view;
 
 if (view) window.hfStillReady = true;
