@@ -1,0 +1,79 @@
+// Camera views of the live page: "home" (the framing the page opens with) and the preset
+// views front, side and top, each fitting the whole box into the part of the window the
+// panel leaves free. They take the FluidView of render.js (`view.camera`, `view.controls`,
+// the OrbitControls, `view.framedBox`, the box as JSON [lo, hi], `view.frame(centre, size)`)
+// and move its camera; the orbit controls then go on from there.
+
+import * as THREE from './vendor/three/three.module.js';
+
+/** The views by name, in the panel's order, with the direction from the box to the camera. */
+export const CAMERA_VIEWS = {
+  home: null, // view.frame's own direction: the opening view
+  front: [0, 0, 1], // looking along -z
+  side: [1, 0, 0], // looking along -x
+  top: [0, 1, 1e-3], // looking down (a hair off vertical: OrbitControls' up stays y)
+};
+
+/** The box the view has framed: {centre, size} (THREE.Vector3), or null before a scene. */
+export function framedBox(view) {
+  if (!view?.framedBox) return null;
+  const [lo, hi] = JSON.parse(view.framedBox);
+  return {
+    centre: new THREE.Vector3((lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, (lo[2] + hi[2]) / 2),
+    size: new THREE.Vector3(hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]),
+  };
+}
+
+/**
+ * Put the camera on the line from the box's centre along `dir` (any length), at the nearest
+ * distance that shows every corner of the box in the free part of the window (as
+ * view.frame does for its own direction).
+ */
+export function lookFrom(view, dir) {
+  const box = framedBox(view);
+  if (!box) return false;
+  const { centre, size } = box;
+  const camera = view.camera;
+  const d = new THREE.Vector3(...dir).normalize();
+  const worldUp = Math.abs(d.y) > 0.99 ? new THREE.Vector3(0, 0, -1) : new THREE.Vector3(0, 1, 0);
+  const right = new THREE.Vector3().crossVectors(worldUp, d).normalize();
+  const up = new THREE.Vector3().crossVectors(d, right);
+  const vfov = THREE.MathUtils.degToRad(camera.fov);
+  const inset = view.viewInset ?? 0;
+  const freeAspect = (window.innerWidth - inset) / window.innerHeight;
+  const margin = 0.9; // of the half-angles
+  const tv = Math.tan(vfov / 2) * margin;
+  const th = tv * freeAspect;
+  let dist = 0;
+  for (let i = 0; i < 8; i++) {
+    const v = new THREE.Vector3(
+      (i & 1 ? 0.5 : -0.5) * size.x, (i & 2 ? 0.5 : -0.5) * size.y, (i & 4 ? 0.5 : -0.5) * size.z);
+    const cz = v.dot(d);
+    dist = Math.max(dist, cz + Math.abs(v.dot(right)) / th, cz + Math.abs(v.dot(up)) / tv);
+  }
+  const r = 0.5 * size.length();
+  dist = Math.max(dist, 1e-6); // beyond every corner: cz + a positive term
+  camera.position.copy(centre).addScaledVector(d, dist);
+  camera.near = Math.max(dist / 200, 1e-6);
+  camera.far = dist * 30 + r * 4;
+  camera.updateProjectionMatrix();
+  view.controls.target.copy(centre);
+  view.controls.maxDistance = Math.max(view.controls.maxDistance ?? 0, 15 * dist);
+  view.controls.update();
+  view.dirty = true;
+  return true;
+}
+
+/** The camera to the view `name` (a key of CAMERA_VIEWS); false when it is unknown or no
+ *  scene is framed yet. */
+export function setCameraView(view, name) {
+  if (!(name in CAMERA_VIEWS) || !framedBox(view)) return false;
+  const dir = CAMERA_VIEWS[name];
+  if (dir === null) {
+    const { centre, size } = framedBox(view);
+    view.frame(centre, size);
+    view.dirty = true;
+    return true;
+  }
+  return lookFrom(view, dir);
+}
