@@ -75,3 +75,68 @@ def test_rates_after_a_pause_do_not_span_it() -> None:
     finally:
         runner.stop()
     assert first > true_rtf / 3, (first, true_rtf)
+
+
+def test_fit_measures_predicts_rebuilds_and_verifies(monkeypatch) -> None:
+    """The fit's mechanics, made certain by a target no machine reaches: it measures at the
+    current count, predicts a lower one (down to the floor), rebuilds the scene with it,
+    measures again, keeps the user's live edits, says so in events, and reports honestly
+    that the target was not reached."""
+    monkeypatch.setattr(runner_module, "FIT_MEASURE_S", 0.4)
+    monkeypatch.setattr(runner_module, "FIT_SETTLE_S", 0.1)
+    monkeypatch.setattr(runner_module, "FIT_TARGET_RTF", 1e4)
+    monkeypatch.setattr(runner_module, "FIT_AIM_RTF", 1e4)
+    events: list[dict] = []
+    runner = SimRunner("dam_break", overrides={"particles": 3000})
+    try:
+        import asyncio
+        import json
+
+        loop = asyncio.new_event_loop()
+        runner.attach(loop, on_event=lambda text: events.append(json.loads(text)))
+        runner.start().result(120)
+        runner.set_params(viscosity=0.02).result(30)
+        result = runner.fit().result(120)
+        loop.run_until_complete(asyncio.sleep(0.05))  # deliver the queued events
+        loop.close()
+        n_now, viscosity = runner.sim.n, runner.sim.params.viscosity
+    finally:
+        runner.stop()
+    assert result["n_from"] >= 2900
+    assert result["n_to"] == n_now < result["n_from"]
+    assert n_now <= 1.2 * runner_module.FIT_MIN_PARTICLES
+    assert result["ok"] is False and "below" in result["message"]
+    assert [n for n, _ in result["history"]][0] == result["n_from"]
+    assert result["history"][-1][0] == n_now
+    assert all(r > 0 for _, r in result["history"])
+    assert viscosity == pytest.approx(0.02)  # the live edit survived the rebuild
+    phases = [e["phase"] for e in events if e["type"] == "fit"]
+    assert phases[0] == "measuring" and "verifying" in phases and phases[-1] == "done"
+    assert any(e["type"] == "scene" for e in events)
+
+
+def test_fit_on_the_real_machine_lands_at_real_time_or_says_so() -> None:
+    """With the real target: a count too big for real time is lowered, the new one is
+    measured, and the result says what was measured (a loaded machine may miss 1x, but
+    then the message says so, and the count went down, not up)."""
+    runner = SimRunner("dam_break", overrides={"particles": 20000}, fit_on_start=True)
+    try:
+        runner.start().result(120)
+        fut = None
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and fut is None:
+            fit = runner._fit  # the first-start fit, begun after the warm-up
+            if fit is not None:
+                fut = fit.future
+            time.sleep(0.05)
+        assert fut is not None, "no fit began at the start"
+        result = fut.result(120)
+    finally:
+        runner.stop()
+    last_n, last_rtf = result["history"][-1]
+    assert last_n == result["n_to"]
+    assert result["n_to"] <= result["n_from"]  # the first start never raises the count
+    if result["rtf_from"] < 1:
+        assert result["n_to"] < result["n_from"]
+    assert result["ok"] == (last_rtf >= 1)
+    assert f"{result['n_to']:,}" in result["message"]

@@ -940,3 +940,46 @@ def test_view_process_serves_opens_the_browser_and_stops_on_ctrl_c(tmp_path: Pat
         if proc.poll() is None:
             proc.kill()
             proc.communicate()
+
+
+def test_view_with_its_output_pipe_closed_serves_and_stops_on_one_ctrl_c() -> None:
+    """``hybridfluid view | head -1``: the reader of stdout has gone. The viewer goes on
+    serving (its lines go to stderr from then on) and the first Ctrl-C stops it, exit 0
+    (it ended at its first line, or ignored the first Ctrl-C and exited 1 on the second)."""
+    read_end, write_end = os.pipe()
+    os.close(read_end)  # nobody will ever read stdout
+    cmd = [sys.executable, "-m", "hybridfluid", "view", "--port", "0", "--no-browser"]
+    cmd += ["--set", "particles=800"]
+    proc = subprocess.Popen(cmd, stdout=write_end, stderr=subprocess.PIPE, text=True)
+    os.close(write_end)
+    try:
+        url, lines = None, []
+        deadline = time.monotonic() + 120
+        while url is None and time.monotonic() < deadline:
+            line = proc.stderr.readline()
+            if not line:
+                break
+            lines.append(line)
+            if "?token=" in line:
+                url = line.split()[-1]
+        assert url is not None, "".join(lines)
+        parsed = yarl.URL(url)
+
+        async def check() -> None:
+            async with session() as s:
+                base = f"http://127.0.0.1:{parsed.port}"
+                ws = await s.ws_connect(f"{base}/ws?token={parsed.query['token']}", origin=base)
+                await send(ws, "hello", version=protocol.PROTOCOL_VERSION)
+                await next_event(ws, "welcome")
+                await next_frame(ws)
+                await ws.close()
+
+        run(check())
+        proc.send_signal(signal.SIGINT)  # once
+        _, err = proc.communicate(timeout=30)
+        assert proc.returncode == 0, err
+        assert "Traceback" not in err
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()

@@ -25,6 +25,8 @@ class ViewOptions:
         overrides: ``--set`` values, kept when the page loads another scene.
         backend: ``--backend`` (``auto`` or a backend's name).
         record_dir: where the Record button writes sessions.
+        fit: fit the particle count to the machine at the start (None: when no
+            ``--set particles`` is given).
     """
 
     scene: str
@@ -34,6 +36,7 @@ class ViewOptions:
     overrides: dict[str, Any]
     backend: str
     record_dir: str
+    fit: bool | None = None
 
     @classmethod
     def from_args(cls, args: argparse.Namespace, argv: Sequence[str]) -> ViewOptions:
@@ -48,6 +51,7 @@ class ViewOptions:
             overrides=parse_overrides(args.overrides),
             backend=args.backend,
             record_dir=args.record_dir,
+            fit=False if args.no_fit else None,
         )
 
 
@@ -105,6 +109,13 @@ def add_parser(subparsers: Any) -> None:
         help="where the page's Record button writes sessions (default ./sessions); replay "
         "one with 'hybridfluid replay FILE'",
     )
+    parser.add_argument(
+        "--no-fit",
+        action="store_true",
+        help="keep the scene's particle count at the start (by default, unless --set "
+        "particles=N is given, the viewer measures the real-time factor once the kernels "
+        "are ready and lowers the count until the scene keeps up with real time)",
+    )
     set_command(parser, main, ViewOptions.from_args)
 
 
@@ -125,6 +136,7 @@ def main(options: ViewOptions) -> int:
             open_browser=options.open_browser,
             overrides=overrides,
             record_dir=options.record_dir,
+            fit=options.fit,
             backend=resolve_backend(
                 options.backend, precision=overrides.get("precision"), solver=solver
             ),

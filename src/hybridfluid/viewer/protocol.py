@@ -31,6 +31,11 @@ checks them against and the server dispatches on):
                                                 params overriding its own (the reset-only
                                                 ones too: the panel's "on Reset" values;
                                                 live ones in their live range)
+    fit         {}                              fit the particle count to this machine:
+                                                measure the real-time factor live,
+                                                rebuild the scene with the count that runs
+                                                in real time, verify (SimRunner.fit); its
+                                                ack comes when it is done
     view        {colour_by: speed|density|pressure|plain}   this client's colouring
     record      {action: start|stop}            start or finish a session file (the run
                                                 since its last reset, then everything that
@@ -52,11 +57,24 @@ Server -> client events (:func:`event`):
     scene       {scene, params, running}        after load_scene / reset, to every client
     params      {params, changed: [names]}      after any set_params, to every client
     status      {running, time, steps, steps_per_s, frames_per_s, rtf, density_error,
-                 density_error_max, n, batch_s, clients}
+                 density_error_max, n, batch_s, compile, clients}
                                                 a few times a second, to every client;
                                                 density errors are fractions (mean, max);
                                                 batch_s: seconds the batch of substeps in
-                                                progress has run (0 between batches)
+                                                progress has run (0 between batches), its
+                                                kernel compiles not counted; compile =
+                                                {active, current, current_s, kernels,
+                                                recent, elapsed_s, warming}
+    compile     {phase, kernel, seconds, kernels, done}
+                                                Numba compiling the kernels: phase
+                                                kernel_start / kernel_done (kernel: its
+                                                name, seconds: its compile time), then
+                                                ready (done: every name compiled) after
+                                                the warm-up before the first step
+    fit         {phase, ...}                    a fit to the machine: measuring / verifying
+                                                {n, n_from, rtf_from, measure_s, why}, then
+                                                done / stopped {n_from, n_to, rtf_from,
+                                                rtf_to, ok, message, why, history}
     blowup      {message, cause, step, time}    the simulation paused itself
     recording   {active, path, lines, time, steps, error}
                                                 recording started or stopped, to every
@@ -444,6 +462,10 @@ def _parse_load_scene(msg: dict, scene_names: Sequence[str]) -> dict[str, Any]:
     return {"scene": name, "particles": particles, "params": _scene_params(msg)}
 
 
+def _parse_fit(msg: dict, scene_names: Sequence[str]) -> dict[str, Any]:
+    return {}
+
+
 def _parse_view(msg: dict, scene_names: Sequence[str]) -> dict[str, Any]:
     return {"colour_by": _one_of(msg, "view", "colour_by", COLOUR_MODES)}
 
@@ -481,6 +503,7 @@ COMMANDS: dict[str, Command] = {
         Command("control", ("action",), _parse_control, by_runner=True),
         Command("push", ("origin", "direction", "velocity"), _parse_push, by_runner=True),
         Command("load_scene", ("scene", "particles", "params"), _parse_load_scene, by_runner=True),
+        Command("fit", (), _parse_fit, by_runner=True),
         Command("view", ("colour_by",), _parse_view, by_runner=False),
         Command("record", ("action",), _parse_record, by_runner=True),
         Command("ping", ("t",), _parse_ping, by_runner=False),

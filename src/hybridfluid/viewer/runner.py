@@ -55,6 +55,7 @@ from __future__ import annotations
 
 import collections
 import concurrent.futures
+import contextlib
 import logging
 import math
 import threading
@@ -70,6 +71,7 @@ from ..scenes import Scene, SceneError, load_scene
 from ..session import RecordingError, SessionRecorder, scene_fields, state_digest
 from ..simulation import MAX_PENDING_PUSHES, BlowUpError, Simulation
 from . import protocol
+from .warmup import CompileProgress, warm_up
 
 __all__ = ["DEFAULT_COLOUR_MODE", "DEFAULT_RECORD_DIR", "RunnerStoppedError", "SimRunner"]
 
@@ -104,7 +106,51 @@ batches about a display frame long: more frames encoded where a substep is short
 Measured with ``benchmarks/bench_viewer.py --sizes 50000`` (push latency, medians, load ~1):
 126 -> 72 ms for FLIP, 112 -> 63-76 ms for PBF."""
 
+FIT_TARGET_RTF = 1.0
+"""Fitting the particle count to the machine (:meth:`SimRunner.fit`) looks for a count
+that runs at least this fast (simulated seconds per wall second)."""
+FIT_AIM_RTF = 1.3
+"""The real-time factor a new count is predicted to reach: room above the target for the
+machine's noise (other programs, the browser drawing on the same cores)."""
+FIT_SETTLE_S = 0.4
+"""Wall time skipped after a fit starts or rebuilds the scene, before measuring (the first
+batches of a new state run colder)."""
+FIT_MEASURE_S = 2.0
+"""Wall time each fit measurement runs, in the live loop (encoding and publishing frames
+count: the viewer's own costs are part of real time)."""
+FIT_EXPONENT = 4.0 / 3.0
+"""The cost of a simulated second grows as N**FIT_EXPONENT: N per substep, and a finer
+spacing (the same volume of fluid) takes shorter CFL steps, N**(1/3) more of them."""
+FIT_MIN_PARTICLES = 1000
+"""A fit never goes below this count (below it the scenes are barely fluid)."""
+FIT_MAX_GROWTH = 4.0
+"""A fit may raise the count to at most this many times the scene's own."""
+FIT_START_CUT = 4.0
+"""The fit at the first start lowers the count by at most this factor."""
+FIT_TRIES = 2
+"""The most counts a fit tries after the first measurement (predict, rebuild, verify)."""
+FIT_KEEP_BAND = 0.1
+"""A predicted count within this fraction of the current one is not worth a rebuild."""
+
 _Entry = tuple[Callable[[], Any], concurrent.futures.Future]
+
+
+class _Fit:
+    """A fit to the machine under way (simulation thread only): measure at the current
+    count, predict, rebuild, verify."""
+
+    def __init__(self, future: concurrent.futures.Future, *, grow: bool, why: str) -> None:
+        self.future = future
+        self.grow = grow  # may raise the count (the button) or only lower it (the first start)
+        self.why = why
+        self.phase = "measuring"
+        self.began = _time.perf_counter()
+        self.mark: tuple[float, float] | None = None  # (wall, sim time) when measuring began
+        self.n_from = 0
+        self.rtf_from: float | None = None
+        self.tries = 0
+        self.predicted: int | None = None
+        self.history: list[tuple[int, float]] = []  # (particles, measured rtf)
 
 
 class RunnerStoppedError(RuntimeError):
@@ -156,19 +202,29 @@ class SimRunner:
 
     def __init__(
         self,
-        scene: Scene | str | Path,
+        scene: Scene | str | Path | Simulation,
         *,
         overrides: dict[str, Any] | None = None,
         backend: str = "numba",
         record_dir: str | Path = DEFAULT_RECORD_DIR,
+        warm: bool = True,
+        say: Callable[[str], None] | None = None,
+        fit_on_start: bool = False,
     ) -> None:
         self._overrides = dict(overrides or {})
+        self._warm = warm
+        self._say = say
         self._backend = backend
-        if not isinstance(scene, Scene):
-            scene = load_scene(scene, **self._overrides)
-        elif self._overrides:
-            scene = scene.with_overrides(**self._overrides)
-        self.sim = Simulation(scene, backend=backend)
+        if isinstance(scene, Simulation):
+            # one built elsewhere (the notebook's, viewer/notebook.py): taken as it is
+            self._backend = scene.backend_name
+            self.sim = scene
+        else:
+            if not isinstance(scene, Scene):
+                scene = load_scene(scene, **self._overrides)
+            elif self._overrides:
+                scene = scene.with_overrides(**self._overrides)
+            self.sim = Simulation(scene, backend=backend)
         """The simulation; replaced by :meth:`load_scene`. Read it freely while paused;
         while running, only the simulation thread should touch its state arrays."""
 
@@ -199,6 +255,14 @@ class SimRunner:
         self._samples: collections.deque[tuple[float, int, float, int]] = collections.deque()
         self._density_error = (0.0, 0.0)
         self._info = self._describe()
+
+        # the kernels' compile progress (simulation thread's compiles only)
+        self._compile = CompileProgress(self._on_compile)
+        self._warming = False  # the warm-up before the first step is under way
+        self._compile_told = 0  # kernels compiled when the terminal was last told
+        self._fit: _Fit | None = None
+        self._fit_on_start = fit_on_start
+        self._live_edits: dict[str, Any] = {}  # set_params since the last reset/scene load
 
         # the session log (simulation thread only; recording_info() reads two attributes)
         self._recorder = SessionRecorder(record_dir)
@@ -331,6 +395,28 @@ class SimRunner:
         state, emits a ``scene`` event."""
         return self._submit(lambda: self._do_load_scene(name, particles, params))
 
+    def fit(self) -> concurrent.futures.Future:
+        """Fit the particle count to this machine: run (starting if paused), measure the
+        real-time factor for :data:`FIT_MEASURE_S` in the live loop, predict the count that
+        reaches :data:`FIT_AIM_RTF` (cost ~ N**:data:`FIT_EXPONENT`), rebuild the scene
+        with it (the live parameters set since the last reset are kept), measure again, and
+        try once more if it is still below :data:`FIT_TARGET_RTF`. ``fit`` events tell each
+        phase. Resolves to the result: ``{n_from, n_to, rtf_from, rtf_to, ok, message}``;
+        a pause, Step, reset or scene load in the meantime ends it (``ok`` False)."""
+        done: concurrent.futures.Future = concurrent.futures.Future()
+        done.set_running_or_notify_cancel()
+
+        def begin() -> None:
+            self._begin_fit(done, grow=True, why="button")
+
+        def refused(fut: concurrent.futures.Future) -> None:
+            exc = fut.exception()
+            if exc is not None and not done.done():
+                done.set_exception(exc)
+
+        self._submit(begin).add_done_callback(refused)
+        return done
+
     def start_recording(self) -> concurrent.futures.Future:
         """Start writing a session file (in ``record_dir``, named after the scene and the
         time): the run since its last reset or scene load, then every command and batch as
@@ -385,10 +471,18 @@ class SimRunner:
         ``density_error`` is the mean compression error max(rho/rho0 - 1, 0) (a fraction,
         0.01 = 1 %), ``density_error_max`` its maximum, both as of the last publish.
         ``batch_s``: how long the batch of substeps in progress has run, s (0 between
-        batches); a first batch that compiles the kernels runs for minutes.
+        batches), not counting the kernel compiles in it (from the end of the last).
+        ``compile``: :meth:`CompileProgress.snapshot
+        <hybridfluid.viewer.warmup.CompileProgress.snapshot>` (``active``, ``current``,
+        ``current_s``, ``kernels``, ``recent``) and ``warming`` (the warm-up before the
+        first step is under way).
         """
         now = _time.perf_counter()
         started = self._batch_started
+        compiling = self._compile.snapshot()
+        compiled_at = self._compile.last_end
+        if started is not None and compiled_at is not None and compiled_at > started:
+            started = compiled_at  # the batch's compile time is not its substeps' time
         with self._stats_lock:
             self._prune(now)
             first = self._samples[0] if self._samples else None
@@ -412,6 +506,7 @@ class SimRunner:
             "density_error_max": _finite(max_err),
             "n": sim.n,
             "batch_s": 0.0 if started is None else max(0.0, now - started),
+            "compile": {**compiling, "warming": self._warming},
         }
 
     # --- the simulation thread ---------------------------------------------------------------
@@ -449,8 +544,11 @@ class SimRunner:
         return fut
 
     def _main(self) -> None:
+        self._compile.watch()
+        self._compile.install()
         try:
             self._publish()
+            warm = self._warm  # after the first commands: a start resolves at once
             while True:
                 with self._cond:
                     while not (
@@ -465,14 +563,22 @@ class SimRunner:
                     self._queued_pushes.clear()
                     self._interrupt = False
                 self._apply_commands(commands)
+                if warm:
+                    warm = False
+                    self._warm_up()
+                    if self._fit_on_start and self._running and self._fit is None:
+                        self._begin_fit(None, grow=False, why="start")
                 if self._running:
                     self._advance(self.sim.params.substeps, pushed=pushed)
+                    if self._fit is not None:
+                        self._fit_tick()
                 elif self._step_left:
                     taken, ok = self._advance(self._step_left, pushed=pushed)
                     self._step_left = self._step_left - taken if ok else 0
                     if not self._step_left:
                         self._end_step(ok)
         finally:
+            self._compile.uninstall()
             with self._cond:
                 self._stopping = True
                 left = list(self._commands)
@@ -487,6 +593,210 @@ class SimRunner:
             self._step_left, self._step_done = 0, None
             if step is not None and not step.done():
                 step.set_exception(stopped)
+
+    # --- compiling the kernels -------------------------------------------------------------
+
+    def _warm_up(self) -> None:
+        """Compile (or load from Numba's cache) the kernels of the live loop before the first
+        step (:func:`~hybridfluid.viewer.warmup.warm_up` on a small copy of the scene), each
+        reported as it is done; the rates and the first batch then count no compile time.
+        A copy that cannot be built or stepped is skipped: the first step compiles instead
+        (and is reported the same way)."""
+        self._warming = True
+        t0 = _time.perf_counter()
+        before = len(self._compile.done)
+        try:
+            warm_up(self.sim.scene, backend=self._backend)
+        except Exception as exc:  # noqa: BLE001 - the real step compiles what is left
+            log.info("viewer: warm-up on a small copy skipped: %r", exc)
+        finally:
+            self._warming = False
+        seconds = _time.perf_counter() - t0
+        compiled = len(self._compile.done) - before
+        if compiled:
+            self._tell(f"  kernels ready: {compiled} compiled in {seconds:.0f} s (cached now)")
+        self._emit(
+            protocol.event(
+                "compile",
+                phase="ready",
+                kernel=None,
+                seconds=round(seconds, 2),
+                kernels=len(self._compile.done),
+                done=[name for name, _ in self._compile.done],
+            )
+        )
+
+    def _on_compile(self, kind: str, name: str, seconds: float) -> None:
+        """A kernel's compile started or ended (simulation thread): tell the page, and the
+        terminal when it ended."""
+        done = self._compile.done
+        if kind == "start" and not self._compile_told and len(done) == 0:
+            self._tell(
+                "hybridfluid view: compiling the simulation kernels (the first run only: "
+                "Numba caches them) ..."
+            )
+        if kind == "done":
+            self._compile_told = len(done)
+            self._tell(f"  compiled {name} ({seconds:.1f} s) [{len(done)} kernels]")
+        self._emit(
+            protocol.event(
+                "compile",
+                phase=f"kernel_{kind}",
+                kernel=name,
+                seconds=round(seconds, 2),
+                kernels=len(done),
+                done=None,
+            )
+        )
+
+    def _tell(self, line: str) -> None:
+        if self._say is not None:
+            # a closed terminal: the page still shows it
+            with contextlib.suppress(OSError, ValueError):
+                self._say(line)
+
+    # --- fitting the particle count to the machine ----------------------------------------
+
+    def _begin_fit(self, future: concurrent.futures.Future | None, *, grow: bool, why: str) -> None:
+        self._end_fit(False, "another fit started")
+        self._end_step(False)
+        if not self._running:
+            self._restart_rates()
+            self._running = True
+            self._log("control", action="start")
+        fit = self._fit = _Fit(future or concurrent.futures.Future(), grow=grow, why=why)
+        fit.n_from = self.sim.n
+        self._emit_fit("measuring")
+
+    def _fit_tick(self) -> None:
+        """After a batch while a fit is under way: measure, and act when a measurement is
+        complete (simulation thread)."""
+        fit = self._fit
+        if fit is None:
+            return
+        now = _time.perf_counter()
+        compiled_at = self._compile.last_end or 0.0
+        if fit.mark is None or compiled_at > fit.mark[0]:
+            # settle first; a compile in the window (a new solver's kernels) restarts it
+            if now - max(fit.began, compiled_at) >= FIT_SETTLE_S:
+                fit.mark = (now, self.sim.time)
+            return
+        wall = now - fit.mark[0]
+        if wall < FIT_MEASURE_S:
+            return
+        rtf = (self.sim.time - fit.mark[1]) / wall
+        n = self.sim.n
+        fit.history.append((n, rtf))
+        if fit.rtf_from is None:
+            fit.rtf_from = rtf
+        if rtf >= FIT_TARGET_RTF and (not fit.grow or fit.tries > 0):
+            self._end_fit(True, None)
+            return
+        want = self._fit_count(rtf)
+        if not fit.grow:
+            # the first start: never up, and at most FIT_START_CUT down (a loaded moment
+            # must not leave a newcomer with a handful of beads; the button goes further)
+            want = min(n, max(want, self._round_count(fit.n_from / FIT_START_CUT)))
+        if abs(want - n) <= FIT_KEEP_BAND * n or fit.tries >= FIT_TRIES:
+            self._end_fit(rtf >= FIT_TARGET_RTF, None)
+            return
+        fit.tries += 1
+        fit.predicted = want
+        try:
+            self._rebuild(want)
+        except (SceneError, ParamError, ValueError) as exc:
+            self._end_fit(False, f"cannot rebuild with {want:,} particles: {exc}")
+            return
+        fit.phase, fit.began, fit.mark = "verifying", _time.perf_counter(), None
+        self._emit_fit("verifying")
+
+    def _fit_count(self, rtf: float) -> int:
+        """The count predicted to run at FIT_AIM_RTF, from the one measured at ``rtf``."""
+        n = self.sim.n
+        if not rtf > 0:
+            return FIT_MIN_PARTICLES
+        want = n * (rtf / FIT_AIM_RTF) ** (1.0 / FIT_EXPONENT)
+        top = min(protocol.MAX_PARTICLES, FIT_MAX_GROWTH * self.sim.scene.particles)
+        return self._round_count(max(FIT_MIN_PARTICLES, min(top, want)))
+
+    @staticmethod
+    def _round_count(want: float) -> int:
+        """A round count: 2 significant digits."""
+        digits = 10 ** max(0, int(math.log10(max(want, 1.0))) - 1)
+        return int(round(want / digits) * digits)
+
+    def _rebuild(self, particles: int) -> None:
+        """The current scene again with ``particles`` (the live edits kept), logged as a
+        scene load then a set_params, as the replay repeats them."""
+        scene = self.sim.scene.with_overrides(particles=particles)
+        sim = Simulation(scene, backend=self._backend)
+        edits = dict(self._live_edits)
+        if edits:
+            try:
+                sim.set_params(**edits)
+            except ParamError as exc:  # refused at the new spacing: the scene's own stay
+                log.info("viewer: fit dropped the live edits %s: %s", edits, exc)
+                edits = {}
+        stamp = (self.sim.steps, self.sim.time)
+        self.sim = sim
+        self._log("scene", stamp=stamp, **scene_fields(sim))
+        self._recorder.new_run(sim)
+        if edits:
+            self._log("set_params", params={k: getattr(sim.params, k) for k in edits})
+        self._live_edits = edits
+        self._after_new_state()
+
+    def _end_fit(self, ok: bool, problem: str | None) -> None:
+        fit, self._fit = self._fit, None
+        if fit is None:
+            return
+        n_to = self.sim.n
+        rtf_to = fit.history[-1][1] if fit.history else None
+        if problem is not None:
+            message = f"fit to this machine stopped: {problem}"
+        elif fit.n_from == n_to:
+            message = (
+                f"{n_to:,} particles run at {rtf_to:.2g}x real time here: kept"
+                if rtf_to is not None
+                else f"{n_to:,} particles: kept"
+            )
+        else:
+            message = (
+                f"{fit.n_from:,} particles ran at {fit.rtf_from:.2g}x real time; "
+                f"{n_to:,} run at {rtf_to:.2g}x (measured)"
+            )
+            if not ok:
+                message += f", still below {FIT_TARGET_RTF:g}x"
+        result = {
+            "n_from": fit.n_from,
+            "n_to": n_to,
+            "rtf_from": fit.rtf_from,
+            "rtf_to": rtf_to,
+            "ok": bool(ok),
+            "message": message,
+            "why": fit.why,
+            "history": [[n, round(r, 4)] for n, r in fit.history],
+        }
+        self._emit(protocol.event("fit", phase="done" if problem is None else "stopped", **result))
+        self._tell(f"hybridfluid view: {message}")
+        if not fit.future.done():
+            fit.future.set_result(result)
+
+    def _emit_fit(self, phase: str) -> None:
+        fit = self._fit
+        if fit is None:
+            return
+        self._emit(
+            protocol.event(
+                "fit",
+                phase=phase,
+                n=self.sim.n,
+                n_from=fit.n_from,
+                rtf_from=fit.rtf_from,
+                measure_s=FIT_MEASURE_S,
+                why=fit.why,
+            )
+        )
 
     def _end_step(self, completed: bool) -> None:
         """The Step under way is over (all its substeps taken, or ended by another
@@ -567,6 +877,7 @@ class SimRunner:
             # replay's step(substeps) blows up at the same substep
             self._log_batch(stamp, substeps, "blew_up")
             self._blow_up(str(exc), cause=exc.cause, step=exc.step, time=exc.time)
+            self._end_fit(False, "the simulation blew up")
             return 0, False
         except Exception as exc:  # a bug in the engine: pause rather than spin on it
             log.exception("simulation step failed")
@@ -689,17 +1000,21 @@ class SimRunner:
         self._log("control", action="start")
 
     def _do_pause(self) -> None:
+        self._end_fit(False, "paused")
         self._end_step(False)
         self._running = False
         self._log("control", action="pause")
 
     def _do_step_once(self, done: concurrent.futures.Future) -> None:
+        self._end_fit(False, "a Step")
         self._end_step(False)
         self._running = False
         self._log("control", action="step")
         self._step_left, self._step_done = self.sim.params.substeps, done
 
     def _do_reset(self) -> None:
+        self._end_fit(False, "a reset")
+        self._live_edits = {}
         self._end_step(False)
         stamp = (self.sim.steps, self.sim.time)
         self.sim.reset()
@@ -713,6 +1028,7 @@ class SimRunner:
         now = new.to_dict()
         self._info = self._describe()
         changed = [name for name in params if now[name] != old[name]]
+        self._live_edits.update(params)
         self._log("set_params", params={name: getattr(new, name) for name in params})
         self._emit(protocol.event("params", params=now, changed=changed))
         return new
@@ -742,6 +1058,8 @@ class SimRunner:
         if particles is not None:
             overrides["particles"] = particles
         scene = load_scene(name, **overrides)
+        self._end_fit(False, "another scene was loaded")
+        self._live_edits = {}
         self._end_step(False)
         stamp = (self.sim.steps, self.sim.time)
         self.sim = Simulation(scene, backend=self._backend)

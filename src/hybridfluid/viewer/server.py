@@ -302,6 +302,7 @@ class ViewerServer:
             "control": self._on_control,
             "push": self._on_push,
             "load_scene": self._on_load_scene,
+            "fit": self._on_fit,
             "view": self._on_view,
             "record": self._on_record,
             "ping": self._on_ping,
@@ -585,6 +586,10 @@ class ViewerServer:
             request["scene"], particles=request["particles"], params=request["params"]
         )
 
+    def _on_fit(self, client: _Client, request: dict[str, Any]) -> _Pending:
+        # the runner emits fit events (measuring, verifying, done) to every client
+        return self.runner.fit()
+
     def _on_view(self, client: _Client, request: dict[str, Any]) -> None:
         client.mode = request["colour_by"]
         client.last_sent = None
@@ -778,20 +783,32 @@ def serve(
     say: Callable[[str], None] | None = None,
     record_dir: Path | str = DEFAULT_RECORD_DIR,
     backend: str = "numba",
+    fit: bool | None = None,
 ) -> None:
     """Serve ``scene`` (a name, path or Scene, with ``overrides``) until Ctrl-C or SIGTERM,
     then shut down cleanly (runner thread stopped, sockets closed, port freed, a recording
     in progress finished) and return. The page's Record button writes sessions to
     ``record_dir`` (default ./sessions). ``backend``: the compute backend by name.
+    ``fit``: after the kernels are ready, measure the real-time factor and lower the
+    particle count to one that keeps up with real time (:meth:`SimRunner.fit`'s rule, never
+    raising it); default: when ``overrides`` gives no ``particles`` (the user's count is
+    kept).
 
     Prints the URL with the token (``say``, default: stdout) and opens it in the browser
     unless ``open_browser`` is false. A scene problem raises SceneError/ParamError (the
     simulation is built before anything binds); a port or host problem, or another setting
     the simulation refuses, ViewerError.
     """
-    say = say or (lambda line: print(line, flush=True))
+    say = _carry_on(say or (lambda line: print(line, flush=True)))
     try:
-        runner = SimRunner(scene, overrides=overrides, record_dir=record_dir, backend=backend)
+        runner = SimRunner(
+            scene,
+            overrides=overrides,
+            record_dir=record_dir,
+            backend=backend,
+            say=warn,
+            fit_on_start="particles" not in (overrides or {}) if fit is None else fit,
+        )
     except (SceneError, ParamError):
         raise
     except ValueError as exc:  # a setting the simulation refuses (as 'run' reports it)
@@ -822,8 +839,35 @@ def write_open_file(url: str) -> Path:
 
 
 def warn(line: str) -> None:
-    """A warning or status line on stderr (stdout has the URL)."""
-    print(line, file=sys.stderr, flush=True)
+    """A warning or status line on stderr (stdout has the URL); a closed stderr is no
+    reason to stop serving."""
+    with contextlib.suppress(OSError, ValueError):
+        print(line, file=sys.stderr, flush=True)
+
+
+def _carry_on(say: Callable[[str], None]) -> Callable[[str], None]:
+    """``say`` that survives its reader leaving (``hybridfluid view | head -1``, a closed
+    terminal): the viewer goes on serving, its lines go to stderr from then on, and stdout
+    points at /dev/null so that the interpreter's final flush does not fail either (that
+    BrokenPipeError ended the viewer in its first line, or, later, turned the clean Ctrl-C
+    exit into exit 1)."""
+    broken = False
+
+    def line(text: str) -> None:
+        nonlocal broken
+        if not broken:
+            try:
+                say(text)
+                return
+            except (BrokenPipeError, ValueError, OSError):
+                broken = True
+                with contextlib.suppress(OSError, ValueError, AttributeError):
+                    devnull = os.open(os.devnull, os.O_WRONLY)
+                    os.dup2(devnull, sys.stdout.fileno())
+                    os.close(devnull)
+        warn(text)
+
+    return line
 
 
 async def _serve(

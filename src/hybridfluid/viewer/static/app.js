@@ -29,6 +29,9 @@ const state = {
   recording: null, // {active, path, lines}: the session file being written, or the last one
   lastError: null,
   latencyMs: null,
+  fit: null, // the latest fit event: {phase, ...}
+  slowSince: null, // performance.now() since when the real-time factor has been below SLOW_RTF
+  offerDismissed: false,
 };
 
 // --- messages and banners ---------------------------------------------------------------------
@@ -199,6 +202,7 @@ function onEvent(msg) {
       if (msg.running !== undefined) state.running = !!msg.running;
       applyScene(msg.scene);
       panel.setScene(msg.scene, msg.params, msg.running);
+      state.offerDismissed = false;
       hideBlowup();
       break;
     case 'params':
@@ -216,6 +220,17 @@ function onEvent(msg) {
     case 'recording':
       if (msg.error) showMessage(msg.error, { level: 'warn', ms: 15000 });
       showRecording(msg, { announce: !msg.active });
+      break;
+    case 'fit':
+      onFitEvent(msg);
+      break;
+    case 'compile':
+      // kernel_start / kernel_done {kernel, seconds} as each one goes; ready {done: [names]}
+      if (msg.phase === 'ready' && Array.isArray(msg.done)) {
+        compiled.splice(0, compiled.length, ...msg.done);
+      } else if (msg.phase === 'kernel_done' && msg.kernel) {
+        compiled.push(msg.kernel);
+      }
       break;
     case 'blowup':
       state.running = false;
@@ -275,7 +290,120 @@ function realTime(rtf) {
   return `${rtf >= 10 ? Math.round(rtf) : Number(rtf.toPrecision(2))}× real time`;
 }
 
-const BUSY_NOTE_S = 2; // a batch running this long gets a note in the stats line
+// --- the particle count, the real-time factor, the fit to this machine ------------------------
+
+const SLOW_RTF = 0.5; // below this for SLOW_FOR_MS, the page offers fewer particles
+const SLOW_FOR_MS = 5000;
+const FIT_NOTE_MS = 20000; // how long a fit's result stays in the note
+
+function requestFit() {
+  if (send({ type: 'fit' }, { withId: true }) != null) {
+    state.fit = { phase: 'requested' };
+    state.slowSince = null;
+    updateFitBox();
+  }
+}
+
+/** The particle count the fit would aim at from the measured real-time factor (the server's
+ * rule, runner._fit_count: cost ~ N^(4/3), aiming at 1.3x): said on the offer's button. */
+function fitGuess(n, rtf) {
+  const want = Math.max(1000, n * (rtf / 1.3) ** 0.75);
+  const digits = 10 ** Math.max(0, Math.floor(Math.log10(want)) - 1);
+  return Math.round(want / digits) * digits;
+}
+
+let fitNoteUntil = 0;
+
+function showFitNote(text, { level = 'info', offer = null, ms = FIT_NOTE_MS } = {}) {
+  const note = $('fit-note');
+  note.hidden = false;
+  note.className = level === 'warn' ? 'warn' : '';
+  $('fit-note-text').textContent = text;
+  const button = $('fit-offer');
+  button.hidden = !offer;
+  if (offer) button.textContent = offer;
+  fitNoteUntil = ms ? performance.now() + ms : Infinity;
+}
+
+function hideFitNote() {
+  $('fit-note').hidden = true;
+  fitNoteUntil = 0;
+}
+
+function onFitEvent(msg) {
+  state.fit = msg;
+  const n = (v) => fmtCount(v ?? 0);
+  if (msg.phase === 'measuring') {
+    showFitNote(`Measuring how fast ${n(msg.n)} particles run here (${msg.measure_s ?? 2} s)…`, { ms: 0 });
+  } else if (msg.phase === 'verifying') {
+    showFitNote(`${n(msg.n_from)} particles ran at ${realTime(msg.rtf_from)}; `
+      + `trying ${n(msg.n)}…`, { ms: 0 });
+  } else if (msg.phase === 'done' || msg.phase === 'stopped') {
+    const text = msg.message || 'fit done';
+    showFitNote(text.charAt(0).toUpperCase() + text.slice(1),
+      { level: msg.ok ? 'info' : 'warn' });
+  }
+  updateFitBox();
+}
+
+function fitting() {
+  const phase = state.fit?.phase;
+  return phase === 'requested' || phase === 'measuring' || phase === 'verifying';
+}
+
+function updateFitBox() {
+  const s = state.status || {};
+  const n = state.n || s.n || 0;
+  $('fit-count').textContent = `${fmtCount(n)} particles`;
+  const rtfEl = $('fit-rtf');
+  const compiling = !!(s.compile && (s.compile.active || s.compile.warming));
+  rtfEl.textContent = !state.running ? 'paused' : compiling ? 'compiling…' : realTime(s.rtf);
+  const measured = state.running && !compiling && s.rtf != null && s.steps_per_s > 0;
+  rtfEl.classList.toggle('slow', measured && s.rtf < 1);
+  rtfEl.classList.toggle('fast', measured && s.rtf >= 1);
+  $('fit-button').disabled = !state.connected || fitting();
+  // slow for a while: offer fewer particles, in one click
+  const now = performance.now();
+  if (measured && !fitting() && s.rtf < SLOW_RTF) {
+    if (state.slowSince == null) state.slowSince = now;
+  } else {
+    state.slowSince = null;
+  }
+  const slow = state.slowSince != null && now - state.slowSince >= SLOW_FOR_MS;
+  if (slow && !state.offerDismissed && $('fit-note').hidden) {
+    showFitNote(`Running at ${realTime(s.rtf)} on this machine.`, {
+      level: 'warn',
+      offer: `use about ${fmtCount(fitGuess(n, s.rtf))} particles`,
+      ms: 0,
+    });
+  }
+  if (!$('fit-note').hidden && now > fitNoteUntil) hideFitNote();
+}
+
+$('fit-button').addEventListener('click', () => requestFit());
+$('fit-offer').addEventListener('click', () => requestFit());
+$('fit-note-close').addEventListener('click', () => {
+  if (!$('fit-offer').hidden) state.offerDismissed = true; // not offered again for this scene
+  hideFitNote();
+});
+
+const BUSY_NOTE_S = 2;
+
+// the kernels compiled so far (names, in order), from the server's 'compile' events
+const compiled = [];
+
+/** The compile banner: the kernels done, by name, and the one in progress. */
+function compileText(c) {
+  const names = compiled.length ? compiled : (c.recent || []);
+  const shown = names.slice(-5).join(', ');
+  const more = names.length > 5 ? `…, ` : '';
+  const count = Math.max(c.kernels ?? 0, compiled.length);
+  const now = c.current
+    ? ` · now ${c.current} (${Math.round(c.current_s)} s)` : ' · loading from the cache';
+  const total = c.elapsed_s ? ` · ${Math.round(c.elapsed_s)} s in all` : '';
+  return 'Compiling the simulation kernels (the first run only: Numba caches them) — '
+    + `${count} done${count ? `: ${more}${shown}` : ''}${now}${total}`;
+} // a batch running this long gets a note in the stats line
 
 function updateStats() {
   const s = state.status || {};
@@ -295,15 +423,16 @@ function updateStats() {
   parts.push(`ρ err ${err != null ? (100 * err).toFixed(2) : '–'} %`
     + (errMax != null ? ` (max ${(100 * errMax).toFixed(1)} %)` : ''));
   parts.push(state.running ? realTime(s.rtf) : 'paused');
-  // a batch running for seconds: before the first step, the kernels are being compiled
-  const busy = state.connected && s.batch_s > BUSY_NOTE_S;
+  // the kernels being compiled (what is done, by name), or a batch running for seconds
+  const c = s.compile;
+  const compiling = state.connected && c && (c.active || c.warming);
+  const busy = compiling || (state.connected && s.batch_s > BUSY_NOTE_S);
   $('busy').hidden = !busy;
-  if (busy) {
-    $('busy').textContent = s.steps === 0
-      ? `Compiling the simulation kernels (the first run only: about 2-3 minutes on 2 cores, `
-        + `then they load from the cache in a second) — ${Math.round(s.batch_s)} s`
-      : `Stepping: this frame's ${state.params?.substeps ?? ''} substeps have taken `
-        + `${Math.round(s.batch_s)} s so far`;
+  if (compiling) {
+    $('busy').textContent = compileText(c);
+  } else if (busy) {
+    $('busy').textContent = `Stepping: this frame's ${state.params?.substeps ?? ''} substeps `
+      + `have taken ${Math.round(s.batch_s)} s so far`;
   }
   let conn_ = state.connState;
   if (conn_ === 'connected' && state.latencyMs != null) conn_ += ` (${Math.round(state.latencyMs)} ms)`;
@@ -332,6 +461,7 @@ function updateStats() {
   } else {
     legend.hidden = true;
   }
+  updateFitBox();
 }
 setInterval(updateStats, 250);
 
@@ -386,6 +516,11 @@ window.hf = {
     blowup: state.blowup,
     recording: state.recording,
     lastError: state.lastError,
+    fit: state.fit,
+    fitNote: $('fit-note').hidden ? null : $('fit-note-text').textContent,
+    fitOffer: $('fit-offer').hidden ? null : $('fit-offer').textContent,
+    fitBox: `${$('fit-count').textContent} ${$('fit-rtf').textContent}`,
+    busy: $('busy').hidden ? null : $('busy').textContent,
     drawFps: drawFps(),
     pushes: pointer?.pushes ?? 0,
     lastPush: pointer?.lastPush ?? null,
