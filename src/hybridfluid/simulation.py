@@ -390,6 +390,14 @@ class Simulation:
         """Advance until simulated time ``t`` (or ``max_steps`` substeps)."""
         self._advance_followed(max_steps, float(t), None)
 
+    def show(self, **options: Any):
+        """The live viewer inline in a notebook's output (Jupyter, VS Code), following this
+        simulation as the notebook steps it: :func:`hybridfluid.viewer.notebook.show`
+        (``width``, ``height``, ``port``, ``display``). Returns its view; ``close()`` it."""
+        from .viewer.notebook import show
+
+        return show(self, **options)
+
     # --- followers (a view that shows the state while another thread steps) ----------------
 
     def follow(self, fn: Callable[[Simulation], None]) -> Callable[[], None]:
