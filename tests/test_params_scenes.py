@@ -193,3 +193,21 @@ def test_every_declaration_is_complete_and_its_default_valid():
 def test_docs_parameter_table_matches_the_declarations():
     doc = (ROOT / "docs" / "parameters.md").read_text()
     assert markdown_table() in doc, "regenerate: hybridfluid params --markdown"
+
+
+def test_ranges_over_decades_have_log_sliders():
+    """The panel's sliders are logarithmic where a range spans more than two decades (low >
+    0 and high / low > 100; viscosity too, whose range starts at 0 and spans 1e4 Pa s): on
+    a linear slider the usual values would crowd into its first pixel."""
+    linear = [
+        s.name
+        for s in PARAM_SPECS.values()
+        if s.kind in ("float", "int", "vec3")
+        and s.low is not None
+        and s.high is not None
+        and s.low > 0
+        and s.high / s.low > 100
+        and not s.log
+    ]
+    assert linear == [], f"spans decades on a linear slider: {linear}"
+    assert PARAM_SPECS["viscosity"].log

@@ -142,18 +142,18 @@ class FluidParams:
         choices=("wcsph", "pbf", "accurate", "flip"),
         group="solver",
         live=True,
-        help="The solver: 'wcsph', weakly-compressible SPH (Müller et al. 2003 forces, an "
-        "equation of state, explicit steps limited by the sound speed: ~1e-4 s at water "
-        "stiffness); 'pbf', Position Based Fluids (Macklin & Müller 2013: the density "
-        "constraint solved by pbf_iterations Jacobi projections per step, stable at 1/60 to "
-        "1/240 s steps); 'accurate', the WCSPH of the validation cases (Wendland C2 kernel, "
-        "boundary particles of Adami et al. 2012 for walls and obstacles, viscosity_model, "
-        "periodic axes; see docs/validation.md); 'flip', the particle-grid hybrid (FLIP/APIC "
-        "on a staggered MAC grid: no neighbour search, an incompressible pressure solve, "
-        "steps of about a cell; the flip_* parameters). The built-in live scenes use 'pbf', "
-        "the deck's scene 'wcsph'. Live, 'pbf', 'wcsph' and 'flip' switch on the same "
-        "particles (positions and velocities kept; APIC's affine matrices start at zero); "
-        "'accurate' sums another kernel at another smoothing length and needs a reset.",
+        help="Which method computes the fluid. 'wcsph', weakly-compressible SPH (Müller et al. "
+        "2003 forces, an equation of state, explicit steps limited by the sound speed: ~1e-4 s at "
+        "water stiffness); 'pbf', Position Based Fluids (Macklin & Müller 2013: the density "
+        "constraint solved by pbf_iterations Jacobi projections per step, stable at 1/60 to 1/240 "
+        "s steps); 'accurate', the WCSPH of the validation cases (Wendland C2 kernel, boundary "
+        "particles of Adami et al. 2012 for walls and obstacles, viscosity_model, periodic axes; "
+        "see docs/validation.md); 'flip', the particle-grid hybrid (FLIP/APIC on a staggered MAC "
+        "grid: no neighbour search, an incompressible pressure solve, steps of about a cell; the "
+        "flip_* parameters). The built-in live scenes use 'pbf', the deck's scene 'wcsph'. Live, "
+        "'pbf', 'wcsph' and 'flip' switch on the same particles (positions and velocities kept; "
+        "APIC's affine matrices start at zero); 'accurate' sums another kernel at another "
+        "smoothing length and needs a reset.",
     )
     boundary: str = _param(
         "particles",
@@ -187,9 +187,11 @@ class FluidParams:
         group="fluid",
         live=True,
         solver="accurate",
-        help="Strength alpha of the artificial viscosity (viscosity_model = 'artificial'): "
-        "Pi_ij = -alpha (h/2) c mu_ij / rho_ij for approaching pairs; an effective kinematic "
-        "viscosity of about alpha (h/2) c / 8 (0.01 to 0.1 is usual for water).",
+        help="How thick the accurate solver's fluid is with viscosity_model 'artificial': a "
+        "friction only between particles that approach each other, which damps noise and "
+        "leaves the bulk as runny as water. 0.01 to 0.1 is usual for water; higher: thicker. "
+        "Formula: Pi_ij = -alpha (h/2) c mu_ij / rho_ij for approaching pairs, an effective "
+        "kinematic viscosity of about alpha (h/2) c / 8 (Monaghan 1992).",
     )
     eos: str = _param(
         "tait",
@@ -198,8 +200,10 @@ class FluidParams:
         group="fluid",
         live=True,
         solver="wcsph,accurate",
-        help="Equation of state: 'ideal' p = k (rho - rho0) (the deck), "
-        "'tait' p = B ((rho/rho0)^7 - 1), B = rho0 c0^2 / 7 (Becker & Teschner 2007).",
+        help="How pressure answers compression. 'ideal': in proportion to the extra density, "
+        "stiffness gas_constant (the deck's); 'tait': steeply, stiffness from sound_speed "
+        "(Becker & Teschner 2007). Formulas: ideal p = k (rho - rho0); tait p = B ((rho/rho0)^7 "
+        "- 1), B = rho0 c0^2 / 7.",
     )
     rest_density: float = _param(
         1000.0,
@@ -209,7 +213,10 @@ class FluidParams:
         group="fluid",
         live=True,
         log=True,
-        help="Density the fluid tries to keep (rho0). Higher: a heavier fluid.",
+        help="The fluid's density at rest, rho0 (water 1000, honey 1420). The viewer's panel "
+        "scales particle_mass with it, so the fluid keeps its volume and gets heavier; alone, "
+        "a change (a scene file's) squeezes or spreads the particles, and is refused beyond "
+        "3x the density that particle_mass packs at the particle spacing.",
     )
     gas_constant: float = _param(
         20.0,
@@ -220,8 +227,8 @@ class FluidParams:
         live=True,
         log=True,
         solver="wcsph,accurate",
-        help="Stiffness k of the 'ideal' equation of state; higher resists compression "
-        "more (a more rigid fluid) and needs a smaller time step.",
+        help="How strongly the 'ideal' equation of state resists compression (its stiffness "
+        "k): higher gives a more rigid fluid and needs a smaller time step.",
     )
     sound_speed: float = _param(
         unit="m/s",
@@ -252,12 +259,14 @@ class FluidParams:
         high=1e4,
         group="fluid",
         live=True,
+        log=True,  # from 0: the panel's slider starts at 0, then 1e-6 of the top upwards
         solver="wcsph,accurate",
-        help="Dynamic viscosity mu of the Laplacian viscosity force "
-        "mu sum_j m_j (v_j - v_i)/rho_j lapW_ij (wcsph; accurate with viscosity_model "
-        "'laplacian' or 'laminar'). Higher: a thicker fluid. The default damps "
-        "the acoustic noise of explicit WCSPH at ~1e4-1e5 particles (a resting pool at 0.5 "
-        "Pa s grew unstable); finer resolutions need less.",
+        help="How thick the fluid is: its dynamic viscosity (water 0.001 Pa s, honey about "
+        "10). Higher: a thicker, slower fluid. At the viewer's resolutions WCSPH needs about "
+        "2 Pa s, the default, to damp its acoustic noise (a resting pool at 0.5 Pa s grew "
+        "unstable); finer resolutions need less. Read by wcsph, and by accurate with "
+        "viscosity_model 'laplacian' or 'laminar'. Formula: the force mu sum_j m_j (v_j - "
+        "v_i)/rho_j lapW_ij.",
     )
     smoothing_length: float = _param(
         unit="m",
@@ -265,6 +274,7 @@ class FluidParams:
         high=10.0,
         group="fluid",
         live=True,
+        log=True,
         solver="wcsph,pbf,accurate",
         derived="2 x particle spacing (about 30 neighbours); 3 x for solver 'accurate' "
         "(Wendland C2, about 110)",
@@ -291,7 +301,8 @@ class FluidParams:
         high=100.0,
         group="forces",
         live=True,
-        help="Gravitational acceleration; y is up.",
+        help="Gravity's acceleration, one number per axis; y is up (-9.81 m/s^2 on Earth). "
+        "Tilt it to slosh the fluid sideways, 0 to let it float.",
     )
     # --- Position Based Fluids (Macklin & Müller 2013) ----------------------------------
     pbf_iterations: int = _param(
@@ -317,15 +328,16 @@ class FluidParams:
         live=True,
         log=True,
         solver="pbf",
-        help="Constraint relaxation eps of lambda_i = -C_i / (sum_k |grad_k C_i|^2 + eps), "
+        help="Softens PBF's density projection: lower is stiffer and jumpier, higher softer with "
+        "more compression. The relaxation eps of lambda_i = -C_i / (sum_k |grad_k C_i|^2 + eps), "
         "as a fraction of sum_k |grad_k C_i|^2 of a full neighbourhood (an interior lattice "
         "particle), so the same value works at any resolution and mass. It damps the Jacobi "
-        "projection, which overshoots where many constraints push together (each particle "
-        "moves for its own constraint and for each neighbour's): at 0.1 the floor layer of a "
-        "resting pool flipped against the layer above every step (7 cm/s of jitter), at 0.5 "
-        "it rests (1 cm/s). Lower: stiffer, jumpier; higher: softer, more compression. It "
-        "acts as a compliance: steps shorter than the scene's time_step use eps (time_step "
-        "/ dt)^2, a spring of fixed stiffness, so a shortened step gives no velocity kick.",
+        "projection, which overshoots where many constraints push together (each particle moves "
+        "for its own constraint and for each neighbour's): at 0.1 the floor layer of a resting "
+        "pool flipped against the layer above every step (7 cm/s of jitter), at 0.5 it rests (1 "
+        "cm/s). It acts as a compliance: steps shorter than the scene's time_step use eps "
+        "(time_step / dt)^2, a spring of fixed stiffness, so a shortened step gives no velocity "
+        "kick.",
     )
     scorr_k: float = _param(
         0.1,
@@ -334,9 +346,9 @@ class FluidParams:
         group="pbf",
         live=True,
         solver="pbf",
-        help="Strength k of the artificial pressure s_corr = -k (W(r)/W(scorr_dq h))^n "
-        "added to lambda_i + lambda_j: it keeps particles apart where the clamped constraint "
-        "lets them drift together (free surfaces), against clumping. In units of the lambda "
+        help="Keeps PBF's particles from clumping at free surfaces, where the density "
+        "constraint lets them drift together: the strength k of an artificial pressure "
+        "s_corr = -k (W(r)/W(scorr_dq h))^n added to lambda_i + lambda_j. In units of the lambda "
         "of a unit constraint error in a full neighbourhood (-1 / (sum_k |grad_k C|^2 + "
         "eps)), so scale-free.",
     )
@@ -348,7 +360,8 @@ class FluidParams:
         group="pbf",
         live=True,
         solver="pbf",
-        help="Exponent n of s_corr: higher makes the artificial pressure shorter-ranged.",
+        help="How short-ranged the anti-clumping pressure is (the exponent n of s_corr): "
+        "higher acts only between the closest particles.",
     )
     scorr_dq: float = _param(
         0.2,
@@ -357,8 +370,8 @@ class FluidParams:
         group="pbf",
         live=True,
         solver="pbf",
-        help="Reference distance of s_corr as a fraction of h: s_corr = -k at r = scorr_dq h "
-        "(the paper suggests 0.1 to 0.3).",
+        help="The distance, as a fraction of h, at which the anti-clumping pressure has its "
+        "full strength: s_corr = -k at r = scorr_dq h (the paper suggests 0.1 to 0.3).",
     )
     xsph_c: float = _param(
         0.05,
@@ -367,9 +380,10 @@ class FluidParams:
         group="pbf",
         live=True,
         solver="pbf",
-        help="XSPH viscosity c of v_i += c sum_j m (1/rho_i + 1/rho_j)/2 (v_j - v_i) W_ij: "
-        "each step blends a particle's velocity towards its neighbours' (coherent motion, "
-        "damped noise). Higher: a thicker fluid.",
+        help="How thick PBF's fluid is: each step blends a particle's velocity towards its "
+        "neighbours' by this share (coherent motion, damped noise; XSPH, no unit). 0.05: "
+        "water-like; 0.5: honey-like. Formula: v_i += c sum_j m (1/rho_i + 1/rho_j)/2 (v_j - "
+        "v_i) W_ij.",
     )
     vorticity_epsilon: float = _param(
         0.0,
@@ -379,9 +393,9 @@ class FluidParams:
         group="pbf",
         live=True,
         solver="pbf",
-        help="Vorticity confinement epsilon of a_i = epsilon (N x omega_i), N = grad|omega| / "
-        "|grad|omega||: puts back the swirl that the projections and XSPH damp. 0 (the "
-        "default): off. It adds energy: keep it small.",
+        help="Puts back the swirl that PBF's projections and XSPH damp (vorticity "
+        "confinement). 0 (the default): off. It adds energy: keep it small. Formula: a_i = "
+        "epsilon (N x omega_i), N = grad|omega| / |grad|omega||.",
     )
     # --- FLIP/APIC (Jiang et al. 2015; Zhu & Bridson 2005) -----------------------------
     flip_transfer: str = _param(
@@ -405,9 +419,10 @@ class FluidParams:
         group="flip",
         live=True,
         solver="flip",
-        help="flip_transfer 'flip': the share of FLIP in the PIC/FLIP blend, v = blend (v_p "
-        "+ grid change) + (1 - blend) grid velocity. 1: pure FLIP (noisy), 0: pure PIC "
-        "(viscous); Zhu & Bridson suggest 0.95.",
+        help="How lively the FLIP transfer is (flip_transfer 'flip'): the share of FLIP in "
+        "the PIC/FLIP blend. 1: pure FLIP (lively, noisy), 0: pure PIC (the grid's "
+        "averaging makes it thick, viscous); Zhu & Bridson suggest 0.95. Formula: v = blend "
+        "(v_p + grid change) + (1 - blend) grid velocity.",
     )
     flip_cell: float = _param(
         2.0,
@@ -494,6 +509,7 @@ class FluidParams:
         live_high=2000,
         group="flip",
         live=True,
+        log=True,
         solver="flip",
         help="The most conjugate-gradient iterations of one pressure solve (and of the "
         "volume correction's). Live (the viewer's panel) up to 2000; a scene file may ask for "
@@ -526,8 +542,10 @@ class FluidParams:
         high=10.0,
         group="pointer",
         live=True,
+        log=True,
         derived="4 x smoothing length",
-        help="Particles within this distance of the pointer ray get the forced velocity.",
+        help="How far the mouse's push reaches: particles within this distance of the "
+        "pointer's ray are moved with it.",
     )
     pointer_strength: float = _param(
         1.0,
@@ -535,7 +553,8 @@ class FluidParams:
         high=20.0,
         group="pointer",
         live=True,
-        help="Forced velocity per unit pointer velocity (1: the fluid follows the pointer).",
+        help="How hard the mouse pushes: the fluid's speed per unit of the pointer's speed "
+        "(1: the fluid follows the pointer; 0: no push).",
     )
     # --- time stepping ------------------------------------------------------------------
     time_stepping: str = _param(
@@ -545,8 +564,9 @@ class FluidParams:
         group="time",
         live=True,
         solver="wcsph,accurate",
-        help="'cfl': the largest stable step each step (at most time_step); "
-        "'fixed': always time_step. (PBF always takes time_step, capped by the CFL limit.)",
+        help="How WCSPH picks its step: 'cfl', the largest stable step each step (at most "
+        "time_step); 'fixed', always time_step. (PBF always takes time_step, capped by the "
+        "CFL limit.)",
     )
     time_step: float = _param(
         2e-3,
@@ -580,6 +600,7 @@ class FluidParams:
         live_high=16,
         group="time",
         live=True,
+        log=True,
         help="Simulation steps per displayed frame in the viewer (the built-in PBF scenes: "
         "4 steps of 1/240 s, 1/60 s of simulated time per frame). A batch that runs longer "
         "than 50 ms of wall time ends early and shows its frame. Live (the viewer's panel) "
