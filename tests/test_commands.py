@@ -130,6 +130,9 @@ class _StubRunner:
     def reset(self) -> concurrent.futures.Future:
         return self._done("reset")
 
+    def fit(self) -> concurrent.futures.Future:
+        return self._done("fit")
+
     def push(self, **ray: Any) -> concurrent.futures.Future:
         return self._done("push")
 
@@ -172,6 +175,7 @@ VALID = {
     "view": {"colour_by": "density"},
     "record": {"action": "start"},
     "ping": {"t": 1.5},
+    "fit": {},
 }
 
 
