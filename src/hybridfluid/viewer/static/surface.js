@@ -70,6 +70,8 @@ void main() {
 // far in front (z < z_c - range: another sheet of water before this one) is left out, one
 // behind is clamped to z_c + range (Truong & Yuksel's clamping, which keeps the edges from
 // being pulled back), empty pixels are left out; the rest is a Gaussian of the screen distance.
+// The range grows with the screen distance as the depth of a surface inclined at atan(uSlope)
+// to the screen does: the samples of a sloping sheet are not taken for another sheet.
 // The filter's width is a fixed world length, so its size in pixels shrinks with distance.
 const SMOOTH_FRAGMENT = /* glsl */ `
 #define TAPS 8
@@ -79,6 +81,7 @@ uniform float uWorldRadius; // the filter's half-width, m
 uniform float uPxPerM;      // px per m at unit distance: P[1][1] * height / 2
 uniform float uMaxPx;       // the widest half-width, px
 uniform float uRange;       // the narrow range, m
+uniform float uSlope;       // the range grows with the distance as for a surface this steep
 varying vec2 vUv;
 void main() {
   float zc = texture2D(tDepth, vUv).r;
@@ -86,15 +89,17 @@ void main() {
   float radius = clamp(uWorldRadius * uPxPerM / zc, 1.0, uMaxPx);
   float stride = radius / float(TAPS);
   float inv2s2 = 2.0 / (radius * radius); // sigma = radius / 2
+  float slope = uSlope * zc / uPxPerM;    // depth change per px of a surface at uSlope
   float sum = zc;
   float wsum = 1.0;
   for (int i = 1; i <= TAPS; i++) {
     float x = float(i) * stride;
     float w = exp(-x * x * inv2s2);
+    float range = uRange + x * slope; // a sloping surface is one surface too
     for (int s = -1; s <= 1; s += 2) {
       float z = texture2D(tDepth, vUv + float(s) * x * uStep).r;
-      if (z <= 0.0 || z < zc - uRange) continue;
-      sum += w * min(z, zc + uRange);
+      if (z <= 0.0 || z < zc - range) continue;
+      sum += w * min(z, zc + range);
       wsum += w;
     }
   }
@@ -137,8 +142,8 @@ float depthAt(vec2 uv) { return texture2D(tDepth, uv).r; }
 
 // a sky around the tank: a bright horizon, blue above, a dark ground below (world dir)
 vec3 sky(vec3 r) {
-  vec3 horizon = vec3(0.62, 0.68, 0.74);
-  vec3 zenith = vec3(0.07, 0.20, 0.48);
+  vec3 horizon = vec3(0.58, 0.66, 0.74);
+  vec3 zenith = vec3(0.16, 0.36, 0.75);
   vec3 ground = vec3(0.012, 0.016, 0.022);
   if (r.y >= 0.0) return mix(horizon, zenith, pow(r.y, 0.55));
   return mix(horizon * 0.3, ground, pow(min(-8.0 * r.y, 1.0), 0.7));
@@ -167,12 +172,19 @@ void main() {
   if (du <= 0.0 || (dd > 0.0 && abs(dd - d) < abs(du - d))) ddy = ddy2;
   vec3 n = (dr <= 0.0 && dl <= 0.0) || (du <= 0.0 && dd <= 0.0)
     ? vec3(0.0, 0.0, 1.0) : normalize(cross(ddx, ddy));
+  // on the silhouette the normal comes from one side only: no highlight there (sparkles)
+  // (or across a jump in depth to water further back)
+  float jump = max(max(abs(dr - d), abs(dl - d)), max(abs(du - d), abs(dd - d)));
+  float inside = dr > 0.0 && dl > 0.0 && du > 0.0 && dd > 0.0 ? 1.0 - smoothstep(uEdge, 3.0 * uEdge, jump) : 0.0;
   float thick = texture2D(tThickness, vUv).r;
   float t = thick / uLength;
 
   vec3 v = normalize(-p);                  // to the eye
   float cosv = max(dot(n, v), 0.0);
-  float fresnel = 0.02 + 0.98 * pow(1.0 - cosv, 5.0); // Schlick, water's F0 = 0.02
+  // Schlick's Fresnel term with water's F0 = 0.02; held below 0.35 and faded where the water
+  // is thin: at a silhouette the normal, from a few noisy pixels, would flash white sky
+  float fresnel = min(0.02 + 0.98 * pow(1.0 - cosv, 5.0), 0.35) * smoothstep(0.0, 4.0 * uEdge, thick)
+    * (0.25 + 0.75 * inside);
   vec3 reflected = sky(normalize(mat3(uViewToWorld) * reflect(-v, n)));
   // what lies behind, seen through the water: shifted along the normal, absorbed on the way
   vec2 shift = n.xy * uRefract * min(t, 0.3);
@@ -182,7 +194,7 @@ void main() {
   vec3 body = uWater * lit * (1.0 - transmit); // light scattered out of the water's body
   vec3 refracted = behind * transmit + body;
   vec3 h = normalize(uLightDir + v);
-  float spec = pow(max(dot(n, h), 0.0), 180.0) * 1.6;
+  float spec = inside * smoothstep(0.0, 4.0 * uEdge, thick) * pow(max(dot(n, h), 0.0), 80.0) * 0.9;
   vec3 colour = mix(refracted, reflected, fresnel) + spec;
   // thin water (the silhouette, spray) fades into the scene
   float alpha = smoothstep(0.0, uEdge, thick);
@@ -268,9 +280,10 @@ export class SurfacePipeline {
     this.renderer = renderer;
     this.type = type;
     this.scale = scale;
-    this.iterations = 2;      // of the separable filter (0: the depth as drawn)
-    this.filterRadius = 2.2;  // the filter's half-width, in sphere radii
+    this.iterations = 3;      // of the separable filter (0: the depth as drawn)
+    this.filterRadius = 3.5;  // the filter's half-width, in sphere radii
     this.filterRange = 1.5;   // the narrow range, in sphere radii
+    this.filterSlope = 2.0;   // and its growth with distance (a surface at 63 degrees)
     this.sphereRadius = 0.01; // m; set by FluidView from the spacing
     this.length = 1;          // the scene's length scale, m
     this.show = 0;            // debug picture: 0 shaded, 1 normals, 2 depth, 3 thickness
@@ -332,6 +345,7 @@ export class SurfacePipeline {
         uPxPerM: { value: 1 },
         uMaxPx: { value: 24 },
         uRange: { value: 0.01 },
+        uSlope: { value: 2.0 },
       },
       depthTest: false,
       depthWrite: false,
@@ -360,7 +374,7 @@ export class SurfacePipeline {
         uLength: { value: 1 },
         uEdge: { value: 0.01 },
         uAbsorb: { value: new THREE.Vector3(9.0, 3.2, 1.6) },
-        uWater: { value: new THREE.Vector3(0.03, 0.16, 0.26) },
+        uWater: { value: new THREE.Vector3(0.05, 0.26, 0.45) },
         uRefract: { value: 0.25 },
         uShow: { value: 0 },
       },
@@ -512,6 +526,7 @@ export class SurfacePipeline {
     const su = this.smooth.material.uniforms;
     su.uWorldRadius.value = this.filterRadius * r;
     su.uRange.value = this.filterRange * r;
+    su.uSlope.value = this.filterSlope;
     su.uPxPerM.value = camera.projectionMatrix.elements[5] * this.lowHeight / 2;
     su.uMaxPx.value = Math.max(4, 40 * this.scale);
     for (let i = 0; i < this.iterations; i++) {
@@ -544,7 +559,7 @@ export class SurfacePipeline {
     cu.uViewToWorld.value.copy(camera.matrixWorld);
     cu.uLightDir.value.copy(light);
     cu.uLength.value = this.length;
-    cu.uEdge.value = 0.8 * r;
+    cu.uEdge.value = 2.5 * r; // one sphere alone (a chord of 2 r at most) stays see-through
     cu.uShow.value = this.show;
     const scissor = renderer.getScissorTest();
     const pixelRatio = previousTarget ? 1 : renderer.getPixelRatio();
