@@ -84,6 +84,9 @@ def render_cli(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int
 
 
 def options(**kw) -> render.RenderOptions:
+    """Small pictures; the particles' look unless asked (the camera and colour checks read
+    the colour map where each particle projects)."""
+    kw.setdefault("look", "particles")
     return render.RenderOptions(width=SIZE[0], height=SIZE[1], **kw)
 
 
@@ -279,6 +282,50 @@ def test_obstacles_are_drawn_where_they_are(obstacle_run: Path, stills, tmp_path
 # --- the movie ------------------------------------------------------------------------------------
 
 
+def water_pixels(img: np.ndarray) -> np.ndarray:
+    """The surface look's water: blue-green, brighter than the background (surface.js)."""
+    r, g, b = img[..., 0], img[..., 1], img[..., 2]
+    return (b > r + 15) & (g > r + 10) & (img.sum(axis=-1) > BACKGROUND.sum() + 40)
+
+
+def test_surface_look_writes_stills_and_an_mp4(
+    run_dir: Path, stills, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``--look surface`` (the default): water where the particles project, not beads; the
+    stills and the movie's frames are the same pictures."""
+    size = ["--width", str(SIZE[0]), "--height", str(SIZE[1])]
+    out = tmp_path / "stills"
+    code, err = render_cli([str(run_dir), "--out", str(out), "--frames", "0:13:12", *size], capsys)
+    assert code == 0, err
+    assert json.loads((out / "render.json").read_text())["look"] == "surface"
+    run = render.load_run(run_dir)
+    camera = stills[1]["camera"]
+    for index in (0, 12):
+        img = read_png(out / f"frame_{index:06d}.png")
+        beads = read_png(stills[0] / f"frame_{index:06d}.png")
+        centres, _ = project(read_frame(run.frames[index][1]).x, camera, SIZE)
+        ix, iy = np.clip(centres.round().astype(int), 0, np.array(SIZE) - 1).T
+        water = water_pixels(img)
+        assert water[iy, ix].mean() > 0.8, "no water where the particles are"
+        # away from the fluid the picture is the particles' picture (the same scene)
+        far = ~water & ~fluid_coloured(beads)
+        assert np.abs(img[far] - beads[far]).mean() < 2.0
+        assert np.abs(img - beads).mean() > 1.0, "the surface looks like the beads"
+    movie = tmp_path / "surface.mp4"
+    code, err = render_cli(
+        [str(run_dir), "--out", str(movie), "--frames", "0:13:12", "--look", "surface", *size],
+        capsys,
+    )
+    assert code == 0, err
+    reader = iio2.get_reader(movie, format="FFMPEG")
+    meta = reader.get_meta_data()
+    frames = [np.asarray(f)[..., :3].astype(int) for f in reader]
+    reader.close()
+    assert tuple(meta["size"]) == SIZE and len(frames) == 2
+    for frame, index in zip(frames, (0, 12), strict=True):
+        assert np.abs(frame - read_png(out / f"frame_{index:06d}.png")).mean() < 4.0
+
+
 def test_mp4_has_the_frames_size_and_codec(
     run_dir: Path, stills, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -296,6 +343,8 @@ def test_mp4_has_the_frames_size_and_codec(
             str(SIZE[1]),
             "--fps",
             "12",
+            "--look",
+            "particles",
         ],
         capsys,
     )
@@ -357,11 +406,13 @@ def test_a_rerun_skips_finished_stills_and_changed_options_draw_again(
 ) -> None:
     out = tmp_path / "stills"
     base = [str(run_dir), "--out", str(out), "--width", "64", "--height", "48"]
+    base += ["--look", "particles"]  # (the colour mode changes the particles' picture)
     assert render_cli([*base, "--frames", "0:2"], capsys)[0] == 0
     first = mtimes(out)
     assert list(first) == ["frame_000000.png", "frame_000001.png"]
     record = json.loads((out / "render.json").read_text())
     assert record["width"] == 64 and record["color_by"] == "speed"
+    assert record["look"] == "particles"
 
     code, err = render_cli([*base, "--frames", "0:2"], capsys)  # nothing to do
     assert code == 0 and mtimes(out) == first
@@ -432,6 +483,7 @@ def test_a_killed_render_leaves_whole_pngs_and_the_rerun_finishes(
         (["--frames", "0:10:0"], "--frames"),
         (["--frames", "x"], "--frames"),
         (["--color-by", "temperature"], "--color-by"),
+        (["--look", "beads"], "--look"),
         (["--color-range", "1,1"], "--color-range"),
         (["--width", "8"], "--width"),
         (["--width", "abc"], "--width"),

@@ -1,13 +1,14 @@
 """``hybridfluid render``: a run folder's frames as PNG stills or an MP4, with the viewer's look.
 
 There is no second renderer: the frames are drawn by the live viewer's own ``FluidView``
-(``viewer/static/render.js``: the sphere impostors, colour maps, background, tank outline
-with its periodic faces dashed, the scene's obstacles, floor) in headless Chromium, driven
-by Playwright. ``viewer/static/render.html`` and ``still.js`` are that page without the
-server; its files are handed to the browser by a Playwright route from the static folder
-(no port is opened). For every frame, Python reads the ``.npz``, computes the colour values,
-hands them to the page (base64 float32), waits for the page to draw and composite, and takes
-a screenshot of the viewport.
+(``viewer/static/render.js``: the water surface of ``surface.js`` or the sphere impostors
+with their colour maps, background, tank outline with its periodic faces dashed, the scene's
+obstacles, floor) in headless Chromium, driven by Playwright. ``--look`` picks the look
+(:data:`LOOKS`; the surface by default, :data:`DEFAULT_LOOK`). ``viewer/static/render.html``
+and ``still.js`` are that page without the server; its files are handed to the browser by a
+Playwright route from the static folder (no port is opened). For every frame, Python reads
+the ``.npz``, computes the colour values, hands them to the page (base64 float32), waits
+for the page to draw and composite, and takes a screenshot of the viewport.
 
 Colours: the viewer scales each frame's colour field over its own 1st..99th percentile; a
 movie would flicker with that, so here one range serves every frame, the same percentiles
@@ -34,7 +35,9 @@ from .offline import render
 from .options import (
     COLOR_MODES,
     DEFAULT_HEIGHT,
+    DEFAULT_LOOK,
     DEFAULT_WIDTH,
+    LOOKS,
     Camera,
     RenderError,
     RenderOptions,
@@ -50,7 +53,9 @@ __all__ = [
     "CHROMIUM_ARGS",
     "COLOR_MODES",
     "DEFAULT_HEIGHT",
+    "DEFAULT_LOOK",
     "DEFAULT_WIDTH",
+    "LOOKS",
     "OPTIONS_NAME",
     "RANGE_SAMPLE_FRAMES",
     "Camera",

@@ -11,7 +11,9 @@ from .options import (
     COLOR_MODES,
     DEFAULT_COLOR,
     DEFAULT_HEIGHT,
+    DEFAULT_LOOK,
     DEFAULT_WIDTH,
+    LOOKS,
     PROG,
     Camera,
     RenderError,
@@ -34,12 +36,20 @@ camera:
   ready to edit: --camera-eye X,Y,Z --camera-target X,Y,Z --fov DEG (metres, y up; any one
   alone keeps the others' defaults).
 
-colours:
+look:
+  --look surface (the default) draws a water surface: the particles' depth smoothed into one
+  sheet, shaded with reflection of a sky, refraction of what lies behind and absorption by its
+  thickness (the live viewer's surface look; colour by thickness, --color-by is not used).
+  --look particles draws every particle as a bead coloured by --color-by. The surface costs
+  about 3x the particles' drawing time in software WebGL (SwiftShader).
+
+colours (--look particles):
   One range for every frame (the viewer's 1st..99th percentile, over the whole run), so a
   movie does not flicker; --color-range LO,HI sets it (m/s, kg/m^3 or Pa).
 
 examples:
   hybridfluid render runs/dam --out dam.mp4
+  hybridfluid render runs/dam --out beads.mp4 --look particles --color-by pressure
   hybridfluid render runs/dam --out stills --frames 0:100:10 --width 1920 --height 1080
   hybridfluid render runs/dam --out top.mp4 --camera-eye 0.8,3,0.9 --camera-target 0.8,0,0.2
 """
@@ -72,10 +82,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--fps", type=float, help="the movie's frame rate (default the run's, from manifest.json)"
     )
     parser.add_argument(
+        "--look",
+        default=DEFAULT_LOOK,
+        metavar="LOOK",
+        help=f"{' | '.join(LOOKS)} (default {DEFAULT_LOOK})",
+    )
+    parser.add_argument(
         "--color-by",
         default=DEFAULT_COLOR,
         metavar="MODE",
-        help=f"{' | '.join(COLOR_MODES)} (default {DEFAULT_COLOR}, as the viewer)",
+        help=f"{' | '.join(COLOR_MODES)} (default {DEFAULT_COLOR}, as the viewer; particles only)",
     )
     parser.add_argument("--color-range", metavar="LO,HI", help="values at the colour map's ends")
     parser.add_argument("--camera-eye", metavar="X,Y,Z", help="camera position, m")
@@ -97,6 +113,7 @@ def _options(args: argparse.Namespace) -> RenderOptions:
     return RenderOptions(
         width=args.width,
         height=args.height,
+        look=args.look,
         color_by=args.color_by,
         color_range=color_range,
         camera=Camera(eye=eye, target=target, fov=args.fov),

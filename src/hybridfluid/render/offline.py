@@ -20,6 +20,7 @@ from .options import (
     COLOR_MODES,
     DEFAULT_FPS,
     DEFAULT_OPTIONS,
+    LOOKS,
     MAX_SIZE,
     MIN_SIZE,
     PROG,
@@ -61,6 +62,8 @@ def render(
     movie = out.suffix.lower() == ".mp4"
     if not movie and out.suffix and not out.is_dir():
         raise RenderError(f"--out {str(out)!r}: expected a .mp4 file, or a folder for PNG stills")
+    if options.look not in LOOKS:
+        raise RenderError(f"--look {options.look!r}: expected one of {', '.join(LOOKS)}")
     if options.color_by not in COLOR_MODES:
         raise RenderError(
             f"--color-by {options.color_by!r}: expected one of {', '.join(COLOR_MODES)}"
@@ -117,7 +120,9 @@ def render(
 
     start = time.perf_counter()
     with StillRenderer(width=options.width, height=options.height) as page:
-        used = page.setup(run, color_by=options.color_by, camera=options.camera)
+        used = page.setup(run, color_by=options.color_by, camera=options.camera, look=options.look)
+        if used["look"] != options.look:
+            raise RuntimeError(f"the page draws {used['look']}, not {options.look}")
         summary["camera"] = {k: used[k] for k in ("eye", "target", "fov")}
         note(
             f"camera: --camera-eye {xyz(used['eye'])} --camera-target {xyz(used['target'])} "

@@ -19,6 +19,13 @@ PROG = "hybridfluid render"
 #: Colour modes, as the viewer's (``protocol.COLOUR_MODES``); the viewer starts with speed.
 COLOR_MODES = ("speed", "density", "pressure", "plain")
 DEFAULT_COLOR = "speed"  # app.js: state.colourBy = 'speed'
+#: The viewer's looks (``FluidView.looks``, render.js): a water surface (screen-space fluid
+#: rendering, surface.js) or the particles as beads coloured by ``color_by``.
+LOOKS = ("surface", "particles")
+#: A movie is drawn offline, so the surface is the default even on software WebGL, where the
+#: live viewer starts with particles: at 20k particles and 1280x720 a SwiftShader frame took
+#: about 3x the particles' time (benchmarks/bench_look.py).
+DEFAULT_LOOK = "surface"
 DEFAULT_WIDTH, DEFAULT_HEIGHT = 1280, 720
 MIN_SIZE, MAX_SIZE = 16, 8192  # px; Chromium's viewport and textures stay well within
 DEFAULT_FPS = 30.0  # a movie's rate when the run recorded none (hybridfluid run --fps 0)
@@ -50,7 +57,9 @@ class RenderOptions:
 
     Attributes:
         width, height: picture size, px.
-        color_by: colour mode, one of :data:`COLOR_MODES`.
+        look: one of :data:`LOOKS`; the surface is coloured by the water's thickness, not by
+            ``color_by``.
+        color_by: colour mode, one of :data:`COLOR_MODES` (the particles' look).
         color_range: the values mapped to the colour map's ends (the field's unit: m/s,
             kg/m^3, Pa); None: from the run (see the module docstring).
         camera: the camera as requested.
@@ -58,13 +67,15 @@ class RenderOptions:
 
     width: int = DEFAULT_WIDTH
     height: int = DEFAULT_HEIGHT
+    look: str = DEFAULT_LOOK
     color_by: str = DEFAULT_COLOR
     color_range: tuple[float, float] | None = None
     camera: Camera = Camera()
 
 
 DEFAULT_OPTIONS = RenderOptions()
-"""The viewer's look at 1280x720: what :func:`~hybridfluid.render.render` draws unasked."""
+"""The viewer's framing, the water surface, at 1280x720: what
+:func:`~hybridfluid.render.render` draws unasked."""
 
 
 def parse_frames(text: str | None, count: int) -> range:

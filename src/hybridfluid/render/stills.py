@@ -17,7 +17,7 @@ from .run_folder import RunInfo
 
 #: The options record beside the stills; its ``version`` changes when the picture would.
 OPTIONS_NAME = "render.json"
-OPTIONS_VERSION = 1
+OPTIONS_VERSION = 2  # 2: the look (the surface by default)
 _PNG_RE = re.compile(r"^frame_(\d{6,})\.png$")
 
 
@@ -27,6 +27,7 @@ def stills_record(options: RenderOptions, run: RunInfo, value_range: tuple[float
         "version": OPTIONS_VERSION,
         "width": options.width,
         "height": options.height,
+        "look": options.look,
         "color_by": options.color_by,
         "color_range": list(value_range),
         "camera": asdict(options.camera),
