@@ -757,3 +757,51 @@ def test_port_is_free_after_the_server_closes(browser: Browser, warm_kernels: No
         if page is not None:
             page.context.close()
         v.stop()
+
+
+# --- real time on the user's machine (issue 15) -------------------------------------------------
+
+
+def test_the_status_says_real_time_and_the_fit_box_fits_the_count(
+    page: Page, viewer: ServerThread, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The status line says the real-time factor plainly ('0.4× real time'); the fit box
+    shows the count and the factor beside it, and its button measures, rebuilds the scene
+    with the count it picked, and says what it measured; the page then shows that count."""
+    from hybridfluid.viewer import runner as runner_module
+
+    monkeypatch.setattr(runner_module, "FIT_MEASURE_S", 0.6)
+    monkeypatch.setattr(runner_module, "FIT_SETTLE_S", 0.1)
+    page.wait_for_function(
+        "/\\d× real time/.test(document.getElementById('stats').textContent)", timeout=WAIT_MS
+    )
+    n = viewer.runner.sim.n
+    assert state(page)["fitBox"].startswith(f"{n:,} particles")
+    page.wait_for_function("/× real time/.test(hf.state().fitBox)", timeout=WAIT_MS)
+    page.locator("#fit-button").click()
+    page.wait_for_function(
+        "hf.state().fit && ['done', 'stopped'].includes(hf.state().fit.phase)", timeout=WAIT_MS
+    )
+    fit = state(page)["fit"]
+    assert fit["phase"] == "done", fit
+    assert fit["n_from"] == n and fit["n_to"] == viewer.runner.sim.n
+    assert len(fit["history"]) >= 1 and fit["history"][0][0] == n
+    page.wait_for_function(f"hf.state().n === {fit['n_to']}", timeout=WAIT_MS)
+    st = state(page)
+    assert f"{fit['n_to']:,}" in st["fitNote"]
+    assert st["fitBox"].startswith(f"{fit['n_to']:,} particles")
+
+
+def test_space_after_step_starts_the_simulation(page: Page, viewer: ServerThread) -> None:
+    """Space right after a click on Step (running) starts the simulation: the page knew
+    it was paused only from the next status, up to 250 ms later, so the Space sent a
+    pause, and it stepped once; the focused Step button must not take the Space either."""
+    runner = viewer.runner
+    wait_until(lambda: runner.running, "the simulation to run")
+    page.wait_for_function("hf.state().running", timeout=WAIT_MS)
+    button(page, "Step").click()
+    page.keyboard.press("Space")
+    wait_until(lambda: runner.running, "Space to start the simulation")
+    page.wait_for_timeout(800)
+    assert runner.running
+    page.wait_for_function("hf.state().running", timeout=WAIT_MS)

@@ -140,3 +140,65 @@ def test_fit_on_the_real_machine_lands_at_real_time_or_says_so() -> None:
         assert result["n_to"] < result["n_from"]
     assert result["ok"] == (last_rtf >= 1)
     assert f"{result['n_to']:,}" in result["message"]
+
+
+def test_compile_progress_names_each_kernel_as_numba_compiles_it() -> None:
+    """A real Numba compile (a fresh kernel, so no cache) in a watched thread is reported
+    by name with its time, in order, while one in another thread or one of Numba's own
+    helpers is not."""
+    import threading
+
+    import numba
+
+    from hybridfluid.viewer.warmup import CompileProgress
+
+    def probe_kernel(a):  # a kernel of "the project": named after its module
+        s = 0.0
+        for x in a:
+            s += x * x
+        return s
+
+    probe_kernel.__module__ = "hybridfluid.tests_probe"
+    kernel = numba.njit(cache=False)(probe_kernel)
+    seen: list[tuple[str, str]] = []
+    progress = CompileProgress(lambda kind, name, seconds: seen.append((kind, name)))
+    progress.watch()
+    progress.install()
+    try:
+        import numpy as np
+
+        other = threading.Thread(target=lambda: kernel(np.ones(3, dtype=np.int32)))
+        other.start()
+        other.join()  # another thread's compile: not counted
+        assert progress.snapshot()["kernels"] == 0
+        assert kernel(np.ones(4)) == 4.0
+    finally:
+        progress.uninstall()
+    assert seen == [("start", "probe_kernel"), ("done", "probe_kernel")]
+    snap = progress.snapshot()
+    assert snap["kernels"] == 1 and snap["recent"] == ["probe_kernel"] and not snap["active"]
+    assert progress.done[0][1] > 0
+
+
+def test_the_runner_warms_up_before_its_first_step_and_says_when_ready() -> None:
+    """The runner's warm-up runs before the first step and ends with a 'ready' compile
+    event naming what it compiled (nothing on a warm cache), and the start resolves at
+    once (the server prints the URL meanwhile)."""
+    import asyncio
+    import json
+
+    events: list[dict] = []
+    loop = asyncio.new_event_loop()
+    runner = SimRunner("dam_break", overrides={"particles": PARTICLES})
+    runner.attach(loop, on_event=lambda text: events.append(json.loads(text)))
+    try:
+        runner.start().result(120)
+        _wait(lambda: runner.sim.steps > 0, "the first batch")
+        loop.run_until_complete(asyncio.sleep(0.05))
+        status = runner.stats()
+    finally:
+        runner.stop()
+        loop.close()
+    ready = [e for e in events if e["type"] == "compile" and e["phase"] == "ready"]
+    assert len(ready) == 1 and isinstance(ready[0]["done"], list)
+    assert status["compile"]["warming"] is False and status["compile"]["active"] is False

@@ -114,10 +114,23 @@ const panel = new Panel({
     );
     if (id != null) sceneRequests.add(id);
   },
-  control: (action) => send({ type: 'control', action }),
+  control: (action) => control(action),
   record: (action) => send({ type: 'record', action }, { withId: true }),
   particleSize: (f) => view?.setParticleSize(f),
 });
+
+/** A run control; what it leaves running or paused is known at once (the 4 Hz status
+ * says it up to 250 ms later: a Space right after Step read 'running' and paused). */
+function control(action) {
+  if (!conn.connected) return; // dropped: nothing changes
+  send({ type: 'control', action });
+  if (action === 'start' || action === 'pause' || action === 'step') {
+    state.running = action === 'start';
+    statusHeld = performance.now() + 600; // a status sent before the command is older
+    panel.setRunning(state.running);
+  }
+}
+let statusHeld = 0;
 
 const pointer = view && new PointerForcing(view, {
   before: () => flushFrame(),
@@ -211,7 +224,7 @@ function onEvent(msg) {
       break;
     case 'status':
       state.status = msg;
-      if (msg.running !== undefined) {
+      if (msg.running !== undefined && performance.now() > statusHeld) {
         state.running = !!msg.running;
         panel.setRunning(state.running);
       }
@@ -387,7 +400,7 @@ $('fit-note-close').addEventListener('click', () => {
   hideFitNote();
 });
 
-const BUSY_NOTE_S = 2;
+const BUSY_NOTE_S = 2; // a batch running this long gets a note in the stats line
 
 // the kernels compiled so far (names, in order), from the server's 'compile' events
 const compiled = [];
@@ -403,7 +416,7 @@ function compileText(c) {
   const total = c.elapsed_s ? ` · ${Math.round(c.elapsed_s)} s in all` : '';
   return 'Compiling the simulation kernels (the first run only: Numba caches them) — '
     + `${count} done${count ? `: ${more}${shown}` : ''}${now}${total}`;
-} // a batch running this long gets a note in the stats line
+}
 
 function updateStats() {
   const s = state.status || {};
@@ -482,7 +495,7 @@ requestAnimationFrame(loop);
 // --- blow-up banner, keys --------------------------------------------------------------------
 
 $('blowup-reset').addEventListener('click', () => {
-  send({ type: 'control', action: 'reset' });
+  control('reset');
   hideBlowup();
 });
 $('blowup-close').addEventListener('click', () => { $('blowup').hidden = true; });
@@ -492,7 +505,11 @@ window.addEventListener('keydown', (e) => {
   if (t instanceof HTMLInputElement || t instanceof HTMLSelectElement || t instanceof HTMLTextAreaElement) return;
   if (e.code === 'Space') {
     e.preventDefault();
-    send({ type: 'control', action: state.running ? 'pause' : 'start' });
+    // a focused button (Step, just clicked) would also take the Space as its own click on
+    // keyup, after this start: Step pauses again, and Space seemed to step once
+    if (t instanceof HTMLButtonElement) t.blur();
+    if (e.repeat) return;
+    control(state.running ? 'pause' : 'start');
   }
 });
 
