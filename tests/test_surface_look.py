@@ -1,0 +1,254 @@
+"""The viewer's water-surface look (static/surface.js, FluidView's looks in static/render.js) in
+a real browser: headless Chromium (Debian's, software WebGL) on the real page, against the real
+server running a small dam break (about 3000 particles).
+
+The page's view is reached through its module (``import('/static/render.js')``:
+``FluidView.current``); the surface's targets are read back with ``view.readSurface`` (the
+spheres' depth as drawn, and after the narrow-range filter).
+
+Without Chromium (or Playwright) the tests are skipped, unless the environment variable CI is
+set: then they fail and say so.
+"""
+
+from __future__ import annotations
+
+import base64
+import shutil
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hybridfluid.viewer.server import ServerThread
+from test_viewer_browser import (
+    BACKGROUND,
+    CHROMIUM_ARGS,
+    SCENE,
+    WAIT_MS,
+    WAIT_S,
+    _unavailable,
+    open_page,
+    start_server,
+    url_of,
+    wait_until,
+)
+
+try:
+    from playwright.sync_api import Browser, Page, sync_playwright
+except ImportError:  # pragma: no cover - handled by the browser fixture
+    sync_playwright = None  # type: ignore[assignment]
+
+VIEW = "(await import('/static/render.js')).FluidView.current"
+
+
+@pytest.fixture(scope="module")
+def viewer(warm_kernels: None, tmp_path_factory) -> Iterator[ServerThread]:
+    v = start_server(record_dir=tmp_path_factory.mktemp("sessions"))
+    try:
+        yield v
+    finally:
+        v.stop()
+
+
+@pytest.fixture(scope="module")
+def browser() -> Iterator[Browser]:
+    if sync_playwright is None:
+        _unavailable("Playwright is not installed")
+    executable = shutil.which("chromium") or "/usr/bin/chromium"
+    if not Path(executable).exists():
+        _unavailable(f"no Chromium at {executable}")
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=executable, headless=True, args=CHROMIUM_ARGS)
+        try:
+            yield b
+        finally:
+            b.close()
+
+
+def paused_page(viewer: ServerThread, browser: Browser, query: str = "") -> Page:
+    """The page on the scene a moment after its start (the column falling), paused, with the
+    frame drawn; console errors and uncaught exceptions in ``page.hf_errors``."""
+    runner = viewer.runner
+    runner.load_scene(SCENE).result(WAIT_S)
+    runner.start().result(WAIT_S)
+    page = open_page(browser, url_of(viewer))
+    if query:  # (the login's redirect keeps no other query parameters: the page again)
+        page.goto(f"{viewer.base}/?{query}")
+        page.wait_for_function(
+            "window.hf && hf.state().connected && hf.state().frames > 0", timeout=WAIT_MS
+        )
+    page.wait_for_function("hf.state().time > 0.15", timeout=WAIT_MS)
+    runner.pause().result(WAIT_S)
+    page.wait_for_function("!hf.state().running", timeout=WAIT_MS)
+    seq = runner.latest()[0]
+    page.wait_for_function(f"hf.state().lastSeq >= {seq}", timeout=WAIT_MS)
+    return page
+
+
+def view(page: Page, expression: str):
+    """Evaluate ``expression`` with ``view`` bound to the page's FluidView."""
+    return page.evaluate(f"async () => {{ const view = {VIEW}; return {expression}; }}")
+
+
+def picture(page: Page) -> np.ndarray:
+    """The page's pixels (H, W, 3) as drawn now (a forced draw, then a screenshot decoded by
+    the browser: no imaging library)."""
+    view(page, "view.tick(true)")
+    # the panel, status line and legend change on their own (the frame rate): hidden
+    page.add_style_tag(content="body > *:not(#stage) { visibility: hidden !important; }")
+    png = page.screenshot()
+    w, h, data = page.evaluate(
+        """async (b64) => {
+            const img = new Image();
+            img.src = 'data:image/png;base64,' + b64;
+            await img.decode();
+            const c = document.createElement('canvas');
+            c.width = img.width;
+            c.height = img.height;
+            const g = c.getContext('2d');
+            g.drawImage(img, 0, 0);
+            const d = g.getImageData(0, 0, c.width, c.height).data;
+            let s = '';
+            for (let i = 0; i < d.length; i += 8192) {
+                s += String.fromCharCode.apply(null, d.subarray(i, i + 8192));
+            }
+            return [c.width, c.height, btoa(s)];
+        }""",
+        base64.b64encode(png).decode("ascii"),
+    )
+    return np.frombuffer(base64.b64decode(data), np.uint8).reshape(h, w, 4)[..., :3].astype(int)
+
+
+def errors(page: Page) -> list[str]:
+    return list(page.hf_errors)  # type: ignore[attr-defined]
+
+
+def roughness(depth: np.ndarray, ring: int = 3) -> float:
+    """Mean |Laplacian| of the depth over pixels whose whole (2 ring + 1)^2 neighbourhood is
+    water: the bumps of the surface, away from its silhouettes."""
+    water = depth > 0
+    inner = water.copy()
+    for dy in range(-ring, ring + 1):
+        for dx in range(-ring, ring + 1):
+            inner &= np.roll(np.roll(water, dy, 0), dx, 1)
+    lap = (
+        np.roll(depth, 1, 0) + np.roll(depth, -1, 0) + np.roll(depth, 1, 1) + np.roll(depth, -1, 1)
+    ) - 4 * depth
+    assert inner.sum() > 500, f"only {inner.sum()} pixels well inside the water"
+    return float(np.abs(lap[inner]).mean())
+
+
+def targets(page: Page) -> tuple[np.ndarray, np.ndarray]:
+    """The spheres' depth as drawn and after the filter, of one draw (m; 0: no water)."""
+    raw, smoothed = view(
+        page, "(view.tick(true), [view.readSurface('depth'), view.readSurface('smoothed')])"
+    )
+    shape = (raw["height"], raw["width"])
+    return np.array(raw["data"]).reshape(shape), np.array(smoothed["data"]).reshape(shape)
+
+
+def test_surface_look_draws_water_without_errors(viewer: ServerThread, browser: Browser) -> None:
+    page = paused_page(viewer, browser, "look=surface")
+    try:
+        look = view(page, "({look: view.look, looks: view.looks, reason: view.lookReason})")
+        assert look["look"] == "surface" and look["looks"] == ["surface", "particles"]
+        assert "?look=surface" in look["reason"]
+        img = picture(page)
+        background = (img == BACKGROUND).all(axis=-1)
+        # the water: where the particles are, not the background, and blue-green
+        c = page.evaluate("(() => { const c = hf.centroid(); return hf.toScreen(...c); })()")
+        x, y = round(c["x"]), round(c["y"])
+        patch = img[y - 3 : y + 4, x - 3 : x + 4].reshape(-1, 3)
+        assert not background[y - 3 : y + 4, x - 3 : x + 4].any()
+        r, g, b = patch.mean(axis=0)
+        assert b > r + 20 and g > r + 10, f"not water-coloured at the centroid: {r, g, b}"
+        assert 0.02 < (~background).mean() < 0.6
+        assert not errors(page), errors(page)
+    finally:
+        page.context.close()
+
+
+def test_software_webgl_starts_with_particles_and_says_why(
+    viewer: ServerThread, browser: Browser
+) -> None:
+    page = paused_page(viewer, browser, "look=nonsense")
+    try:
+        look = view(page, "({look: view.look, reason: view.lookReason})")
+        assert look["look"] == "particles"
+        assert look["reason"].startswith("particles: WebGL runs in software here")
+        assert "SwiftShader" in look["reason"]
+        # an unknown ?look= is named in a warning, not an error
+        assert not errors(page), errors(page)
+    finally:
+        page.context.close()
+
+
+def test_the_filter_smooths_the_depth(viewer: ServerThread, browser: Browser) -> None:
+    """Inside the water, the filtered depth is much less bumpy than the spheres' depth; with
+    the filter's iterations at 0 the two are the same (so the measure sees a no-op)."""
+    page = paused_page(viewer, browser, "look=surface")
+    try:
+        raw, smoothed = targets(page)
+        # the silhouette is kept: water stays water and background stays background
+        assert ((raw > 0) == (smoothed > 0)).all()
+        before, after = roughness(raw), roughness(smoothed)
+        assert after < 0.35 * before, (before, after)
+        # the depth stays where the water is: within a sphere radius (the median: at the
+        # silhouettes, where only the inner side is averaged, it moves more)
+        inside = raw > 0
+        radius = view(page, "view.surface.sphereRadius")
+        assert np.median(np.abs(smoothed[inside] - raw[inside])) < radius
+        view(page, "view.surface.iterations = 0")
+        raw0, same = targets(page)
+        assert roughness(same) == pytest.approx(roughness(raw0))
+        assert not errors(page), errors(page)
+    finally:
+        page.context.close()
+
+
+def test_toggling_the_look_both_ways(viewer: ServerThread, browser: Browser) -> None:
+    page = paused_page(viewer, browser)
+    try:
+        assert view(page, "view.look") == "particles"
+        beads = picture(page)
+        assert view(page, "view.setLook('surface')") is True
+        water = picture(page)
+        reason = view(page, "view.lookReason")
+        assert reason.startswith("surface: chosen") and "software" in reason
+        assert view(page, "view.setLook('bubbles')") is False  # unknown: nothing changes
+        assert view(page, "view.look") == "surface"
+        assert view(page, "view.setLook('particles')") is True
+        again = picture(page)
+        changed = np.abs(beads - water).sum(axis=-1) > 30
+        assert changed.mean() > 0.01, "the surface looks like the particles"
+        # back to the particles: the same picture as before
+        assert np.abs(again - beads).sum(axis=-1).max() <= 3
+        # the box, floor and background are the same in both looks
+        far = ~changed
+        assert np.abs(water[far] - beads[far]).mean() < 1.0
+        assert not errors(page), errors(page)
+    finally:
+        page.context.close()
+
+
+def test_the_marker_and_hit_test_work_in_the_surface_look(
+    viewer: ServerThread, browser: Browser
+) -> None:
+    """Hovering over the water shows the pointer's orange marker on the water."""
+    page = paused_page(viewer, browser, "look=surface")
+    try:
+        c = page.evaluate("(() => { const c = hf.centroid(); return hf.toScreen(...c); })()")
+        before = picture(page)
+        assert page.evaluate(f"hf.hitAt({c['x']}, {c['y']})") is not None
+        page.mouse.move(c["x"] - 5, c["y"])
+        page.mouse.move(c["x"], c["y"])
+        wait_until(lambda: view(page, "view.marker.visible"), "the marker to show")
+        after = picture(page)
+        x, y = round(c["x"]), round(c["y"])
+        r, g, b = after[y - 2 : y + 3, x - 2 : x + 3].reshape(-1, 3).mean(axis=0)
+        assert r > 200 and r > b + 80, f"no orange marker at the pointer: {r, g, b}"
+        assert np.abs(after - before).sum(axis=-1).max() > 100
+        assert not errors(page), errors(page)
+    finally:
+        page.context.close()
