@@ -66,6 +66,17 @@ def browser() -> Iterator[Browser]:
             b.close()
 
 
+@pytest.fixture(scope="module")
+def page(viewer: ServerThread, browser: Browser) -> Iterator[Page]:
+    """One page for the module, opened with ``?look=surface`` (each test leaves it in the
+    surface look, the marker hidden)."""
+    p = paused_page(viewer, browser, "look=surface")
+    try:
+        yield p
+    finally:
+        p.context.close()
+
+
 def paused_page(viewer: ServerThread, browser: Browser, query: str = "") -> Page:
     """The page on the scene a moment after its start (the column falling), paused, with the
     frame drawn; console errors and uncaught exceptions in ``page.hf_errors``."""
@@ -141,39 +152,48 @@ def roughness(depth: np.ndarray, ring: int = 3) -> float:
 
 def targets(page: Page) -> tuple[np.ndarray, np.ndarray]:
     """The spheres' depth as drawn and after the filter, of one draw (m; 0: no water)."""
-    raw, smoothed = view(
-        page, "(view.tick(true), [view.readSurface('depth'), view.readSurface('smoothed')])"
+    read = view(
+        page,
+        """(view.tick(true), ['depth', 'smoothed'].map((name) => {
+            const { width, height, data } = view.readSurface(name);
+            const bytes = new Uint8Array(data.buffer);
+            let s = '';
+            for (let i = 0; i < bytes.length; i += 8192) {
+                s += String.fromCharCode.apply(null, bytes.subarray(i, i + 8192));
+            }
+            return [width, height, btoa(s)];
+        }))""",
     )
-    shape = (raw["height"], raw["width"])
-    return np.array(raw["data"]).reshape(shape), np.array(smoothed["data"]).reshape(shape)
+    return tuple(  # type: ignore[return-value]
+        np.frombuffer(base64.b64decode(b64), "<f4").reshape(h, w).astype(float)
+        for w, h, b64 in read
+    )
 
 
-def test_surface_look_draws_water_without_errors(viewer: ServerThread, browser: Browser) -> None:
-    page = paused_page(viewer, browser, "look=surface")
-    try:
-        look = view(page, "({look: view.look, looks: view.looks, reason: view.lookReason})")
-        assert look["look"] == "surface" and look["looks"] == ["surface", "particles"]
-        assert "?look=surface" in look["reason"]
-        img = picture(page)
-        background = (img == BACKGROUND).all(axis=-1)
-        # the water: where the particles are, not the background, and blue-green
-        c = page.evaluate("(() => { const c = hf.centroid(); return hf.toScreen(...c); })()")
-        x, y = round(c["x"]), round(c["y"])
-        patch = img[y - 3 : y + 4, x - 3 : x + 4].reshape(-1, 3)
-        assert not background[y - 3 : y + 4, x - 3 : x + 4].any()
-        r, g, b = patch.mean(axis=0)
-        assert b > r + 20 and g > r + 10, f"not water-coloured at the centroid: {r, g, b}"
-        assert 0.02 < (~background).mean() < 0.6
-        assert not errors(page), errors(page)
-    finally:
-        page.context.close()
+def test_surface_look_draws_water_without_errors(page: Page) -> None:
+    look = view(page, "({look: view.look, looks: view.looks, reason: view.lookReason})")
+    assert look["look"] == "surface" and look["looks"] == ["surface", "particles"]
+    assert "?look=surface" in look["reason"]
+    img = picture(page)
+    background = (img == BACKGROUND).all(axis=-1)
+    # the water: where the particles are, not the background, and blue-green
+    c = page.evaluate("(() => { const c = hf.centroid(); return hf.toScreen(...c); })()")
+    x, y = round(c["x"]), round(c["y"])
+    patch = img[y - 3 : y + 4, x - 3 : x + 4].reshape(-1, 3)
+    assert not background[y - 3 : y + 4, x - 3 : x + 4].any()
+    r, g, b = patch.mean(axis=0)
+    assert b > r + 20 and g > r + 10, f"not water-coloured at the centroid: {r, g, b}"
+    assert 0.02 < (~background).mean() < 0.6
+    assert not errors(page), errors(page)
 
 
 def test_software_webgl_starts_with_particles_and_says_why(
     viewer: ServerThread, browser: Browser
 ) -> None:
-    page = paused_page(viewer, browser, "look=nonsense")
+    page = open_page(browser, url_of(viewer))
     try:
+        page.goto(f"{viewer.base}/?look=nonsense")
+        page.wait_for_function("window.hf && hf.state().frames > 0", timeout=WAIT_MS)
         look = view(page, "({look: view.look, reason: view.lookReason})")
         assert look["look"] == "particles"
         assert look["reason"].startswith("particles: WebGL runs in software here")
@@ -184,10 +204,10 @@ def test_software_webgl_starts_with_particles_and_says_why(
         page.context.close()
 
 
-def test_the_filter_smooths_the_depth(viewer: ServerThread, browser: Browser) -> None:
+def test_the_filter_smooths_the_depth(page: Page) -> None:
     """Inside the water, the filtered depth is much less bumpy than the spheres' depth; with
     the filter's iterations at 0 the two are the same (so the measure sees a no-op)."""
-    page = paused_page(viewer, browser, "look=surface")
+    iterations = view(page, "view.surface.iterations")
     try:
         raw, smoothed = targets(page)
         # the silhouette is kept: water stays water and background stays background
@@ -204,39 +224,35 @@ def test_the_filter_smooths_the_depth(viewer: ServerThread, browser: Browser) ->
         assert roughness(same) == pytest.approx(roughness(raw0))
         assert not errors(page), errors(page)
     finally:
-        page.context.close()
+        view(page, f"view.surface.iterations = {iterations}")
 
 
-def test_toggling_the_look_both_ways(viewer: ServerThread, browser: Browser) -> None:
-    page = paused_page(viewer, browser)
+def test_toggling_the_look_both_ways(page: Page) -> None:
     try:
-        assert view(page, "view.look") == "particles"
-        beads = picture(page)
-        assert view(page, "view.setLook('surface')") is True
-        water = picture(page)
-        reason = view(page, "view.lookReason")
-        assert reason.startswith("surface: chosen") and "software" in reason
-        assert view(page, "view.setLook('bubbles')") is False  # unknown: nothing changes
         assert view(page, "view.look") == "surface"
+        water = picture(page)
         assert view(page, "view.setLook('particles')") is True
+        beads = picture(page)
+        reason = view(page, "view.lookReason")
+        assert reason.startswith("particles: chosen") and "?look=surface" in reason
+        assert view(page, "view.setLook('bubbles')") is False  # unknown: nothing changes
+        assert view(page, "view.look") == "particles"
+        assert view(page, "view.setLook('surface')") is True
         again = picture(page)
         changed = np.abs(beads - water).sum(axis=-1) > 30
         assert changed.mean() > 0.01, "the surface looks like the particles"
-        # back to the particles: the same picture as before
-        assert np.abs(again - beads).sum(axis=-1).max() <= 3
+        # back to the surface: the same picture as before
+        assert np.abs(again - water).sum(axis=-1).max() <= 3
         # the box, floor and background are the same in both looks
         far = ~changed
         assert np.abs(water[far] - beads[far]).mean() < 1.0
         assert not errors(page), errors(page)
     finally:
-        page.context.close()
+        view(page, "view.setLook('surface')")
 
 
-def test_the_marker_and_hit_test_work_in_the_surface_look(
-    viewer: ServerThread, browser: Browser
-) -> None:
+def test_the_marker_and_hit_test_work_in_the_surface_look(page: Page) -> None:
     """Hovering over the water shows the pointer's orange marker on the water."""
-    page = paused_page(viewer, browser, "look=surface")
     try:
         c = page.evaluate("(() => { const c = hf.centroid(); return hf.toScreen(...c); })()")
         before = picture(page)
@@ -251,4 +267,5 @@ def test_the_marker_and_hit_test_work_in_the_surface_look(
         assert np.abs(after - before).sum(axis=-1).max() > 100
         assert not errors(page), errors(page)
     finally:
-        page.context.close()
+        page.mouse.move(0, 0)
+        view(page, "view.showMarker(null)")

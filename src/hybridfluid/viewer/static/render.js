@@ -713,11 +713,11 @@ export class FluidView {
   /**
    * The surface look's targets read back (tests): name 'depth' (the spheres' depth as drawn)
    * or 'smoothed' (after the filter) or 'thickness', at the targets' resolution: {width,
-   * height, data: [...]} (eye distance in m, 0 where there is no water; row 0 at the bottom).
+   * height, data: Float32Array} (eye distance in m, 0 where there is no water; row 0 at the
+   * bottom).
    */
   readSurface(name) {
     if (!this.surface) throw new Error('the surface look is not available here');
-    const { width, height, data } = this.surface.read(name);
-    return { width, height, data: Array.from(data) };
+    return this.surface.read(name);
   }
 }
