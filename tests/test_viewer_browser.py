@@ -805,3 +805,37 @@ def test_space_after_step_starts_the_simulation(page: Page, viewer: ServerThread
     page.wait_for_timeout(800)
     assert runner.running
     page.wait_for_function("hf.state().running", timeout=WAIT_MS)
+
+
+SAMPLE_RANGES_JS = """async ([count, ms]) => {
+    const out = [];
+    for (let i = 0; i < count; i++) {
+        await new Promise((r) => setTimeout(r, ms));
+        const f = hf.state().frameColour;
+        if (f) out.push([f.lo, f.hi, f.frameLo, f.frameHi, hf.state().legend]);
+    }
+    return out;
+}"""
+
+
+def test_the_colour_legend_follows_the_fluid_smoothly_and_locks(
+    page: Page, viewer: ServerThread
+) -> None:
+    """Each frame brings its own colour range (it jumped: white was 3.6 m/s, then 0.26);
+    the page draws with, and the legend shows, a range that follows it smoothly, and the
+    legend's lock keeps it fixed while the frames' own ranges move on."""
+    page.wait_for_function("hf.state().frames >= 10 && hf.state().legend", timeout=WAIT_MS)
+    auto = page.evaluate(SAMPLE_RANGES_JS, [25, 80])
+    frame_moves = sum(abs(b[3] - a[3]) for a, b in zip(auto, auto[1:], strict=False))
+    shown_moves = sum(abs(b[1] - a[1]) for a, b in zip(auto, auto[1:], strict=False))
+    assert frame_moves > 0, "the frames' ranges did not change: nothing to smooth"
+    assert shown_moves < frame_moves, (shown_moves, frame_moves)
+    page.locator("#legend-lock").check()
+    assert state(page)["legendLocked"] is True
+    locked = page.evaluate(SAMPLE_RANGES_JS, [15, 100])
+    assert len({(lo, hi) for lo, hi, *_ in locked}) == 1, "the locked range moved"
+    assert len({text for *_, text in locked}) == 1  # and so did the legend's text not
+    assert len({(flo, fhi) for _, _, flo, fhi, _ in locked}) > 1  # while the frames' did
+    page.locator("#legend-lock").uncheck()
+    unlocked = page.evaluate(SAMPLE_RANGES_JS, [15, 100])
+    assert len({(lo, hi) for lo, hi, *_ in unlocked}) > 1, "unlocked, the range stays put"

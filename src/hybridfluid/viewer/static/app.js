@@ -161,15 +161,56 @@ function onFrame(buffer) {
   state.time = header.time;
 }
 
+// The colour range the page draws with, and the legend shows: each frame brings its own
+// (1st..99th percentile, protocol.encode_frame), which jumps from frame to frame; the page
+// follows it smoothly (a wider range in ~0.3 s, so that a splash does not saturate for long;
+// a narrower one in ~3 s), or keeps it while locked. Frames are decoded onto this range.
+const RANGE_GROW_S = 0.3;
+const RANGE_SHRINK_S = 3;
+const colourRange = { mode: null, lo: 0, hi: 1, at: 0, locked: false };
+
+function followRange(header) {
+  const r = colourRange;
+  const now = performance.now();
+  if (r.mode !== header.colourMode) {
+    // another quantity: start from its frame's range, unlocked (a locked m/s range means
+    // nothing for a density)
+    Object.assign(r, { mode: header.colourMode, lo: header.cLo, hi: header.cHi, at: now });
+    setLocked(false);
+    return r;
+  }
+  if (!r.locked) {
+    const dt = Math.min(5, (now - r.at) / 1000);
+    const grow = 1 - Math.exp(-dt / RANGE_GROW_S);
+    const shrink = 1 - Math.exp(-dt / RANGE_SHRINK_S);
+    r.lo += (header.cLo - r.lo) * (header.cLo < r.lo ? grow : shrink);
+    r.hi += (header.cHi - r.hi) * (header.cHi > r.hi ? grow : shrink);
+    if (!(r.hi > r.lo)) r.hi = r.lo + Math.max(1e-6, Math.abs(r.lo) * 1e-6);
+  }
+  r.at = now;
+  return r;
+}
+
+function setLocked(locked) {
+  colourRange.locked = locked;
+  $('legend-lock').checked = locked;
+  $('legend').classList.toggle('locked', locked);
+}
+
+$('legend-lock').addEventListener('change', (e) => setLocked(e.target.checked));
+
 /** Decode the newest frame received, if not done yet, into the particle buffers. */
 function flushFrame() {
   if (!pendingFrame) return false;
   const { buffer, header } = pendingFrame;
   pendingFrame = null;
   view.ensureCapacity(header.n);
-  decodeFrameInto(buffer, header, view.positions, view.colours);
+  const r = followRange(header);
+  decodeFrameInto(buffer, header, view.positions, view.colours, [r.lo, r.hi]);
   view.particlesUpdated(header.n, header.colourMode);
-  state.frameColour = { mode: header.colourMode, lo: header.cLo, hi: header.cHi };
+  state.frameColour = {
+    mode: header.colourMode, lo: r.lo, hi: r.hi, frameLo: header.cLo, frameHi: header.cHi,
+  };
   return true;
 }
 
@@ -435,7 +476,8 @@ function updateStats() {
   const errMax = Array.isArray(s.density_error) ? s.density_error[1] : s.density_error_max;
   parts.push(`ρ err ${err != null ? (100 * err).toFixed(2) : '–'} %`
     + (errMax != null ? ` (max ${(100 * errMax).toFixed(1)} %)` : ''));
-  parts.push(state.running ? realTime(s.rtf) : 'paused');
+  const compilingNow = !!(s.compile && (s.compile.active || s.compile.warming));
+  parts.push(!state.running ? 'paused' : compilingNow ? 'compiling kernels' : realTime(s.rtf));
   // the kernels being compiled (what is done, by name), or a batch running for seconds
   const c = s.compile;
   const compiling = state.connected && c && (c.active || c.warming);
@@ -530,6 +572,10 @@ window.hf = {
     status: state.status,
     colourBy: state.colourBy,
     frameColourMode: state.frameColour?.mode ?? null,
+    frameColour: state.frameColour,
+    legendLocked: colourRange.locked,
+    legend: $('legend').hidden ? null
+      : `${$('legend-lo').textContent} ${$('legend-hi').textContent}`,
     blowup: state.blowup,
     recording: state.recording,
     lastError: state.lastError,

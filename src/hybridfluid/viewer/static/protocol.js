@@ -53,10 +53,20 @@ function uint16View(buffer, byteOffset, count) {
 
 /**
  * Decode a frame into caller-owned arrays: positions (Float32Array, >= 3n, metres) and
- * colour (Float32Array, >= n, 0..1 over the frame's c_lo..c_hi). Returns the header.
+ * colour (Float32Array, >= n, 0..1 over the frame's c_lo..c_hi, or over `range` [lo, hi]
+ * when given: the page's smoothed or locked legend range, so that frames and legend agree;
+ * values outside it are clamped). Returns the header.
  */
-export function decodeFrameInto(buffer, header, positions, colour) {
+export function decodeFrameInto(buffer, header, positions, colour, range = null) {
   const n = header.n;
+  // colour = a * u + b with u the quantised value over 0..65535
+  let a = 1 / 65535;
+  let b = 0;
+  if (range && range[1] > range[0]) {
+    const span = range[1] - range[0];
+    a = (header.cHi - header.cLo) / 65535 / span;
+    b = (header.cLo - range[0]) / span;
+  }
   const q = uint16View(buffer, HEADER_BYTES, 3 * n);
   const c = uint16View(buffer, HEADER_BYTES + 6 * n, n);
   const [lx, ly, lz] = header.lo;
@@ -67,7 +77,8 @@ export function decodeFrameInto(buffer, header, positions, colour) {
     positions[j] = lx + q[j] * sx;
     positions[j + 1] = ly + q[j + 1] * sy;
     positions[j + 2] = lz + q[j + 2] * sz;
-    colour[i] = c[i] / 65535;
+    const t = a * c[i] + b;
+    colour[i] = t < 0 ? 0 : t > 1 ? 1 : t;
   }
   return header;
 }
