@@ -60,6 +60,8 @@ export function lookFrom(view, dir) {
   view.controls.target.copy(centre);
   view.controls.maxDistance = Math.max(view.controls.maxDistance ?? 0, 15 * dist);
   view.controls.update();
+  // now, not at the next draw: a push or a hit test before it projects with this camera
+  camera.updateMatrixWorld();
   view.dirty = true;
   return true;
 }
@@ -72,6 +74,7 @@ export function setCameraView(view, name) {
   if (dir === null) {
     const { centre, size } = framedBox(view);
     view.frame(centre, size);
+    view.camera.updateMatrixWorld();
     view.dirty = true;
     return true;
   }
