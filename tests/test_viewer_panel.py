@@ -146,21 +146,28 @@ def close(a: float, b: float) -> bool:
     return math.isclose(a, b, rel_tol=2e-4, abs_tol=1e-12)
 
 
-def drag_to_end(page: Page, row, end: str) -> None:
-    """Press on the slider at its ``end`` ('low' or 'high') and drag past it, as a user
-    would to reach the end."""
-    b = row.locator(".lil-slider").bounding_box()
-    assert b is not None
-    y = b["y"] + b["height"] / 2
-    x0, beyond = (
-        (b["x"] + 1, b["x"] - 60)
-        if end == "low"
-        else (b["x"] + b["width"] - 1, b["x"] + b["width"] + 60)
-    )
-    page.mouse.move(x0, y)
-    page.mouse.down()
-    page.mouse.move(beyond, y, steps=2)
-    page.mouse.up()
+DRAG = """([name, k, end]) => {
+  // mouse events on lil-gui's own listeners (mousedown on the slider, then mousemove and
+  // mouseup on the window), as a press at the slider's end and a drag past it make them;
+  // one call into the page instead of one per mouse step
+  const row = document.querySelectorAll(
+    `#panel .lil-controller.lil-has-slider[data-param="${name}"]`)[k];
+  const s = row.querySelector('.lil-slider');
+  const r = s.getBoundingClientRect();
+  const y = r.top + r.height / 2;
+  const [x0, x1] = end === 'low' ? [r.left + 1, r.left - 60] : [r.right - 1, r.right + 60];
+  const at = (x) => ({ clientX: x, clientY: y, bubbles: true, cancelable: true, button: 0 });
+  s.dispatchEvent(new MouseEvent('mousedown', at(x0)));
+  window.dispatchEvent(new MouseEvent('mousemove', at(x1)));
+  window.dispatchEvent(new MouseEvent('mouseup', at(x1)));
+  return row.querySelector('input').value;
+}"""
+
+
+def drag_to_end(page: Page, name: str, k: int, end: str) -> float:
+    """Press on slider ``k`` of ``name`` at its ``end`` ('low' or 'high') and drag past it,
+    as a user would to reach the end; returns the value its box then shows."""
+    return float(page.evaluate(DRAG, [name, k, end]))
 
 
 def wait_page_param(page: Page, name: str, value: Any) -> None:
@@ -208,15 +215,11 @@ def test_every_slider_offers_only_values_the_server_accepts(page: Page, viewer) 
                 if (solver, name, k) in walked or not PARAM_SPECS[name].live:
                     continue  # an "on Reset" value is sent with the Reset, not live
                 walked.add((solver, name, k))
-                row = page.locator(
-                    f'#panel .lil-controller.lil-has-slider[data-param="{name}"]'
-                ).nth(k)
                 original = getattr(start, name)
                 # both ends, then back: a slider's range depends on the others' values only
                 for end in ("low", "high"):
                     before = len(page.refusals)  # type: ignore[attr-defined]
-                    drag_to_end(page, row, end)
-                    shown = float(row.locator("input").input_value())
+                    shown = drag_to_end(page, name, k, end)
 
                     def settled(name=name, k=k, shown=shown, before=before) -> bool:
                         return len(page.refusals) > before or close(  # type: ignore[attr-defined]
@@ -362,7 +365,8 @@ def test_camera_views_look_along_their_axes(page: Page) -> None:
               inside &&= p.y >= rect.top && p.y <= rect.bottom;
             }
             const where = [rect.left, rect.top, rect.right, rect.bottom].map(Math.round);
-            out[name] = { spread, inside, corners, where, position: view.camera.position.toArray() };
+            const position = view.camera.position.toArray();
+            out[name] = { spread, inside, corners, where, position };
           }
           out.homeAgain = Math.hypot(...out.home.position.map((v, k) => v - home[k]));
           return out;
