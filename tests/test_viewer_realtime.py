@@ -202,3 +202,47 @@ def test_the_runner_warms_up_before_its_first_step_and_says_when_ready() -> None
     ready = [e for e in events if e["type"] == "compile" and e["phase"] == "ready"]
     assert len(ready) == 1 and isinstance(ready[0]["done"], list)
     assert status["compile"]["warming"] is False and status["compile"]["active"] is False
+
+
+RAY = {"origin": [0.15, 0.79, 0.2], "direction": [0.0, -1.0, 0.0], "velocity": [1.0, 0.0, 0.0]}
+
+
+def test_a_push_acts_over_the_time_the_mouse_moved_and_waits_while_paused() -> None:
+    """A push stands for the mouse's motion over ``duration``: it acts again at every batch
+    until that long after it was applied (a slow frame's substeps all get it, not only the
+    first); one with no duration acts once. Paused, pushes wait for the next step, and the
+    status says how many."""
+    runner = SimRunner("dam_break", overrides={"particles": PARTICLES})
+    applied: list[int] = []
+    real = runner._queue_push
+
+    def counting(*args, **kwargs):
+        applied.append(runner.sim.steps)
+        return real(*args, **kwargs)
+
+    runner._queue_push = counting  # type: ignore[method-assign]
+    try:
+        runner.start().result(120)
+        _wait(lambda: runner.sim.steps > 2, "the first batches")
+        runner.push(**RAY).result(30)
+        time.sleep(0.6)
+        assert len(applied) == 1
+        applied.clear()
+        runner.push(**RAY, duration=0.5).result(30)
+        time.sleep(0.9)
+        # applied at the start of several batches (each at another step), then no more
+        assert len(applied) >= 3, applied
+        assert len(set(applied)) == len(applied)
+        settled = len(applied)
+        time.sleep(0.3)
+        assert len(applied) == settled
+        runner.pause().result(30)
+        assert runner.stats()["pushes_waiting"] == 0
+        runner.push(**RAY, duration=0.5).result(30)
+        runner.push(**RAY, duration=0.5).result(30)
+        assert runner.stats()["pushes_waiting"] == 2
+        steps = runner.sim.steps
+        runner.step_once().result(60)
+        assert runner.stats()["pushes_waiting"] == 0 and runner.sim.steps > steps
+    finally:
+        runner.stop()

@@ -23,9 +23,13 @@ checks them against and the server dispatches on):
     hello       {version}                       first message; a wrong version gets an error
     set_params  {params: {name: value, ...}}    live parameters only, each validated
     control     {action: start|pause|step|reset}
-    push        {origin, direction, velocity}   pointer forcing along a camera ray (world
+    push        {origin, direction, velocity, dt}
+                                                pointer forcing along a camera ray (world
                                                 units; the server scales velocity by
-                                                pointer_strength and uses pointer_radius)
+                                                pointer_strength and uses pointer_radius);
+                                                dt (optional, 0..1 s): the time the mouse
+                                                took for this motion: the push acts at
+                                                every batch for that long (SimRunner.push)
     load_scene  {scene, particles|null, params|null}
                                                 a built-in scene, optionally resized, with
                                                 params overriding its own (the reset-only
@@ -57,14 +61,16 @@ Server -> client events (:func:`event`):
     scene       {scene, params, running}        after load_scene / reset, to every client
     params      {params, changed: [names]}      after any set_params, to every client
     status      {running, time, steps, steps_per_s, frames_per_s, rtf, density_error,
-                 density_error_max, n, batch_s, compile, clients}
+                 density_error_max, n, batch_s, compile, pushes_waiting, clients}
                                                 a few times a second, to every client;
                                                 density errors are fractions (mean, max);
                                                 batch_s: seconds the batch of substeps in
                                                 progress has run (0 between batches), its
                                                 kernel compiles not counted; compile =
                                                 {active, current, current_s, kernels,
-                                                recent, elapsed_s, warming}
+                                                recent, elapsed_s, warming};
+                                                pushes_waiting: pushes queued while paused,
+                                                applied by the next Start or Step
     compile     {phase, kernel, seconds, kernels, done}
                                                 Numba compiling the kernels: phase
                                                 kernel_start / kernel_done (kernel: its
@@ -140,6 +146,9 @@ CONTROL_ACTIONS = ("start", "pause", "step", "reset")
 RECORD_ACTIONS = ("start", "stop")
 MAX_PARTICLES = 2_000_000
 """The most particles the viewer's particle-count control may ask for."""
+MAX_PUSH_DT_S = 1.0
+"""The longest mouse motion one push may stand for, s (the page sends one at least every
+200 ms while the mouse moves)."""
 
 # magic, version, flags, seq, n, time, lo[3], hi[3], c_lo, c_hi, colour mode, padding
 FRAME_HEADER = struct.Struct("<4sHHIId3f3fffB7x")
@@ -430,10 +439,15 @@ def _parse_control(msg: dict, scene_names: Sequence[str]) -> dict[str, Any]:
 
 
 def _parse_push(msg: dict, scene_names: Sequence[str]) -> dict[str, Any]:
+    dt = msg.get("dt", 0.0)
+    dt_value = None if isinstance(dt, bool) else as_number(dt)
+    if dt_value is None or not 0.0 <= dt_value <= MAX_PUSH_DT_S:
+        raise ProtocolError(f"push: dt must be a number of seconds in [0, {MAX_PUSH_DT_S:g}]")
     return {
         "origin": _vec3(msg, "origin"),
         "direction": _vec3(msg, "direction", nonzero=True),
         "velocity": _vec3(msg, "velocity", limit=1e3),
+        "dt": float(dt_value),
     }
 
 
@@ -501,7 +515,7 @@ COMMANDS: dict[str, Command] = {
         Command("hello", ("version",), _parse_hello, by_runner=False),
         Command("set_params", ("params",), _parse_set_params, by_runner=True),
         Command("control", ("action",), _parse_control, by_runner=True),
-        Command("push", ("origin", "direction", "velocity"), _parse_push, by_runner=True),
+        Command("push", ("origin", "direction", "velocity", "dt"), _parse_push, by_runner=True),
         Command("load_scene", ("scene", "particles", "params"), _parse_load_scene, by_runner=True),
         Command("fit", (), _parse_fit, by_runner=True),
         Command("view", ("colour_by",), _parse_view, by_runner=False),

@@ -261,6 +261,9 @@ class SimRunner:
         self._warming = False  # the warm-up before the first step is under way
         self._compile_told = 0  # kernels compiled when the terminal was last told
         self._fit: _Fit | None = None
+        # the newest push while running: (origin, direction, velocity, radius, until)
+        self._active_push: tuple[Any, Any, Any, float, float] | None = None
+        self._pushes_waiting = 0  # pushes queued while paused, for the next step
         self._fit_on_start = fit_on_start
         self._live_edits: dict[str, Any] = {}  # set_params since the last reset/scene load
 
@@ -373,13 +376,23 @@ class SimRunner:
         parameters now in force."""
         return self._submit(lambda: self._do_set_params(params))
 
-    def push(self, *, origin, direction, velocity) -> concurrent.futures.Future:
+    def push(
+        self, *, origin, direction, velocity, duration: float = 0.0
+    ) -> concurrent.futures.Future:
         """Pointer forcing along a ray: at the next step the particles within
         ``pointer_radius`` of the ray (near where it meets the fluid) get ``velocity``
         x ``pointer_strength``. Resolves to whether the ray meets the fluid (False also when
-        it was dropped: more than MAX_PENDING_PUSHES pushes queued behind a batch)."""
+        it was dropped: more than MAX_PENDING_PUSHES pushes queued behind a batch).
+
+        ``duration``: the wall time the mouse took for this motion, s. While running, the
+        newest push acts again at the start of every batch until that long after it was
+        applied (and at least once): when a substep takes longer than a display frame,
+        every substep of the motion is pushed, not only the first batch's. Paused, pushes
+        wait for Start or Step (at most MAX_PENDING_PUSHES; ``status.pushes_waiting``)."""
         return self._submit(
-            lambda: self._do_push(origin, direction, velocity), interrupts=False, bounded=True
+            lambda: self._do_push(origin, direction, velocity, duration),
+            interrupts=False,
+            bounded=True,
         )
 
     def load_scene(
@@ -507,6 +520,7 @@ class SimRunner:
             "n": sim.n,
             "batch_s": 0.0 if started is None else max(0.0, now - started),
             "compile": {**compiling, "warming": self._warming},
+            "pushes_waiting": self._pushes_waiting,
         }
 
     # --- the simulation thread ---------------------------------------------------------------
@@ -568,6 +582,12 @@ class SimRunner:
                     self._warm_up()
                     if self._fit_on_start and self._running and self._fit is None:
                         self._begin_fit(None, grow=False, why="start")
+                if self._running or self._step_left:
+                    # (a push just applied by its command is not applied twice)
+                    pushed = pushed or self._reapply_push()
+                    self._pushes_waiting = 0  # this batch applies them
+                else:
+                    self._active_push = None
                 if self._running:
                     self._advance(self.sim.params.substeps, pushed=pushed)
                     if self._fit is not None:
@@ -1000,6 +1020,7 @@ class SimRunner:
         self._log("control", action="start")
 
     def _do_pause(self) -> None:
+        self._active_push = None
         self._end_fit(False, "paused")
         self._end_step(False)
         self._running = False
@@ -1033,13 +1054,38 @@ class SimRunner:
         self._emit(protocol.event("params", params=now, changed=changed))
         return new
 
-    def _do_push(self, origin, direction, velocity) -> bool:
+    def _do_push(self, origin, direction, velocity, duration: float = 0.0) -> bool:
         params = self.sim.params
         # as the engine receives them, and as the session logs them (float64 3-vectors)
         origin = np.asarray(origin, dtype=np.float64).reshape(3)
         direction = np.asarray(direction, dtype=np.float64).reshape(3)
         vel = np.asarray(velocity, dtype=np.float64).reshape(3) * params.pointer_strength
         radius = float(params.pointer_radius)
+        hit = self._queue_push(origin, direction, vel, radius)
+        if self._running or self._step_left:
+            # acts again at every batch until the time the mouse took to move has passed
+            self._active_push = (origin, direction, vel, radius, _time.perf_counter() + duration)
+        else:
+            # paused: it waits (at most MAX_PENDING_PUSHES) for Start or Step, and the
+            # page says how many wait (status pushes_waiting)
+            self._pushes_waiting = min(MAX_PENDING_PUSHES, self._pushes_waiting + 1)
+        return hit
+
+    def _reapply_push(self) -> bool:
+        """The newest push again, at the start of this batch, while the time its mouse
+        motion took is not over (a slow frame is one substep a batch: each gets the push,
+        not only the first); logged like any push, so the replay repeats it."""
+        active = self._active_push
+        if active is None:
+            return False
+        origin, direction, vel, radius, until = active
+        if _time.perf_counter() >= until:
+            self._active_push = None
+            return False
+        self._queue_push(origin, direction, vel, radius)
+        return True
+
+    def _queue_push(self, origin, direction, vel, radius: float) -> bool:
         hit = self.sim.push(origin, direction, vel, radius)
         self._log(
             "push",
@@ -1079,6 +1125,8 @@ class SimRunner:
         return str(path)
 
     def _after_new_state(self) -> None:
+        self._active_push = None
+        self._pushes_waiting = 0
         self._restart_rates()  # the old rates belong to another state
         self._info = self._describe()
         self._emit(protocol.event("scene", **self.describe()))

@@ -578,7 +578,10 @@ class ViewerServer:
     def _on_push(self, client: _Client, request: dict[str, Any]) -> _Pending:
         # the runner keeps at most MAX_PENDING_PUSHES queued: a newer one drops the oldest
         return self.runner.push(
-            origin=request["origin"], direction=request["direction"], velocity=request["velocity"]
+            origin=request["origin"],
+            direction=request["direction"],
+            velocity=request["velocity"],
+            duration=request["dt"],
         )
 
     def _on_load_scene(self, client: _Client, request: dict[str, Any]) -> _Pending:

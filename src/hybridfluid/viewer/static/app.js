@@ -516,6 +516,13 @@ function updateStats() {
   } else {
     legend.hidden = true;
   }
+  // pushes while paused wait for Start or Step: say so, where the pointer is
+  const waiting = !state.running && s.pushes_waiting > 0;
+  $('push-note').hidden = !waiting;
+  if (waiting) {
+    $('push-note').textContent = `paused: ${s.pushes_waiting} push${s.pushes_waiting === 1 ? '' : 'es'}`
+      + ' wait for Start or Step (Space)';
+  }
   updateFitBox();
 }
 setInterval(updateStats, 250);
@@ -537,7 +544,7 @@ requestAnimationFrame(loop);
 // --- blow-up banner, keys --------------------------------------------------------------------
 
 $('blowup-reset').addEventListener('click', () => {
-  control('reset');
+  send({ type: 'control', action: 'reset' });
   hideBlowup();
 });
 $('blowup-close').addEventListener('click', () => { $('blowup').hidden = true; });
@@ -584,6 +591,7 @@ window.hf = {
     fitOffer: $('fit-offer').hidden ? null : $('fit-offer').textContent,
     fitBox: `${$('fit-count').textContent} ${$('fit-rtf').textContent}`,
     busy: $('busy').hidden ? null : $('busy').textContent,
+    pushNote: $('push-note').hidden ? null : $('push-note').textContent,
     drawFps: drawFps(),
     pushes: pointer?.pushes ?? 0,
     lastPush: pointer?.lastPush ?? null,

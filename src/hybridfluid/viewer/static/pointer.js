@@ -1,8 +1,9 @@
 // Mouse forcing: with no button held, the camera ray through the mouse picks the first
 // particle within the pointer radius of the ray (the server's own rule); a marker sits at the
 // hit point, and the mouse's motion, taken in 3D at the hit point's depth as seen from the
-// camera, is sent as a push velocity (at most ~60 a second). Dragging with a button held is
-// left to OrbitControls and pushes nothing.
+// camera, is sent as a push velocity (at most ~60 a second), with the time the motion took
+// (dt). Dragging with a button held is left to OrbitControls and pushes nothing. Paused, the
+// pushes wait on the server for Start or Step (the page says how many).
 
 const MIN_INTERVAL_MS = 1000 / 60;  // at most ~60 pushes a second
 const STALE_MS = 200;               // a mouse still for longer than this starts afresh
@@ -11,7 +12,7 @@ const MAX_COMPONENT = 1000;         // the protocol's limit on each velocity com
 export class PointerForcing {
   /**
    * options: radius() -> pointer radius (m), enabled() -> whether pushes may be sent,
-   * send(push) where push = {origin, direction, velocity} (arrays of three numbers).
+   * send(push) where push = {origin, direction, velocity} (arrays of three numbers) and dt (s).
    */
   constructor(view, { radius, enabled, send, before = () => {} }) {
     this.view = view;
@@ -103,10 +104,13 @@ export class PointerForcing {
     if (biggest > MAX_COMPONENT) velocity.multiplyScalar(MAX_COMPONENT / biggest);
     this.anchor = { x, y, t: now };
     if (!this.enabled()) return;
+    // dt: how long this motion took; the server pushes at every batch for that long, so
+    // that a slow frame (one substep taking longer than a display frame) still moves
     const push = {
       origin: camera.position.toArray(),
       direction: direction.toArray(),
       velocity: velocity.toArray(),
+      dt: Math.min(1, elapsed / 1000),
     };
     this.sendPush(push);
     this.pushes += 1;
