@@ -246,3 +246,37 @@ def test_a_push_acts_over_the_time_the_mouse_moved_and_waits_while_paused() -> N
         assert runner.stats()["pushes_waiting"] == 0 and runner.sim.steps > steps
     finally:
         runner.stop()
+
+
+def test_a_broken_set_up_is_warned_about_after_seconds_naming_the_parameter() -> None:
+    """``deck`` with a fixed 0.01 s step (its water turned to gas, density error up to
+    780 %, with no word): after a couple of seconds out of bounds, a warning names the
+    parameter to change; changing it withdraws the warning. Nothing is said at once."""
+    import asyncio
+    import json
+
+    events: list[dict] = []
+    loop = asyncio.new_event_loop()
+    runner = SimRunner(
+        "deck", overrides={"particles": 3000, "time_stepping": "fixed", "time_step": 0.01}
+    )
+    runner.attach(loop, on_event=lambda text: events.append(json.loads(text)))
+    try:
+        runner.start().result(120)
+        _wait(lambda: runner.sim.steps > 0, "the first batch")
+        assert runner.stats()["warnings"] == []  # not for the first frames
+        warned = _wait(lambda: runner.stats()["warnings"], "the warning", timeout=90)
+        runner.set_params(time_stepping="cfl").result(30)
+        time.sleep(0.5)
+        after = runner.stats()["warnings"]
+        loop.run_until_complete(asyncio.sleep(0.05))
+    finally:
+        runner.stop()
+        loop.close()
+    problems = {w["problem"] for w in warned}
+    assert "stability" in problems, warned
+    message = next(w["message"] for w in warned if w["problem"] == "stability")
+    assert "time_stepping" in message and "'cfl'" in message and "0.01" in message
+    assert after == []
+    sent = [e for e in events if e["type"] == "warning"]
+    assert sent[0]["active"] is True and any(e["active"] is False for e in sent)

@@ -61,7 +61,8 @@ Server -> client events (:func:`event`):
     scene       {scene, params, running}        after load_scene / reset, to every client
     params      {params, changed: [names]}      after any set_params, to every client
     status      {running, time, steps, steps_per_s, frames_per_s, rtf, density_error,
-                 density_error_max, n, batch_s, compile, pushes_waiting, clients}
+                 density_error_max, n, batch_s, compile, pushes_waiting, warnings,
+                 clients}
                                                 a few times a second, to every client;
                                                 density errors are fractions (mean, max);
                                                 batch_s: seconds the batch of substeps in
@@ -70,7 +71,8 @@ Server -> client events (:func:`event`):
                                                 {active, current, current_s, kernels,
                                                 recent, elapsed_s, warming};
                                                 pushes_waiting: pushes queued while paused,
-                                                applied by the next Start or Step
+                                                applied by the next Start or Step;
+                                                warnings: [{problem, message}] in force
     compile     {phase, kernel, seconds, kernels, done}
                                                 Numba compiling the kernels: phase
                                                 kernel_start / kernel_done (kernel: its
@@ -82,6 +84,10 @@ Server -> client events (:func:`event`):
                                                 done / stopped {n_from, n_to, rtf_from,
                                                 rtf_to, ok, message, why, history}
     blowup      {message, cause, step, time}    the simulation paused itself
+    warning     {problem, active, message}      a broken set-up (problem: density or
+                                                stability) out of bounds for seconds,
+                                                the message naming the parameter to
+                                                change; active false: it is over
     recording   {active, path, lines, time, steps, error}
                                                 recording started or stopped, to every
                                                 client; path: the session file (absolute);

@@ -132,6 +132,19 @@ FIT_TRIES = 2
 FIT_KEEP_BAND = 0.1
 """A predicted count within this fraction of the current one is not worth a rebuild."""
 
+WARN_AFTER_S = 2.0
+"""A broken set-up is warned about once its trouble has lasted this much wall time ..."""
+WARN_MIN_FRAMES = 8
+"""... over at least this many published frames: never for one spike (FLIP's density
+reads ~120 % for a frame at a wall impact with its default settings)."""
+DENSITY_WARN_MEAN = 0.10
+"""The mean compression error (a fraction) above which the fluid is being squeezed: the
+built-in scenes run at well under 2 % (PBF ~0.2-1 %); a fixed 0.01 s step in ``deck`` swings
+to 20 %."""
+LIMIT_WARN_RATIO = 1.05
+"""A step above its smallest stability limit by this factor is out of its stable range
+(only a fixed step can be: an adaptive one is that limit)."""
+
 _Entry = tuple[Callable[[], Any], concurrent.futures.Future]
 
 
@@ -264,6 +277,8 @@ class SimRunner:
         # the newest push while running: (origin, direction, velocity, radius, until)
         self._active_push: tuple[Any, Any, Any, float, float] | None = None
         self._pushes_waiting = 0  # pushes queued while paused, for the next step
+        # broken set-ups: kind -> [since (wall), frames, message, warned]
+        self._trouble: dict[str, list[Any]] = {}
         self._fit_on_start = fit_on_start
         self._live_edits: dict[str, Any] = {}  # set_params since the last reset/scene load
 
@@ -521,6 +536,7 @@ class SimRunner:
             "batch_s": 0.0 if started is None else max(0.0, now - started),
             "compile": {**compiling, "warming": self._warming},
             "pushes_waiting": self._pushes_waiting,
+            "warnings": self.warnings(),
         }
 
     # --- the simulation thread ---------------------------------------------------------------
@@ -963,7 +979,81 @@ class SimRunner:
             )
             self._prune(now)
         self._note_frame()
+        if self._running or self._step_left:
+            try:
+                self._check_health(now)
+            except Exception:  # a bug in a diagnostic must not stop the simulation
+                log.exception("viewer: the set-up check failed")
         return True
+
+    # --- broken set-ups ----------------------------------------------------------------
+
+    def _check_health(self, now: float) -> None:
+        """After a publish: the density error and the stability limits; one that stays out
+        of bounds for WARN_AFTER_S over WARN_MIN_FRAMES frames gets a ``warning`` event
+        saying which parameter to change (and a ``cleared`` one when it is back)."""
+        found = self._problems()
+        for kind in list(self._trouble):
+            if kind not in found:
+                since, frames, message, warned = self._trouble.pop(kind)
+                if warned:
+                    self._emit(protocol.event("warning", problem=kind, active=False, message=None))
+        for kind, message in found.items():
+            entry = self._trouble.setdefault(kind, [now, 0, message, False])
+            entry[1] += 1
+            entry[2] = message
+            if not entry[3] and now - entry[0] >= WARN_AFTER_S and entry[1] >= WARN_MIN_FRAMES:
+                entry[3] = True
+                self._tell(f"hybridfluid view: WARNING: {message}")
+                self._emit(protocol.event("warning", problem=kind, active=True, message=message))
+
+    def _problems(self) -> dict[str, str]:
+        """What is out of bounds now: {kind: the message, with the parameter to change}."""
+        sim = self.sim
+        p = sim.params
+        out: dict[str, str] = {}
+        limits = sim.last_limits
+        if limits is not None:
+            named = {k: v for k, v in limits.as_dict().items() if math.isfinite(v) and v > 0}
+            if named:
+                name, limit = min(named.items(), key=lambda kv: kv[1])
+                if limits.dt > LIMIT_WARN_RATIO * limit:
+                    fixed = getattr(p, "time_stepping", None) == "fixed"
+                    fix = (
+                        "set time_stepping to 'cfl' (it is 'fixed'), or time_step "
+                        f"below {limit:.2g} s"
+                        if fixed
+                        else f"lower time_step below {limit:.2g} s"
+                    )
+                    out["stability"] = (
+                        f"the time step {limits.dt:.3g} s is {limits.dt / limit:.1f}x the "
+                        f"{name} stability limit ({limit:.2g} s): {fix}"
+                    )
+        mean, worst = self._density_error
+        if math.isfinite(mean) and mean > DENSITY_WARN_MEAN:
+            out["density"] = (
+                f"the fluid is being compressed: density error {100 * mean:.0f} % on "
+                f"average (max {100 * worst:.0f} %); {self._density_advice()}"
+            )
+        return out
+
+    def _density_advice(self) -> str:
+        p = self.sim.params
+        solver = p.solver
+        if solver == "pbf":
+            return f"raise pbf_iterations (now {p.pbf_iterations}) or lower time_step"
+        if solver == "flip":
+            return (
+                f"lower flip_cfl (now {p.flip_cfl:g}) or raise flip_max_iterations "
+                f"(now {p.flip_max_iterations})"
+            )
+        if p.time_stepping == "fixed":
+            return "set time_stepping to 'cfl', or lower time_step"
+        return f"raise sound_speed (now {p.sound_speed:g} m/s) or lower cfl_number"
+
+    def warnings(self) -> list[dict[str, str]]:
+        """The warnings in force: [{problem, message}] (problem: density or stability)."""
+        return [{"problem": k, "message": e[2]} for k, e in list(self._trouble.items()) if e[3]]
 
     def _encode(self, mode: str, seq: int) -> bytes:
         sim = self.sim
@@ -1043,6 +1133,14 @@ class SimRunner:
         self._recorder.new_run(self.sim)
         self._after_new_state()
 
+    def _clear_trouble(self) -> None:
+        """Another state or other parameters: the watch starts again (a warning in force
+        is withdrawn, and comes back if the trouble does)."""
+        for kind, entry in self._trouble.items():
+            if entry[3]:
+                self._emit(protocol.event("warning", problem=kind, active=False, message=None))
+        self._trouble = {}
+
     def _do_set_params(self, params: dict[str, Any]) -> Any:
         old = self.sim.params.to_dict()
         new = self.sim.set_params(**params)
@@ -1050,6 +1148,7 @@ class SimRunner:
         self._info = self._describe()
         changed = [name for name in params if now[name] != old[name]]
         self._live_edits.update(params)
+        self._clear_trouble()
         self._log("set_params", params={name: getattr(new, name) for name in params})
         self._emit(protocol.event("params", params=now, changed=changed))
         return new
@@ -1126,6 +1225,7 @@ class SimRunner:
 
     def _after_new_state(self) -> None:
         self._active_push = None
+        self._clear_trouble()
         self._pushes_waiting = 0
         self._restart_rates()  # the old rates belong to another state
         self._info = self._describe()

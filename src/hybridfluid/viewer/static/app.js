@@ -278,6 +278,13 @@ function onEvent(msg) {
     case 'fit':
       onFitEvent(msg);
       break;
+    case 'warning':
+      // a broken set-up, for seconds (the status carries the ones in force)
+      if (msg.active) {
+        healthHidden.delete(msg.problem);
+        showMessage(`Warning: ${msg.message}`, { level: 'warn', ms: 15000 });
+      }
+      break;
     case 'compile':
       // kernel_start / kernel_done {kernel, seconds} as each one goes; ready {done: [names]}
       if (msg.phase === 'ready' && Array.isArray(msg.done)) {
@@ -476,6 +483,7 @@ function updateStats() {
   const errMax = Array.isArray(s.density_error) ? s.density_error[1] : s.density_error_max;
   parts.push(`ρ err ${err != null ? (100 * err).toFixed(2) : '–'} %`
     + (errMax != null ? ` (max ${(100 * errMax).toFixed(1)} %)` : ''));
+  if (s.warnings?.length) parts.push(`⚠ ${s.warnings.map((w) => w.problem).join(', ')}`);
   const compilingNow = !!(s.compile && (s.compile.active || s.compile.warming));
   parts.push(!state.running ? 'paused' : compilingNow ? 'compiling kernels' : realTime(s.rtf));
   // the kernels being compiled (what is done, by name), or a batch running for seconds
@@ -516,6 +524,13 @@ function updateStats() {
   } else {
     legend.hidden = true;
   }
+  // broken set-ups: the warnings in force, each saying which parameter to change
+  const warnings = (s.warnings || []).filter((w) => !healthHidden.has(w.problem));
+  $('health').hidden = !(state.connected && warnings.length);
+  if (warnings.length) {
+    $('health-text').textContent = 'This set-up is not running right: '
+      + `${warnings.map((w) => w.message).join('; ')}.`;
+  }
   // pushes while paused wait for Start or Step: say so, where the pointer is
   const waiting = !state.running && s.pushes_waiting > 0;
   $('push-note').hidden = !waiting;
@@ -548,6 +563,11 @@ $('blowup-reset').addEventListener('click', () => {
   hideBlowup();
 });
 $('blowup-close').addEventListener('click', () => { $('blowup').hidden = true; });
+const healthHidden = new Set(); // warnings the user hid (until they come back)
+$('health-close').addEventListener('click', () => {
+  for (const w of state.status?.warnings || []) healthHidden.add(w.problem);
+  $('health').hidden = true;
+});
 
 window.addEventListener('keydown', (e) => {
   const t = e.target;
@@ -592,6 +612,7 @@ window.hf = {
     fitBox: `${$('fit-count').textContent} ${$('fit-rtf').textContent}`,
     busy: $('busy').hidden ? null : $('busy').textContent,
     pushNote: $('push-note').hidden ? null : $('push-note').textContent,
+    health: $('health').hidden ? null : $('health-text').textContent,
     drawFps: drawFps(),
     pushes: pointer?.pushes ?? 0,
     lastPush: pointer?.lastPush ?? null,
