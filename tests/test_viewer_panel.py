@@ -96,14 +96,15 @@ def page(viewer, browser: Browser) -> Iterator[Page]:
 
 
 def open_advanced(page: Page) -> None:
-    """Open the panel's advanced level (closed at first; a panel without levels shows all)."""
+    """Open the panel's advanced level (closed at first; a panel without levels shows all)
+    and wait for lil-gui's opening transition to end."""
     if page.locator("#panel .hf-advanced").count() == 0:
         return
-    title = page.locator("#panel .hf-advanced > .lil-title")
     if "lil-closed" in (page.locator("#panel .hf-advanced").get_attribute("class") or ""):
-        title.click()
+        page.locator("#panel .hf-advanced > .lil-title").click()
     page.wait_for_function(
-        "!document.querySelector('#panel .hf-advanced').classList.contains('lil-closed')"
+        "() => { const f = document.querySelector('#panel .hf-advanced');"
+        " return !f.classList.contains('lil-closed') && !f.classList.contains('lil-transition'); }"
     )
 
 

@@ -365,7 +365,10 @@ function buttonRow(folder, buttons, className = '') {
     el.textContent = b.text;
     el.title = b.title;
     el.dataset.action = b.key;
-    el.addEventListener('click', b.onClick);
+    el.addEventListener('click', () => {
+      el.blur(); // focused, it would take the Space key (start/pause) as another click
+      b.onClick();
+    });
     row.appendChild(el);
     out[b.key] = el;
   }
@@ -843,6 +846,14 @@ export class Panel {
     if (this.view.look === mode) return;
     this.view.look = mode;
     this.lookCtrl?.updateDisplay();
+  }
+
+  /** New look options (e.g. once the page knows whether the surface can be drawn), and the
+   *  look in use; nothing is sent. */
+  setLookOptions(looks, current = this.view.look) {
+    if (!this.lookCtrl || !Array.isArray(looks) || !looks.length) return;
+    this.view.look = looks.includes(current) ? current : looks[0];
+    this.lookCtrl.options(looks);
   }
 
   /**
