@@ -839,3 +839,41 @@ def test_the_colour_legend_follows_the_fluid_smoothly_and_locks(
     page.locator("#legend-lock").uncheck()
     unlocked = page.evaluate(SAMPLE_RANGES_JS, [15, 100])
     assert len({(lo, hi) for lo, hi, *_ in unlocked}) > 1, "unlocked, the range stays put"
+
+
+def test_a_page_left_open_reconnects_to_a_restarted_viewer(
+    browser: Browser, warm_kernels: None, tmp_path: Path
+) -> None:
+    """A viewer restarted on the same port with the same token (``hybridfluid view`` keeps
+    one per user: server.user_token) takes the open page back by itself; one restarted with
+    another token is named as such (its URL is the way back), not left as a silent 403."""
+
+    def serve(port: int, token: str) -> ServerThread:
+        runner = SimRunner(SCENE, overrides={"particles": 800}, record_dir=tmp_path)
+        return ServerThread(ViewerServer(runner, token=token)).start(port)
+
+    first = serve(0, TOKEN)
+    port = first.port
+    page = None
+    second = third = None
+    try:
+        page = open_page(browser, url_of(first))
+        first.stop()
+        page.wait_for_function("!hf.state().connected", timeout=WAIT_MS)
+        second = serve(port, TOKEN)
+        page.wait_for_function("hf.state().connected && hf.state().connects >= 2", timeout=WAIT_MS)
+        seq = state(page)["lastSeq"]
+        page.wait_for_function(f"hf.state().lastSeq > {seq}", timeout=WAIT_MS)
+        second.stop()
+        second = None
+        third = serve(port, "another-token-0123456789abcdef-xyz")
+        page.wait_for_function(
+            "(hf.state().disconnected || '').includes('another token')", timeout=WAIT_MS
+        )
+        assert not state(page)["connected"]
+    finally:
+        if page is not None:
+            page.context.close()
+        for v in (second, third):
+            if v is not None:
+                v.stop()

@@ -883,6 +883,7 @@ def test_view_process_serves_opens_the_browser_and_stops_on_ctrl_c(tmp_path: Pat
     serves it, and exits 0 on Ctrl-C, port freed and the file gone."""
     opened = tmp_path / "opened.txt"
     env = {**os.environ, "BROWSER": f"/bin/sh -c 'echo \"$0\" > {opened}' %s"}
+    env["XDG_STATE_HOME"] = str(tmp_path / "state")  # the kept token: not the user's own
     env.pop("DISPLAY", None)
     cmd = [sys.executable, "-m", "hybridfluid", "view", "--port", "0", "--set", "particles=800"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
@@ -942,7 +943,7 @@ def test_view_process_serves_opens_the_browser_and_stops_on_ctrl_c(tmp_path: Pat
             proc.communicate()
 
 
-def test_view_with_its_output_pipe_closed_serves_and_stops_on_one_ctrl_c() -> None:
+def test_view_with_its_output_pipe_closed_serves_and_stops_on_one_ctrl_c(tmp_path: Path) -> None:
     """``hybridfluid view | head -1``: the reader of stdout has gone. The viewer goes on
     serving (its lines go to stderr from then on) and the first Ctrl-C stops it, exit 0
     (it ended at its first line, or ignored the first Ctrl-C and exited 1 on the second)."""
@@ -950,7 +951,8 @@ def test_view_with_its_output_pipe_closed_serves_and_stops_on_one_ctrl_c() -> No
     os.close(read_end)  # nobody will ever read stdout
     cmd = [sys.executable, "-m", "hybridfluid", "view", "--port", "0", "--no-browser"]
     cmd += ["--set", "particles=800"]
-    proc = subprocess.Popen(cmd, stdout=write_end, stderr=subprocess.PIPE, text=True)
+    env = {**os.environ, "XDG_STATE_HOME": str(tmp_path)}
+    proc = subprocess.Popen(cmd, stdout=write_end, stderr=subprocess.PIPE, text=True, env=env)
     os.close(write_end)
     try:
         url, lines = None, []
@@ -983,3 +985,36 @@ def test_view_with_its_output_pipe_closed_serves_and_stops_on_one_ctrl_c() -> No
         if proc.poll() is None:
             proc.kill()
             proc.communicate()
+
+
+def test_the_user_token_is_kept_private_and_reused(tmp_path: Path) -> None:
+    """The token ``hybridfluid view`` keeps across restarts: created 0600 in a 0700 folder,
+    the same on the next start, replaced on request; a file others may read is not used
+    (a one-off token then, and a note saying why)."""
+    path = tmp_path / "state" / "hybridfluid" / "viewer-token"
+    token, note = server_module.user_token(path=path)
+    assert note is None and len(token) >= 32
+    assert path.stat().st_mode & 0o777 == 0o600
+    assert path.parent.stat().st_mode & 0o777 == 0o700
+    assert server_module.user_token(path=path) == (token, None)
+    fresh, note = server_module.user_token(path=path, new=True)
+    assert note is None and fresh != token and path.read_text().strip() == fresh
+    path.chmod(0o644)
+    one_off, note = server_module.user_token(path=path)
+    assert one_off != fresh and note is not None and "other users" in note
+    assert path.read_text().strip() == fresh  # left alone
+
+
+def test_view_uses_the_kept_token_across_restarts(tmp_path: Path, monkeypatch) -> None:
+    """``serve`` without a token takes the user's kept one (XDG_STATE_HOME here)."""
+    monkeypatch.setenv("XDG_STATE_HOME", str(tmp_path))
+    assert server_module.token_path() == tmp_path / "hybridfluid" / "viewer-token"
+    seen = []
+
+    async def fake_serve(server, **kw):
+        seen.append(server.token)
+
+    monkeypatch.setattr(server_module, "_serve", fake_serve)
+    for _ in range(2):
+        server_module.serve("dam_break", overrides={"particles": 800}, open_browser=False)
+    assert seen[0] == seen[1] == server_module.token_path().read_text().strip()

@@ -27,6 +27,7 @@ class ViewOptions:
         record_dir: where the Record button writes sessions.
         fit: fit the particle count to the machine at the start (None: when no
             ``--set particles`` is given).
+        new_token: replace this user's kept token (old pages must log in again).
     """
 
     scene: str
@@ -37,6 +38,7 @@ class ViewOptions:
     backend: str
     record_dir: str
     fit: bool | None = None
+    new_token: bool = False
 
     @classmethod
     def from_args(cls, args: argparse.Namespace, argv: Sequence[str]) -> ViewOptions:
@@ -52,6 +54,7 @@ class ViewOptions:
             backend=args.backend,
             record_dir=args.record_dir,
             fit=False if args.no_fit else None,
+            new_token=args.new_token,
         )
 
 
@@ -116,6 +119,14 @@ def add_parser(subparsers: Any) -> None:
         "particles=N is given, the viewer measures the real-time factor once the kernels "
         "are ready and lowers the count until the scene keeps up with real time)",
     )
+    parser.add_argument(
+        "--new-token",
+        action="store_true",
+        help="replace the access token this user's viewers keep across restarts (in "
+        "~/.local/state/hybridfluid/viewer-token, readable by you only; an open page "
+        "reconnects to a restarted viewer with it); pages logged in before must open the "
+        "new URL",
+    )
     set_command(parser, main, ViewOptions.from_args)
 
 
@@ -137,6 +148,7 @@ def main(options: ViewOptions) -> int:
             overrides=overrides,
             record_dir=options.record_dir,
             fit=options.fit,
+            new_token=options.new_token,
             backend=resolve_backend(
                 options.backend, precision=overrides.get("precision"), solver=solver
             ),

@@ -4,7 +4,11 @@ WebSocket (protocol: :mod:`hybridfluid.viewer.protocol`).
 Security, as Jupyter does it (the server steers a process on the user's machine, so any web
 page the user visits must not be able to reach it):
 
-* a random token per start (:func:`secrets.token_urlsafe`); ``GET /?token=T`` sets the
+* a random token (:func:`secrets.token_urlsafe`), for ``hybridfluid view`` this user's, kept
+  across restarts in a file only they can read (:func:`user_token`: 0600 in a 0700 folder,
+  as the printed URL is theirs only), so that a page left open reconnects to a restarted
+  viewer on the same port instead of meeting 403; ``--new-token`` replaces it. ``GET
+  /?token=T`` sets the
   ``hf_token_PORT`` cookie (HttpOnly, SameSite=Strict, Path=/; named after the port, so that
   two viewers on one host do not log each other out) and redirects to ``/``; every request
   without the right cookie or ``?token=`` gets 403 (compared with
@@ -771,6 +775,58 @@ def make_app(
     return ViewerServer(runner, token=token, static_dir=static_dir, host=host).app
 
 
+# --- the per-user token ------------------------------------------------------------------------
+
+TOKEN_FILE_NAME = "viewer-token"
+
+
+def token_path() -> Path:
+    """Where ``hybridfluid view`` keeps its token: ``$XDG_STATE_HOME/hybridfluid/viewer-token``
+    (``~/.local/state/hybridfluid/viewer-token`` by default)."""
+    base = os.environ.get("XDG_STATE_HOME") or os.path.join(Path.home(), ".local", "state")
+    return Path(base) / "hybridfluid" / TOKEN_FILE_NAME
+
+
+def user_token(*, new: bool = False, path: Path | None = None) -> tuple[str, str | None]:
+    """The viewer's token for this user, kept across restarts, and a note (None when all is
+    well): so that a restarted viewer on the same port takes the open tab back (its cookie
+    still holds) instead of stranding it on 403.
+
+    The file (``path``, default :func:`token_path`) is created with a fresh random token,
+    mode 0600 in a folder of mode 0700: only this user can read it, as only they could read
+    the URL it prints. ``new`` replaces it (the old cookies stop working). A file that other
+    users may read or write, a symlink, or a folder that cannot be written is not used: a
+    one-off token then, with a note saying why."""
+    path = token_path() if path is None else Path(path)
+    try:
+        path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
+        if not new and path.exists():
+            info = path.lstat()
+            if not path.is_file() or path.is_symlink():
+                raise PermissionError(f"{path} is not a plain file")
+            if info.st_mode & 0o077 or info.st_uid != os.getuid():
+                raise PermissionError(
+                    f"{path} may be read or written by other users (mode "
+                    f"{info.st_mode & 0o777:o}); remove it, or run with --new-token"
+                )
+            token = path.read_text(encoding="ascii").strip()
+            if len(token) >= 32:
+                return token, None
+        token = secrets.token_urlsafe(32)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}")
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        with os.fdopen(fd, "w", encoding="ascii") as f:
+            f.write(token + "\n")
+        os.replace(tmp, path)
+        return token, None
+    except (OSError, UnicodeError) as exc:
+        why = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
+        return secrets.token_urlsafe(32), (
+            f"a one-off token (a restart will need the new URL): cannot keep the token in "
+            f"{path}: {why}"
+        )
+
+
 # --- the `hybridfluid view` entry point ------------------------------------------------------
 
 
@@ -787,6 +843,7 @@ def serve(
     record_dir: Path | str = DEFAULT_RECORD_DIR,
     backend: str = "numba",
     fit: bool | None = None,
+    new_token: bool = False,
 ) -> None:
     """Serve ``scene`` (a name, path or Scene, with ``overrides``) until Ctrl-C or SIGTERM,
     then shut down cleanly (runner thread stopped, sockets closed, port freed, a recording
@@ -797,12 +854,20 @@ def serve(
     raising it); default: when ``overrides`` gives no ``particles`` (the user's count is
     kept).
 
+    ``token``: the access token; default: this user's, kept across restarts in a 0600 file
+    (:func:`user_token`; ``new_token`` replaces it), so that a page left open reconnects to
+    a restarted viewer on the same port.
+
     Prints the URL with the token (``say``, default: stdout) and opens it in the browser
     unless ``open_browser`` is false. A scene problem raises SceneError/ParamError (the
     simulation is built before anything binds); a port or host problem, or another setting
     the simulation refuses, ViewerError.
     """
     say = _carry_on(say or (lambda line: print(line, flush=True)))
+    if token is None:
+        token, note = user_token(new=new_token)
+        if note is not None:
+            warn(f"hybridfluid view: note: {note}")
     try:
         runner = SimRunner(
             scene,

@@ -448,6 +448,22 @@ $('fit-note-close').addEventListener('click', () => {
   hideFitNote();
 });
 
+// Why the socket does not open: the page's own files answer 403 when the server runs with
+// another token ('forbidden'), 200 when it is back ('up': a reload then logs in again with
+// the cookie), nothing when it is down ('down'). Asked at most every 3 s while disconnected.
+let login = null;
+let loginAskedAt = 0;
+function probeLogin() {
+  const now = performance.now();
+  if (now - loginAskedAt < 3000) return;
+  loginAskedAt = now;
+  fetch('/static/protocol.js', { cache: 'no-store', credentials: 'same-origin' })
+    .then((r) => { login = r.status === 403 ? 'forbidden' : r.ok ? 'up' : 'down'; })
+    .catch(() => { login = 'down'; });
+}
+
+$('disconnected-reload').addEventListener('click', () => location.reload());
+
 const BUSY_NOTE_S = 2; // a batch running this long gets a note in the stats line
 
 // the kernels compiled so far (names, in order), from the server's 'compile' events
@@ -501,11 +517,21 @@ function updateStats() {
   if (conn_ === 'connected' && state.latencyMs != null) conn_ += ` (${Math.round(state.latencyMs)} ms)`;
   if (!state.connected && conn.failures > 0) {
     const wait = Math.max(0, (conn.retryAt ?? 0) - performance.now()) / 1000;
-    // a restarted server has a new token: this page's cookie no longer opens the socket
-    const hint = conn.failures >= 4
-      ? ' (if the server was restarted, open the new URL it printed: the token changes)' : '';
+    if (conn.failures >= 2) probeLogin();
+    // a viewer restarted with the same (kept) token takes this page back by itself; one
+    // with another token answers 403: only its URL (with the new token) logs in again
+    let hint = '';
+    if (login === 'forbidden') {
+      hint = ' — the viewer was restarted with another token: open the URL it printed '
+        + '(hybridfluid view keeps one token per user unless --new-token is given)';
+    } else if (conn.failures >= 4) {
+      hint = ' — the viewer is not answering (stopped?); this page reconnects when it is back';
+    }
     $('disconnected-text').textContent =
       `disconnected — reconnecting${wait > 0.05 ? ` in ${wait.toFixed(1)} s` : '…'}${hint}`;
+    $('disconnected-reload').hidden = login !== 'up';
+  } else {
+    login = null;
   }
   const el = $('stats');
   el.textContent = parts.join(' · ');
@@ -613,6 +639,8 @@ window.hf = {
     busy: $('busy').hidden ? null : $('busy').textContent,
     pushNote: $('push-note').hidden ? null : $('push-note').textContent,
     health: $('health').hidden ? null : $('health-text').textContent,
+    disconnected: $('disconnected').hidden ? null : $('disconnected-text').textContent,
+    connects: conn.connects,
     drawFps: drawFps(),
     pushes: pointer?.pushes ?? 0,
     lastPush: pointer?.lastPush ?? null,
