@@ -37,9 +37,15 @@ try:
 except ImportError:  # pragma: no cover - handled by the browser fixture
     sync_playwright = None  # type: ignore[assignment]
 
-SOLVERS = ("pbf", "wcsph", "flip")  # the live solvers of the built-in scenes
-# per solver, choices that bring more sliders out (each walked once more with them)
-VARIANTS = {"pbf": [{}], "wcsph": [{}, {"eos": "ideal"}], "flip": [{}, {"flip_transfer": "flip"}]}
+VALIDATION_SCENE = "validate_dam_break_n2"  # the accurate solver, periodic in z
+# (scene, solver, [choices that bring more sliders out: each walked once more with them])
+WALKS = [
+    (SCENE, "pbf", [{}]),
+    (SCENE, "wcsph", [{}, {"eos": "ideal"}]),
+    (SCENE, "flip", [{}, {"flip_transfer": "flip"}]),
+    (VALIDATION_SCENE, "accurate", [{}, {"viscosity_model": "laminar"}]),
+]
+CHOICES = ("solver", "eos", "flip_transfer", "viscosity_model")  # the walks' choices
 
 
 @pytest.fixture(scope="module")
@@ -194,20 +200,20 @@ def restore(page: Page, runner, values: dict[str, Any]) -> None:
 
 
 def test_every_slider_offers_only_values_the_server_accepts(page: Page, viewer) -> None:
-    """Each slider of the panel, for each live solver (pbf, wcsph, flip, and with the choices
-    that show more sliders), dragged to both of its ends: the server takes each value (no
-    refusal) and the simulation's parameter is the value the slider's box shows."""
+    """Each slider of the panel, for each live solver of the dam break (pbf, wcsph, flip)
+    and the accurate solver of a validation scene, and again with the choices that show more
+    sliders, dragged to both of its ends: the server takes each value (no refusal) and the
+    simulation's parameter is the value the slider's box shows."""
     runner = viewer.runner
     page.set_viewport_size({"width": 1280, "height": 1400})  # the whole panel, no scrolling
     open_advanced(page)
     walked: set[tuple[str, str, int]] = set()
     failures: list[str] = []
-    for solver in SOLVERS:
-        runner.load_scene(SCENE).result(WAIT_S)
-        page.wait_for_function(
-            "hf.state().scene && hf.state().params.solver === 'pbf'", timeout=WAIT_MS
-        )
-        for variant in VARIANTS[solver]:
+    for scene, solver, variants in WALKS:
+        runner.load_scene(scene, particles=3000).result(WAIT_S)
+        for name in CHOICES:  # the page has the scene's values
+            wait_page_param(page, name, getattr(runner.sim.params, name))
+        for variant in variants:
             for name, value in {"solver": solver, **variant}.items():
                 runner.set_params(**{name: value}).result(WAIT_S)
                 wait_page_param(page, name, value)
@@ -251,6 +257,8 @@ def test_every_slider_offers_only_values_the_server_accepts(page: Page, viewer) 
         ("flip", "flip_cfl"),
         ("flip", "flip_blend"),
         ("pbf", "gravity"),
+        ("accurate", "artificial_alpha"),
+        ("accurate", "viscosity"),
     ]:
         assert (solver, name) in names, f"no {name} slider walked for {solver}"
     assert not failures, "\n".join(failures)

@@ -104,6 +104,8 @@ const LATTICE_DENSITY_RATIO = [1 / 3, 3.0]; // simulation.py
 const MAX_SPEED_OVER_FREE_FALL = 10.0;      // simulation.py
 const MAX_SCORR_AT_SPACING = 0.05;          // solver/pbf/solver.py
 const MAX_MACH = 1.0;                       // solver/pbf/solver.py
+// solver/accurate: a periodic axis must hold 2 REACH + 1 cells of h / REACH, REACH = 2
+const PERIODIC_LENGTHS = 2.5 * 1.001; // in smoothing lengths, a hair over the server's
 const DENSITY_KERNEL = { accurate: 'wendland' }; // the others sum poly6 (solver/*/solver.py)
 
 const kernelSums = new Map();
@@ -136,7 +138,8 @@ export function latticeKernelSum(spacing, h, kernel = 'poly6') {
 
 /**
  * The name of the first check that `v` (all parameter values) fails in a scene of particle
- * spacing `ctx.spacing` and box diagonal `ctx.diagonal`, or '' when the server would take it.
+ * spacing `ctx.spacing`, box diagonal `ctx.diagonal` and periodic axes of lengths
+ * `ctx.periodicLengths`, or '' when the server would take it.
  * `specs` gives each number's live range.
  */
 export function refusal(v, ctx, specs) {
@@ -156,6 +159,9 @@ export function refusal(v, ctx, specs) {
   const h = v.smoothing_length;
   if (!(s > 0) || typeof h !== 'number') return '';
   if (h / s < H_OVER_SPACING[0] || h / s > H_OVER_SPACING[1]) return 'smoothing_length';
+  if (v.solver === 'accurate' && (ctx.periodicLengths ?? []).some((L) => L < PERIODIC_LENGTHS * h)) {
+    return 'smoothing_length';
+  }
   const kernel = DENSITY_KERNEL[v.solver] ?? 'poly6';
   if (typeof v.particle_mass === 'number' && typeof v.rest_density === 'number') {
     const packed = v.particle_mass * latticeKernelSum(s, h, kernel) / v.rest_density;
@@ -406,7 +412,7 @@ export class Panel {
     this.resetEdited = new Set(); // reset-only parameters edited since the scene came
     this.view = { particleSize: 1.0, colourBy: 'speed', scene: '', particles: 20000, fluid: CUSTOM,
       look: 'particles' };
-    this.ctx = { spacing: 0, diagonal: 0 }; // the scene's, for the live ranges
+    this.ctx = { spacing: 0, diagonal: 0, periodicLengths: [] }; // the scene's, for the ranges
     this.ignored = new Set(); // parameters the scene says it ignores (scene.ignored)
     this.running = false;
     this.recording = false;
@@ -557,7 +563,10 @@ export class Panel {
     if (!scene) return;
     if (scene.spacing > 0) this.ctx.spacing = scene.spacing;
     if (Array.isArray(scene.lo) && Array.isArray(scene.hi)) {
-      this.ctx.diagonal = Math.hypot(...scene.hi.map((h, k) => h - scene.lo[k]));
+      const size = scene.hi.map((h, k) => h - scene.lo[k]);
+      this.ctx.diagonal = Math.hypot(...size);
+      const periodic = Array.isArray(scene.periodic) ? scene.periodic : [];
+      this.ctx.periodicLengths = size.filter((_, k) => periodic[k]);
     }
     this.ignored = new Set(Array.isArray(scene.ignored) ? scene.ignored : []);
   }
