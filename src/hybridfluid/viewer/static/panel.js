@@ -140,11 +140,14 @@ export function latticeKernelSum(spacing, h, kernel = 'poly6') {
  * The name of the first check that `v` (all parameter values) fails in a scene of particle
  * spacing `ctx.spacing`, box diagonal `ctx.diagonal` and periodic axes of lengths
  * `ctx.periodicLengths`, or '' when the server would take it.
- * `specs` gives each number's live range.
+ * `specs` gives each number's live range, checked for the parameters named in `changed`
+ * (all where it is not given: a scene file may hold values beyond a live range, which stand
+ * until changed).
  */
-export function refusal(v, ctx, specs) {
+export function refusal(v, ctx, specs, changed = null) {
   for (const spec of specs) {
     if (!spec.live || !['float', 'int', 'vec3'].includes(spec.kind)) continue;
+    if (changed && !changed.includes(spec.name)) continue;
     const x = v[spec.name];
     const xs = spec.kind === 'vec3' ? x : [x];
     if (!Array.isArray(xs)) continue;
@@ -198,7 +201,11 @@ export function liveRange(spec, values, ctx, specs, { k = -1, couple } = {}) {
     const value = k >= 0 ? values[name].map((c, i) => (i === k ? x : c)) : x;
     return couple ? couple(values, name, value) : { ...values, [name]: value };
   };
-  const ok = (x) => !refusal(at(x), ctx, specs);
+  const ok = (x) => {
+    const v = at(x);
+    const changed = Object.keys(v).filter((n) => n === name || v[n] !== values[n]);
+    return !refusal(v, ctx, specs, changed);
+  };
   if (!ok(cur)) return [lo, hi]; // the value in force fails a check here: no guess
   const integer = spec.kind === 'int';
   const logScale = spec.log && lo > 0;
