@@ -40,8 +40,8 @@ look:
   --look surface (the default) draws a water surface: the particles' depth smoothed into one
   sheet, shaded with reflection of a sky, refraction of what lies behind and absorption by its
   thickness (the live viewer's surface look; colour by thickness, --color-by is not used).
-  --look particles draws every particle as a bead coloured by --color-by. The surface costs
-  about 3x the particles' drawing time in software WebGL (SwiftShader).
+  --look particles draws every particle as a bead coloured by --color-by. In software WebGL
+  (SwiftShader) a surface frame took 1.3x (50k particles) to 4.6x (20k) a particles frame.
 
 colours (--look particles):
   One range for every frame (the viewer's 1st..99th percentile, over the whole run), so a

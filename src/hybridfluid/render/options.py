@@ -23,8 +23,9 @@ DEFAULT_COLOR = "speed"  # app.js: state.colourBy = 'speed'
 #: rendering, surface.js) or the particles as beads coloured by ``color_by``.
 LOOKS = ("surface", "particles")
 #: A movie is drawn offline, so the surface is the default even on software WebGL, where the
-#: live viewer starts with particles: at 20k particles and 1280x720 a SwiftShader frame took
-#: about 3x the particles' time (benchmarks/bench_look.py).
+#: live viewer starts with particles: in SwiftShader at 1280x800 a surface frame took 306 ms
+#: against the particles' 67 at 20k particles, 295 against 235 at 50k (bench_look.py, the
+#: dam break's column, load 6-10 on 2 cores).
 DEFAULT_LOOK = "surface"
 DEFAULT_WIDTH, DEFAULT_HEIGHT = 1280, 720
 MIN_SIZE, MAX_SIZE = 16, 8192  # px; Chromium's viewport and textures stay well within
