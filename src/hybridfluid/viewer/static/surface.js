@@ -175,7 +175,11 @@ void main() {
   // on the silhouette the normal comes from one side only: no highlight there (sparkles)
   // (or across a jump in depth to water further back)
   float jump = max(max(abs(dr - d), abs(dl - d)), max(abs(du - d), abs(dd - d)));
-  float inside = dr > 0.0 && dl > 0.0 && du > 0.0 && dd > 0.0 ? 1.0 - smoothstep(uEdge, 3.0 * uEdge, jump) : 0.0;
+  // (looked for a few texels away: the crest just below a silhouette glitters otherwise)
+  float far = min(min(depthAt(vUv + vec2(4.0 * uTexel.x, 0.0)), depthAt(vUv - vec2(4.0 * uTexel.x, 0.0))),
+    min(depthAt(vUv + vec2(0.0, 4.0 * uTexel.y)), depthAt(vUv - vec2(0.0, 4.0 * uTexel.y))));
+  float inside = dr > 0.0 && dl > 0.0 && du > 0.0 && dd > 0.0 && far > 0.0
+    ? 1.0 - smoothstep(uEdge, 3.0 * uEdge, jump) : 0.0;
   float thick = texture2D(tThickness, vUv).r;
   float t = thick / uLength;
 
