@@ -229,6 +229,7 @@ def test_every_slider_offers_only_values_the_server_accepts(page: Page, viewer) 
                     shown = drag_to_end(page, name, k, end)
 
                     def settled(name=name, k=k, shown=shown, before=before) -> bool:
+                        page.wait_for_timeout(5)  # lets Playwright deliver the console events
                         return len(page.refusals) > before or close(  # type: ignore[attr-defined]
                             sim_value(runner, name, k), shown
                         )
