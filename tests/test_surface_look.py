@@ -25,6 +25,7 @@ from test_viewer_browser import (
     BACKGROUND,
     CHROMIUM_ARGS,
     SCENE,
+    VIEWPORT,
     WAIT_MS,
     WAIT_S,
     _unavailable,
@@ -269,3 +270,43 @@ def test_the_marker_and_hit_test_work_in_the_surface_look(page: Page) -> None:
     finally:
         page.mouse.move(0, 0)
         view(page, "view.showMarker(null)")
+
+
+def test_the_frame_rate_probe_keeps_the_surface_only_within_its_budget(page: Page) -> None:
+    """The hardware default's check, run here: 8 surface frames timed, then the surface stays
+    if their median is within 1000/30 ms, else particles, the reason giving the time."""
+    try:
+        look, reason = view(
+            page,
+            """(() => {
+                view.startProbe();
+                for (let i = 0; i < 8 && view.probe; i++) view.tick(true);
+                return [view.look, view.lookReason];
+            })()""",
+        )
+        ms = float(reason.split(" ms a frame")[0].split()[-1])
+        if ms > 1000 / 30:
+            assert look == "particles" and "over the 33 ms budget" in reason, reason
+        else:
+            assert look == "surface" and "draws the water in" in reason, reason
+        assert not errors(page), errors(page)
+    finally:
+        view(page, "view.setLook('surface')")
+
+
+def test_the_surface_follows_a_resize(page: Page) -> None:
+    try:
+        page.set_viewport_size({"width": 900, "height": 600})
+        page.wait_for_function("document.getElementById('view').width === 900", timeout=WAIT_MS)
+        width, height, scale = view(
+            page,
+            """(view.tick(true), [view.readSurface('smoothed').width,
+                view.readSurface('smoothed').height, view.surface.scale])""",
+        )
+        assert (width, height) == (round(900 * scale), round(600 * scale))
+        img = picture(page)
+        assert img.shape[:2] == (600, 900)
+        assert not (img == BACKGROUND).all(axis=-1).all()
+        assert not errors(page), errors(page)
+    finally:
+        page.set_viewport_size(VIEWPORT)

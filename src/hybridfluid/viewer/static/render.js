@@ -217,7 +217,7 @@ export class FluidView {
     } else {
       this.look = 'surface';
       this.lookReason = `surface: hardware WebGL (${this.rendererName}); measuring its frames`;
-      this.probe = { times: [] };
+      this.startProbe();
     }
     this.defaultReason = this.lookReason;
     this.chosen = false;
@@ -248,7 +248,18 @@ export class FluidView {
     this.dirty = true;
   }
 
-  /** The default surface look's first frames: keep it if they fit the budget, else particles. */
+  /**
+   * Measure the surface look's next PROBE_FRAMES frames with particles (the default look on
+   * hardware WebGL starts so): it stays if their median fits SURFACE_BUDGET_MS, else the look
+   * becomes particles, and lookReason says which and the time measured.
+   */
+  startProbe() {
+    if (!this.surface) return;
+    this.look = 'surface';
+    this.probe = { times: [] };
+    this.applyLook();
+  }
+
   probeFrame(ms) {
     if (this.n === 0) return;
     this.probe.times.push(ms);
