@@ -16,6 +16,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
 from hybridfluid.params import PARAM_SPECS
@@ -423,3 +424,86 @@ def test_panel_levels_fit_and_screenshots(page: Page, tmp_path: Path) -> None:
     page.locator("#panel").screenshot(path=str(tmp_path / "panel_advanced.png"))
     assert visible(page, "scorr_k")
     assert page.evaluate(cut) == []
+
+
+def test_the_panels_checks_agree_with_the_servers(page: Page) -> None:
+    """The checks the panel mirrors (panel.js refusal(), which narrows the sliders) against
+    the simulation's own (Simulation.set_params) on random combinations of the parameters
+    they couple, for each solver: no combination the panel takes is refused (a slider would
+    offer it), and the panel refuses at most a few the server takes."""
+    from hybridfluid import Simulation, load_scene
+    from hybridfluid.params import ParamError, spec_dicts
+
+    rng = np.random.default_rng(15)
+    specs = spec_dicts()
+    checks = []
+    for scene, solver in [
+        (SCENE, "pbf"),
+        (SCENE, "wcsph"),
+        (SCENE, "flip"),
+        (VALIDATION_SCENE, "accurate"),
+    ]:
+        sim = Simulation(load_scene(scene, particles=3000, solver=solver))
+        base = sim.params
+        lo, hi = np.asarray(sim.scene.domain_lo), np.asarray(sim.scene.domain_hi)
+        ctx = {
+            "spacing": sim.spacing,
+            "diagonal": float(np.linalg.norm(hi - lo)),
+            "periodicLengths": [float(hi[k] - lo[k]) for k in range(3) if sim.scene.periodic[k]],
+        }
+        for _ in range(60):
+            # around the scene's values: each coupled parameter scaled by up to 4x either way
+            def near(x: float, spread: float = 4.0) -> float:
+                return float(x * spread ** rng.uniform(-1, 1))
+
+            change = {
+                "smoothing_length": near(base.smoothing_length, 2.0),
+                "particle_mass": near(base.particle_mass),
+                "rest_density": near(base.rest_density, 2.0),
+                "max_speed": near(base.max_speed, 30.0),
+                "gravity": [0.0, float(-rng.uniform(0, 60)), float(rng.uniform(-20, 20))],
+                "time_step": min(0.1, near(base.time_step)),
+                "cfl_number": float(rng.uniform(0.05, 1.0)),
+            }
+            if solver == "pbf":
+                change |= {
+                    "scorr_k": float(rng.uniform(0, 1)),
+                    "scorr_dq": float(rng.uniform(0, 0.5)),
+                    "scorr_n": int(rng.integers(1, 9)),
+                    "pbf_iterations": int(rng.integers(1, 11)),
+                }
+            change = {
+                k: v
+                for k, v in change.items()
+                if PARAM_SPECS[k].read_by(solver)
+                or k in ("rest_density", "particle_mass", "gravity", "max_speed")
+            }
+            values = base.to_dict() | change
+            try:
+                sim.set_params(**change)
+                server = True
+                sim.set_params(**{k: getattr(base, k) for k in change})
+            except ParamError as exc:
+                server = str(exc)
+            checks.append((solver, values, ctx, server))
+    verdicts = page.evaluate(
+        """async ([checks, specs]) => {
+          const { refusal } = await import(new URL('/static/panel.js', location.href).href);
+          return checks.map(([solver, values, ctx]) => refusal(values, ctx, specs));
+        }""",
+        [[[s, v, c] for s, v, c, _ in checks], specs],
+    )
+    offered = [
+        f"{s}: the panel takes {v}, the server refuses: {server}"
+        for (s, v, _, server), verdict in zip(checks, verdicts, strict=True)
+        if verdict == "" and server is not True
+    ]
+    assert not offered, "\n".join(offered[:5])
+    withheld = sum(
+        1
+        for (_, _, _, server), verdict in zip(checks, verdicts, strict=True)
+        if verdict != "" and server is True
+    )
+    refused = sum(1 for *_, server in checks if server is not True)
+    assert refused > len(checks) // 5, "too few refused combinations to test the checks"
+    assert withheld <= len(checks) // 50, f"the panel withholds {withheld} combinations"
