@@ -60,8 +60,8 @@ function rendererInfo() {
 /** The looks, the default first where the machine allows it. */
 export const LOOKS = ['surface', 'particles'];
 // The surface look is the default on hardware WebGL while its frames take at most this long
-// (synchronised by a pixel read, the median of the first PROBE_FRAMES drawn with particles): 30 fps
-// leaves the simulation and the page's other work their share of a frame.
+// (each synchronised by a pixel read; the median of the first PROBE_FRAMES that have
+// particles): 30 fps leaves the simulation and the page's other work their share of a frame.
 const SURFACE_BUDGET_MS = 1000 / 30;
 const PROBE_FRAMES = 8;
 // The surface's spheres are larger than the beads (radius 0.5 spacing): neighbours overlap
@@ -244,14 +244,13 @@ export class FluidView {
   }
 
   applyLook() {
-    this.points && (this.points.visible = true);
-    this.dirty = true;
+    this.dirty = true; // tick() draws the look that is set
   }
 
   /**
-   * Measure the surface look's next PROBE_FRAMES frames with particles (the default look on
-   * hardware WebGL starts so): it stays if their median fits SURFACE_BUDGET_MS, else the look
-   * becomes particles, and lookReason says which and the time measured.
+   * Switch to the surface and time its next PROBE_FRAMES frames that have particles (the
+   * default look on hardware WebGL starts so): it stays if their median fits
+   * SURFACE_BUDGET_MS, else the look becomes particles; lookReason says which, and the time.
    */
   startProbe() {
     if (!this.surface) return;
@@ -269,7 +268,7 @@ export class FluidView {
     const what = `${median.toFixed(1)} ms a frame at ${this.n} particles`;
     this.probe = null;
     if (median <= SURFACE_BUDGET_MS) {
-      this.lookReason = `surface: hardware WebGL (${this.rendererName}) draws the water in ${what}`;
+      this.lookReason = `surface: WebGL (${this.rendererName}) draws the water in ${what}`;
     } else {
       this.look = 'particles';
       this.lookReason = `particles: the water surface took ${what} on ${this.rendererName}, `
@@ -280,8 +279,9 @@ export class FluidView {
   }
 
   /**
-   * Time `frames` forced draws of the current look, each finished (sync) before the next: {look, frames, ms (median of whole frames), passes: {name: median ms}} (passes for
-   * the surface only). For the benchmark (benchmarks/bench_look.py).
+   * Time `frames` forced draws of the current look, each finished (sync) before the next:
+   * {look, frames, ms (median of whole frames), passes: {name: median ms}} (passes for the
+   * surface only). For the benchmark (benchmarks/bench_look.py).
    */
   profile(frames = 10) {
     const whole = [];
