@@ -41,7 +41,8 @@ look:
   sheet, shaded with reflection of a sky, refraction of what lies behind and absorption by its
   thickness (the live viewer's surface look; colour by thickness, --color-by is not used).
   --look particles draws every particle as a bead coloured by --color-by. In software WebGL
-  (SwiftShader) a surface frame took 1.3x (50k particles) to 4.6x (20k) a particles frame.
+  (SwiftShader) a surface frame took 1.3x (50k particles) to 4.6x (20k) a particles frame;
+  the whole command drew 1.28 frames/s against 2.93 (20k particles, 1280x720).
 
 colours (--look particles):
   One range for every frame (the viewer's 1st..99th percentile, over the whole run), so a

@@ -25,7 +25,9 @@ LOOKS = ("surface", "particles")
 #: A movie is drawn offline, so the surface is the default even on software WebGL, where the
 #: live viewer starts with particles: in SwiftShader at 1280x800 a surface frame took 306 ms
 #: against the particles' 67 at 20k particles, 295 against 235 at 50k (bench_look.py, the
-#: dam break's column, load 6-10 on 2 cores).
+#: dam break's column, load 6-10 on 2 cores, the targets at half resolution); the whole
+#: command (full-resolution targets, PNG and H.264 included) 1.28 frames/s against 2.93 for
+#: 16 frames of a 20k dam break at 1280x720 (load 7).
 DEFAULT_LOOK = "surface"
 DEFAULT_WIDTH, DEFAULT_HEIGHT = 1280, 720
 MIN_SIZE, MAX_SIZE = 16, 8192  # px; Chromium's viewport and textures stay well within
