@@ -310,3 +310,23 @@ def test_the_surface_follows_a_resize(page: Page) -> None:
         assert not errors(page), errors(page)
     finally:
         page.set_viewport_size(VIEWPORT)
+
+
+def test_isolated_particles_are_spray_and_a_lattice_is_not(page: Page) -> None:
+    """markSpray on a 6^3 lattice at the spacing, plus one particle 3 spacings away from it
+    and a pair 3 away the other way: the three are spray, the lattice is not."""
+    flags, count = view(
+        page,
+        """(() => {
+            const s = 0.02, pts = [];
+            for (let i = 0; i < 6; i++) for (let j = 0; j < 6; j++) for (let k = 0; k < 6; k++) {
+                pts.push(0.2 + i * s, 0.2 + j * s, 0.2 + k * s);
+            }
+            pts.push(0.2 + 8 * s, 0.25, 0.25, 0.2 - 3 * s, 0.25, 0.25, 0.2 - 3 * s, 0.25 + s, 0.25);
+            const n = pts.length / 3, flags = new Float32Array(n);
+            const count = view.surface.markSpray(Float32Array.from(pts), n, flags,
+                { lo: [0, 0, 0], hi: [1, 1, 1], spacing: s });
+            return [Array.from(flags), count];
+        })()""",
+    )
+    assert count == 3 and flags[-3:] == [1, 1, 1] and not any(flags[:-3])

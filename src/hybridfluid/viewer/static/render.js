@@ -316,6 +316,10 @@ export class FluidView {
     const geometry = new THREE.BufferGeometry();
     this.positions = new Float32Array(3 * capacity);
     this.colours = new Float32Array(capacity);
+    this.sprayFlags = new Float32Array(capacity); // the surface look's drops (markSpray)
+    const spray = new THREE.BufferAttribute(this.sprayFlags, 1).setUsage(THREE.DynamicDrawUsage);
+    geometry.setAttribute('spray', spray);
+    this.sprayStale = true;
     const pos = new THREE.BufferAttribute(this.positions, 3).setUsage(THREE.DynamicDrawUsage);
     const col = new THREE.BufferAttribute(this.colours, 1).setUsage(THREE.DynamicDrawUsage);
     geometry.setAttribute('position', pos);
@@ -344,6 +348,7 @@ export class FluidView {
     col.addUpdateRange(0, n);
     col.needsUpdate = true;
     this.geometry.setDrawRange(0, n);
+    this.sprayStale = true; // found again before the surface look draws these positions
     this.setColourMode(colourMode);
     this.dirty = true;
   }
@@ -416,6 +421,8 @@ export class FluidView {
     }
     this.scene.add(this.boxLines);
     if (this.surface) this.surface.length = Math.max(size.x, size.y, size.z);
+    this.box = { lo: lo.slice(), hi: hi.slice(), spacing: this.spacing };
+    this.sprayStale = true;
     // the obstacles are cut where they leave the box (they are solid inside it only)
     this.clipPlanes = [0, 1, 2].flatMap((k) => {
       const n = [0, 0, 0];
@@ -696,6 +703,14 @@ export class FluidView {
       start = performance.now();
     }
     if (this.look === 'surface') {
+      if (this.sprayStale && this.box) {
+        this.surface.markSpray(this.positions, this.n, this.sprayFlags, this.box);
+        const attr = this.geometry.getAttribute('spray');
+        attr.clearUpdateRanges();
+        attr.addUpdateRange(0, this.n);
+        attr.needsUpdate = true;
+        this.sprayStale = false;
+      }
       this.points.visible = false;
       this.surface.render({
         scene: this.scene,

@@ -15,7 +15,9 @@
 //   composite  to the screen: normals from the smoothed depth, Fresnel reflection of a
 //              procedural sky, refraction of the scene target, Beer-Lambert absorption by the
 //              thickness, a specular highlight; it writes the surface's depth, so the pointer
-//              marker drawn afterwards is hidden by the water in front of it.
+//              marker drawn afterwards is hidden by the water in front of it;
+//   spray      particles with few neighbours (flying drops, found on the CPU: markSpray) are
+//              left out of the passes above and drawn as small white discs over the water.
 
 import * as THREE from './vendor/three/three.module.js';
 
@@ -29,10 +31,17 @@ void main() {
 
 // the particles as spheres; the point's size as in the particle look (render.js)
 const SPHERE_VERTEX = /* glsl */ `
+attribute float spray;          // 1: a drop drawn as spray, not part of the surface
 uniform float uRadius;          // sphere radius, m
 uniform float uViewportHeight;  // the target's height, px
+uniform float uSpray;           // draw the spray (1) or the rest (0)
 varying vec3 vCentre;           // view space
 void main() {
+  if ((spray > 0.5) != (uSpray > 0.5)) { // not this pass's: outside the clip volume
+    gl_Position = vec4(2.0, 2.0, 2.0, 1.0);
+    gl_PointSize = 1.0;
+    return;
+  }
   vec4 mv = modelViewMatrix * vec4(position, 1.0);
   vCentre = mv.xyz;
   gl_Position = projectionMatrix * mv;
@@ -53,6 +62,17 @@ void main() {
   vec4 clip = projectionMatrix * vec4(p, 1.0);
   gl_FragDepth = 0.5 * clip.z / clip.w + 0.5; // the nearest sphere wins, not the nearest centre
   gl_FragColor = vec4(-p.z, 0.0, 0.0, 1.0);   // eye distance along the view axis, m (0: none)
+}
+`;
+
+const SPRAY_FRAGMENT = /* glsl */ `
+varying vec3 vCentre;
+void main() {
+  vec2 c = gl_PointCoord * 2.0 - 1.0;
+  float r2 = dot(c, c);
+  if (r2 > 1.0) discard;
+  gl_FragColor = vec4(vec3(0.78, 0.85, 0.9) * (0.75 + 0.25 * sqrt(1.0 - r2)), 1.0);
+  #include <colorspace_fragment>
 }
 `;
 
@@ -314,7 +334,9 @@ export class SurfacePipeline {
     this.pongTarget = target(1, 1, type);
     this.thicknessTarget = target(1, 1, type, { filter: THREE.LinearFilter });
 
-    const sphereUniforms = () => ({ uRadius: { value: 0.01 }, uViewportHeight: { value: 1 } });
+    const sphereUniforms = (spray = 0) => ({
+      uRadius: { value: 0.01 }, uViewportHeight: { value: 1 }, uSpray: { value: spray },
+    });
     this.depthMaterial = new THREE.ShaderMaterial({
       vertexShader: SPHERE_VERTEX,
       fragmentShader: DEPTH_FRAGMENT,
@@ -331,13 +353,28 @@ export class SurfacePipeline {
       blendSrc: THREE.OneFactor,
       blendDst: THREE.OneFactor,
     });
+    this.sprayMaterial = new THREE.ShaderMaterial({
+      vertexShader: SPHERE_VERTEX,
+      fragmentShader: SPRAY_FRAGMENT,
+      uniforms: sphereUniforms(1),
+    });
     this.depthPoints = new THREE.Points(undefined, this.depthMaterial);
     this.thicknessPoints = new THREE.Points(undefined, this.thicknessMaterial);
-    for (const p of [this.depthPoints, this.thicknessPoints]) p.frustumCulled = false;
+    this.sprayPoints = new THREE.Points(undefined, this.sprayMaterial);
     this.depthScene = new THREE.Scene();
     this.depthScene.add(this.depthPoints);
     this.thicknessScene = new THREE.Scene();
     this.thicknessScene.add(this.thicknessPoints);
+    this.sprayScene = new THREE.Scene();
+    this.sprayScene.add(this.sprayPoints);
+    for (const p of [this.depthPoints, this.thicknessPoints, this.sprayPoints]) {
+      p.frustumCulled = false;
+    }
+    this.spray = true;          // find and draw the spray (markSpray)
+    this.sprayNeighbours = 4;   // a drop has fewer neighbours than this within sprayReach
+    this.sprayReach = 1.6;      // in particle spacings (a lattice has 18 within 1.6)
+    this.sprayCount = 0;        // particles drawn as spray in the last frame
+    this._grid = null;
 
     this.smooth = new Pass(new THREE.ShaderMaterial({
       vertexShader: FULLSCREEN_VERTEX,
@@ -471,6 +508,73 @@ export class SurfacePipeline {
     return { x: px0, y: py0, w: px1 - px0, h: py1 - py0 };
   }
 
+  /**
+   * Flag the particles with fewer than sprayNeighbours others within sprayReach spacings as
+   * spray: `flags` (n float32, the geometry's 'spray' attribute) get 1 there, 0 elsewhere
+   * (all 0 when this.spray is off). A uniform grid of that cell size, counting-sorted, over
+   * the box `lo`..`hi` (positions outside are clamped into it). Returns the spray count.
+   */
+  markSpray(positions, n, flags, { lo, hi, spacing }) {
+    flags.fill(0, 0, n);
+    if (!this.spray || n === 0) return (this.sprayCount = 0);
+    const reach = this.sprayReach * spacing;
+    const r2 = reach * reach;
+    const dims = [0, 1, 2].map((k) => Math.max(1, Math.ceil((hi[k] - lo[k]) / reach)));
+    const cells = dims[0] * dims[1] * dims[2];
+    if (cells > 8e6) return (this.sprayCount = 0); // a huge box for its spacing: no spray
+    const g = this._grid;
+    if (!g || g.start.length < cells + 1 || g.order.length < n) {
+      this._grid = {
+        start: new Int32Array(cells + 1),
+        cell: new Int32Array(Math.max(n, g?.order.length ?? 0)),
+        order: new Int32Array(Math.max(n, g?.order.length ?? 0)),
+      };
+    }
+    const { start, cell, order } = this._grid;
+    start.fill(0, 0, cells + 1);
+    const cellOf = (v, k) => Math.min(dims[k] - 1, Math.max(0, Math.floor((v - lo[k]) / reach)));
+    for (let i = 0; i < n; i++) {
+      const c = (cellOf(positions[3 * i + 2], 2) * dims[1] + cellOf(positions[3 * i + 1], 1)) * dims[0]
+        + cellOf(positions[3 * i], 0);
+      cell[i] = c;
+      start[c + 1]++;
+    }
+    for (let c = 0; c < cells; c++) start[c + 1] += start[c];
+    const fill = start.slice(0, cells); // (a copy: the next free slot of each cell)
+    for (let i = 0; i < n; i++) order[fill[cell[i]]++] = i;
+    let count = 0;
+    const need = this.sprayNeighbours;
+    for (let i = 0; i < n; i++) {
+      const x = positions[3 * i], y = positions[3 * i + 1], z = positions[3 * i + 2];
+      const cx = cellOf(x, 0), cy = cellOf(y, 1), cz = cellOf(z, 2);
+      let found = 0;
+      for (let dz = -1; dz <= 1 && found < need; dz++) {
+        const kz = cz + dz;
+        if (kz < 0 || kz >= dims[2]) continue;
+        for (let dy = -1; dy <= 1 && found < need; dy++) {
+          const ky = cy + dy;
+          if (ky < 0 || ky >= dims[1]) continue;
+          for (let dx = -1; dx <= 1 && found < need; dx++) {
+            const kx = cx + dx;
+            if (kx < 0 || kx >= dims[0]) continue;
+            const c = (kz * dims[1] + ky) * dims[0] + kx;
+            for (let s = start[c]; s < start[c + 1]; s++) {
+              const j = order[s];
+              if (j === i) continue;
+              const ex = positions[3 * j] - x, ey = positions[3 * j + 1] - y, ez = positions[3 * j + 2] - z;
+              if (ex * ex + ey * ey + ez * ez < r2 && ++found >= need) break;
+            }
+          }
+        }
+      }
+      if (found < need) {
+        flags[i] = 1;
+        count++;
+      }
+    }
+    return (this.sprayCount = count);
+  }
+
   render({ scene, camera, geometry, light }) {
     const renderer = this.renderer;
     const previousTarget = renderer.getRenderTarget();
@@ -511,6 +615,7 @@ export class SurfacePipeline {
     }
     this.depthPoints.geometry = geometry;
     this.thicknessPoints.geometry = geometry;
+    this.sprayPoints.geometry = geometry;
     renderer.setClearColor(0x000000, 0);
     // the filter reads a little outside the rectangle: the targets are cleared whole
     for (const rt of [this.depthTarget, this.pingTarget, this.pongTarget, this.thicknessTarget]) {
@@ -572,6 +677,14 @@ export class SurfacePipeline {
     renderer.setScissorTest(true);
     this.composite.run(renderer, previousTarget);
     renderer.setScissorTest(scissor);
+    if (this.sprayCount > 0) { // over the water, hidden by what is in front of them
+      this.sprayMaterial.uniforms.uRadius.value = 0.3 * r; // drops, smaller than the beads
+      this.sprayMaterial.uniforms.uViewportHeight.value = this.height;
+      const autoClear = renderer.autoClear;
+      renderer.autoClear = false;
+      renderer.render(this.sprayScene, camera);
+      renderer.autoClear = autoClear;
+    }
     this._mark('composite');
   }
 
@@ -602,7 +715,7 @@ export class SurfacePipeline {
   dispose() {
     for (const rt of [this.sceneTarget, this.depthTarget, this.pingTarget, this.pongTarget,
       this.thicknessTarget]) rt.dispose();
-    for (const m of [this.depthMaterial, this.thicknessMaterial, this.smooth.material,
-      this.copy.material, this.composite.material]) m.dispose();
+    for (const m of [this.depthMaterial, this.thicknessMaterial, this.sprayMaterial,
+      this.smooth.material, this.copy.material, this.composite.material]) m.dispose();
   }
 }
