@@ -832,6 +832,7 @@ def test_the_colour_legend_follows_the_fluid_smoothly_and_locks(
     assert shown_moves < frame_moves, (shown_moves, frame_moves)
     page.locator("#legend-lock").check()
     assert state(page)["legendLocked"] is True
+    page.wait_for_timeout(300)  # the legend's text is redrawn at 4 Hz
     locked = page.evaluate(SAMPLE_RANGES_JS, [15, 100])
     assert len({(lo, hi) for lo, hi, *_ in locked}) == 1, "the locked range moved"
     assert len({text for *_, text in locked}) == 1  # and so did the legend's text not

@@ -787,22 +787,26 @@ class SimRunner:
         if fit is None:
             return
         n_to = self.sim.n
-        rtf_to = fit.history[-1][1] if fit.history else None
+        # measured at the count it leaves (not when a pause cut the verification short)
+        rtf_to = next((r for n, r in reversed(fit.history) if n == n_to), None)
         if problem is not None:
             message = f"fit to this machine stopped: {problem}"
         elif fit.n_from == n_to:
             message = (
-                f"{n_to:,} particles run at {rtf_to:.2g}x real time here: kept"
+                f"{n_to:,} particles run at {rtf_to:.2g}× real time here: kept"
                 if rtf_to is not None
                 else f"{n_to:,} particles: kept"
             )
+        elif rtf_to is None:
+            message = f"{fit.n_from:,} particles ran at {fit.rtf_from:.2g}× real time; now {n_to:,}"
         else:
             message = (
-                f"{fit.n_from:,} particles ran at {fit.rtf_from:.2g}x real time; "
-                f"{n_to:,} run at {rtf_to:.2g}x (measured)"
+                f"{fit.n_from:,} particles ran at {fit.rtf_from:.2g}× real time; "
+                f"{n_to:,} run at {rtf_to:.2g}× (measured)"
             )
             if not ok:
-                message += f", still below {FIT_TARGET_RTF:g}x"
+                message += f", still below {FIT_TARGET_RTF:g}× (this machine is too slow "
+                message += "for this scene in real time, or busy)"
         result = {
             "n_from": fit.n_from,
             "n_to": n_to,

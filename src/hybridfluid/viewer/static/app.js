@@ -431,12 +431,16 @@ function updateFitBox() {
     state.slowSince = null;
   }
   const slow = state.slowSince != null && now - state.slowSince >= SLOW_FOR_MS;
-  if (slow && !state.offerDismissed && $('fit-note').hidden) {
+  const offering = !$('fit-note').hidden && !$('fit-offer').hidden;
+  if (slow && !state.offerDismissed && ($('fit-note').hidden || offering)) {
+    // shown, or kept up to date: the rate and the count it would take now
     showFitNote(`Running at ${realTime(s.rtf)} on this machine.`, {
       level: 'warn',
       offer: `use about ${fmtCount(fitGuess(n, s.rtf))} particles`,
       ms: 0,
     });
+  } else if (offering && !slow && (fitting() || !measured)) {
+    hideFitNote(); // fitting now, paused or compiling: the offer has nothing to say
   }
   if (!$('fit-note').hidden && now > fitNoteUntil) hideFitNote();
 }
