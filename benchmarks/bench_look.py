@@ -14,9 +14,12 @@ one-pixel read of the screen before and after (Chromium's ``gl.finish()`` does n
 its GPU process), and gives the median frame time; for the surface also the median time of
 each pass, each closed by the same read: **scene** (the floor, box and obstacles into their
 target and onto the screen), **depth** (the spheres' depth), **smoothing** (the narrow-range
-filter's iterations), **thickness**, **composite** (the shading to the screen). The reads
+filter's iterations), **thickness**, **composite** (the shading to the screen, the spray
+drawn over it), and the **spray search** (``markSpray``, JavaScript on the CPU, once per
+frame received, not part of the frame time). The reads
 themselves cost a little (part of every figure). ``--scale`` sets the surface targets'
-resolution (default: the page's, 0.5 on software WebGL).
+resolution (default: the live viewer's, 0.5 on software WebGL and 1 on hardware; ``hybridfluid
+render`` uses 1).
 
 Prints one row per size and look, and the machine's load (``/proc/loadavg``) before and after:
 other processes on the cores make every figure larger.
@@ -37,7 +40,7 @@ from hybridfluid.render.run_folder import RunInfo
 from hybridfluid.scenes import load_scene, resolve
 from hybridfluid.viewer.protocol import obstacle_info
 
-PASSES = ("scene", "depth", "smoothing", "thickness", "composite")
+PASSES = ("scene", "depth", "smoothing", "thickness", "composite", "spray search (CPU)")
 
 
 def scene_run(name: str, n: int) -> tuple[RunInfo, np.ndarray]:
@@ -81,8 +84,10 @@ def main(argv: list[str] | None = None) -> int:
             colour = np.zeros(len(x), np.float32)
             for look in ("particles", "surface"):
                 page.setup(run, color_by="speed", camera=Camera(), look=look)
-                if args.scale is not None:
-                    page.page.evaluate(f"hfStill.view().surface.setScale({args.scale})")
+                scale = args.scale
+                if scale is None:  # the live viewer's (render.js: 0.5 on software WebGL)
+                    scale = page.page.evaluate("hfStill.view().software ? 0.5 : 1")
+                page.page.evaluate(f"hfStill.view().surface.setScale({scale})")
                 page.draw(x, colour)  # the first draw compiles the shaders
                 page.page.evaluate("hfStill.view().profile(2)")
                 t0 = time.perf_counter()
@@ -90,6 +95,17 @@ def main(argv: list[str] | None = None) -> int:
                 wall = time.perf_counter() - t0
                 scale = page.page.evaluate("hfStill.view().surface?.scale ?? null")
                 rows.append((len(x), look, prof, wall, scale))
+                if look == "surface":  # the spray's search, on the CPU, once per new frame
+                    spray_ms, _sprayed = page.page.evaluate(
+                        """(k) => { const v = hfStill.view(), s = v.surface; let c = 0;
+                        const t = performance.now();
+                        for (let i = 0; i < k; i++) {
+                            c = s.markSpray(v.positions, v.n, v.sprayFlags, v.box);
+                        }
+                        return [(performance.now() - t) / k, c]; }""",
+                        5,
+                    )
+                    prof.setdefault("passes", {})["spray search (CPU)"] = spray_ms
                 passes = prof.get("passes") or {}
                 extra = "  ".join(f"{p} {passes[p]:6.1f}" for p in PASSES if p in passes)
                 print(
