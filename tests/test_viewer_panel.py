@@ -392,10 +392,11 @@ def test_camera_views_look_along_their_axes(page: Page) -> None:
     assert result["homeAgain"] < 1e-9, "home is not the opening view"
 
 
-def test_panel_levels_fit_and_screenshots(page: Page, tmp_path: Path) -> None:
+def test_panel_levels_fit_and_screenshots(page: Page, viewer, tmp_path: Path) -> None:
     """The basic level is open and the advanced closed at first; the look choice is in the
     basic level's view part. Every number fits its box and no name is cut short, with either
-    level open (screenshots of both in tmp_path, to look at)."""
+    level open and with each live solver (screenshots in tmp_path, to look at)."""
+    runner = viewer.runner
     basic = page.locator("#panel .hf-basic")
     assert "lil-closed" not in (basic.get_attribute("class") or "")
     assert "lil-closed" in (page.locator("#panel .hf-advanced").get_attribute("class") or "")
@@ -424,6 +425,12 @@ def test_panel_levels_fit_and_screenshots(page: Page, tmp_path: Path) -> None:
     page.locator("#panel").screenshot(path=str(tmp_path / "panel_advanced.png"))
     assert visible(page, "scorr_k")
     assert page.evaluate(cut) == []
+    for solver in ("wcsph", "flip"):  # the other solvers' rows fit as well
+        runner.set_params(solver=solver).result(WAIT_S)
+        wait_page_param(page, "solver", solver)
+        page.wait_for_timeout(100)
+        assert page.evaluate(cut) == [], solver
+    page.locator("#panel").screenshot(path=str(tmp_path / "panel_advanced_flip.png"))
 
 
 def test_the_panels_checks_agree_with_the_servers(page: Page) -> None:
