@@ -117,7 +117,8 @@ def add_parser(subparsers: Any) -> None:
         action="store_true",
         help="keep the scene's particle count at the start (by default, unless --set "
         "particles=N is given, the viewer measures the real-time factor once the kernels "
-        "are ready and lowers the count until the scene keeps up with real time)",
+        "are ready and, below real time, lowers the count, at most 4x, towards one that "
+        "keeps up; the page's 'fit to this machine' goes further)",
     )
     parser.add_argument(
         "--new-token",
