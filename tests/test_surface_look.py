@@ -232,6 +232,7 @@ def test_toggling_the_look_both_ways(page: Page) -> None:
     try:
         assert view(page, "view.look") == "surface"
         water = picture(page)
+        view(page, "(window.hfLooks = [], view.onLookChange = (look) => hfLooks.push(look))")
         assert view(page, "view.setLook('particles')") is True
         beads = picture(page)
         reason = view(page, "view.lookReason")
@@ -240,6 +241,7 @@ def test_toggling_the_look_both_ways(page: Page) -> None:
         assert view(page, "view.look") == "particles"
         assert view(page, "view.setLook('surface')") is True
         again = picture(page)
+        assert page.evaluate("hfLooks") == ["particles", "surface"]  # the panel's hook
         changed = np.abs(beads - water).sum(axis=-1) > 30
         assert changed.mean() > 0.01, "the surface looks like the particles"
         # back to the surface: the same picture as before
@@ -249,7 +251,7 @@ def test_toggling_the_look_both_ways(page: Page) -> None:
         assert np.abs(water[far] - beads[far]).mean() < 1.0
         assert not errors(page), errors(page)
     finally:
-        view(page, "view.setLook('surface')")
+        view(page, "(view.onLookChange = null, view.setLook('surface'))")
 
 
 def test_the_marker_and_hit_test_work_in_the_surface_look(page: Page) -> None:

@@ -172,6 +172,9 @@ export class FluidView {
     this.overlay.add(this.marker);
 
     this.surface = null;
+    // called with (look, reason) whenever the look changes after the start (setLook, or the
+    // hardware default's probe falling back to particles): for the panel's look control
+    this.onLookChange = null;
     this.setupLooks();
     // the newest view, for the pages' test hooks and the benchmark: import('./render.js')
     FluidView.current = this;
@@ -224,7 +227,7 @@ export class FluidView {
     if (asked && !this.looks.includes(asked)) {
       console.warn(`hybridfluid: ?look=${asked} is not one of ${this.looks.join(', ')};`, this.lookReason);
     }
-    this.applyLook();
+    this.dirty = true;
   }
 
   /**
@@ -245,6 +248,7 @@ export class FluidView {
 
   applyLook() {
     this.dirty = true; // tick() draws the look that is set
+    this.onLookChange?.(this.look, this.lookReason);
   }
 
   /**
@@ -273,9 +277,9 @@ export class FluidView {
       this.look = 'particles';
       this.lookReason = `particles: the water surface took ${what} on ${this.rendererName}, `
         + `over the ${SURFACE_BUDGET_MS.toFixed(0)} ms budget; choose the surface look to see it anyway`;
-      this.applyLook();
     }
     this.defaultReason = this.lookReason;
+    this.applyLook();
   }
 
   /**
