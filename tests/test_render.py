@@ -277,6 +277,14 @@ def test_obstacles_are_drawn_where_they_are(obstacle_run: Path, stills, tmp_path
         before = plain[y - 2 : y + 3, x - 2 : x + 3].reshape(-1, 3)
         assert (before.mean(axis=1) < 50).all(), f"{name}: {before.tolist()} without it"
     assert np.abs(img - plain).mean() > 0.5  # and the dashed edges differ from the plain box
+    # the surface look draws the same solids (its scene pass), here clear of the water
+    surface = tmp_path / "surface"
+    render.render(obstacle_run, surface, options=options(look="surface"), frames="0", quiet=True)
+    water = read_png(surface / "frame_000000.png")
+    for x, y in px.round().astype(int):
+        np.testing.assert_array_equal(
+            water[y - 2 : y + 3, x - 2 : x + 3], img[y - 2 : y + 3, x - 2 : x + 3]
+        )
 
 
 # --- the movie ------------------------------------------------------------------------------------
