@@ -258,3 +258,15 @@ def test_a_follower_sees_every_batch_and_changes_no_bit(monkeypatch):
     unfollow()
     followed.step(2)
     assert len(seen) == 2
+
+
+def test_a_refusal_names_the_parameter_that_was_changed():
+    """A combination check speaks of the parameters it weighs the change against (here PBF's
+    iterations and step): the refusal still starts with what the caller changed, gravity."""
+    sim = small("dam_break", n=2000, solver="pbf", pbf_iterations=1, time_step=1 / 120)
+    with pytest.raises(hf.ParamError) as refused:
+        sim.set_params(gravity=[0, -40, 0])
+    text = str(refused.value)
+    assert text.startswith("gravity = [0, -40, 0]: refused: pbf_iterations = 1"), text
+    assert "or lower gravity" in text
+    assert sim.params.gravity == (0.0, -9.81, 0.0)

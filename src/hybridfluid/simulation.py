@@ -15,7 +15,7 @@ import numpy as np
 
 from .backends import make_backend
 from .kernels import lattice_kernel_sum
-from .params import PARAM_SPECS, FluidParams, ParamError, unknown_key_message
+from .params import PARAM_SPECS, FluidParams, ParamError, short_repr, unknown_key_message
 from .scenes import Scene, geometry_problem, h_over_spacing_problem, load_scene, resolve
 from .solver import Geometry, PBFLimits, StepLimits, Substep, solver_class
 from .state import ParticleState
@@ -272,15 +272,27 @@ class Simulation:
                     f"(e.g. --set {name}=...) and reset"
                 )
         with self._lock:
-            new = self._params.replace(**live)
-            vel = self._host_state(writable=False).vel.astype(np.float64)
-            vmax = float(np.sqrt((vel * vel).sum(axis=0).max()))
-            _check_combination(new, self.spacing, self._box_diagonal, vmax)
-            if new.solver != self._params.solver:
-                solver = self._switched_solver(new)
-            else:
-                self._solver.check_params(new)
-                solver = self._solver
+            try:
+                new = self._params.replace(**live)
+                vel = self._host_state(writable=False).vel.astype(np.float64)
+                vmax = float(np.sqrt((vel * vel).sum(axis=0).max()))
+                _check_combination(new, self.spacing, self._box_diagonal, vmax)
+                if new.solver != self._params.solver:
+                    solver = self._switched_solver(new)
+                else:
+                    self._solver.check_params(new)
+                    solver = self._solver
+            except ParamError as exc:
+                # a refusal names what was changed first, whatever check it came from (the
+                # combination checks speak of the other parameters they weigh it against)
+                text = str(exc)
+                if any(text.startswith(name) for name in live):
+                    raise
+                changed = ", ".join(
+                    f"{name} = {short_repr(list(v) if isinstance(v, tuple) else v)}"
+                    for name, v in live.items()
+                )
+                raise ParamError(f"{changed}: refused: {text}") from None
             self._solver = solver
             for name in live:
                 old = getattr(self._params, name)

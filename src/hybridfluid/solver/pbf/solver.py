@@ -207,9 +207,9 @@ class PBF(SolverDefaults):
                 f"pbf_iterations = {params.pbf_iterations} at time_step = "
                 f"{params.time_step:.3g} s (dt = {limits.dt:.3g} s) cannot hold this fluid: the "
                 f"projections carry corrections at {c_eff:.3g} m/s (pbf_iterations x h / dt), "
-                f"the free fall across the box reaches {v_fall:.3g} m/s (Mach {mach:.2f} > "
-                f"{MAX_MACH:g}); use pbf_iterations >= {need} or time_step <= "
-                f"{dt_max:.3g} s"
+                f"the free fall across the box under gravity {list(params.gravity)} reaches "
+                f"{v_fall:.3g} m/s (Mach {mach:.2f} > {MAX_MACH:g}); use pbf_iterations >= "
+                f"{need} or time_step <= {dt_max:.3g} s, or lower gravity"
             )
 
     def likely_cause(self, params: FluidParams, dt: float, limits, recent: list[str]) -> str:
