@@ -280,3 +280,34 @@ def test_a_broken_set_up_is_warned_about_after_seconds_naming_the_parameter() ->
     assert after == []
     sent = [e for e in events if e["type"] == "warning"]
     assert sent[0]["active"] is True and any(e["active"] is False for e in sent)
+
+
+def test_a_session_through_a_fit_and_held_pushes_replays_bit_for_bit(monkeypatch, tmp_path) -> None:
+    """The fit's rebuild (a scene line, then the live edits it keeps) and a push acting
+    over its motion's time (a push line at each batch) are logged as the replay repeats
+    them: the replay ends on the live run's state, bit for bit."""
+    from hybridfluid.replay import replay
+
+    monkeypatch.setattr(runner_module, "FIT_MEASURE_S", 0.4)
+    monkeypatch.setattr(runner_module, "FIT_SETTLE_S", 0.1)
+    monkeypatch.setattr(runner_module, "FIT_TARGET_RTF", 1e4)
+    monkeypatch.setattr(runner_module, "FIT_AIM_RTF", 1e4)
+    runner = SimRunner("dam_break", overrides={"particles": 3000}, record_dir=tmp_path)
+    try:
+        runner.start().result(120)
+        path = runner.start_recording().result(30)
+        runner.set_params(viscosity=0.02).result(30)
+        runner.push(**RAY, duration=0.3).result(30)
+        result = runner.fit().result(120)
+        runner.push(**RAY, duration=0.3).result(30)
+        time.sleep(0.4)
+        runner.pause().result(30)
+        steps, t, x = runner.sim.steps, runner.sim.time, runner.sim.state.x.copy()
+        runner.stop_recording().result(30)
+    finally:
+        runner.stop()
+    assert result["n_to"] < result["n_from"]
+    out = replay(path)
+    assert out.exact and out.verified is True, out.warnings
+    assert (out.sim.steps, out.sim.time, out.sim.n) == (steps, t, result["n_to"])
+    assert out.sim.state.x.tobytes() == x.tobytes()
