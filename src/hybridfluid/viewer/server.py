@@ -864,10 +864,6 @@ def serve(
     the simulation refuses, ViewerError.
     """
     say = _carry_on(say or (lambda line: print(line, flush=True)))
-    if token is None:
-        token, note = user_token(new=new_token)
-        if note is not None:
-            warn(f"hybridfluid view: note: {note}")
     try:
         runner = SimRunner(
             scene,
@@ -881,6 +877,10 @@ def serve(
         raise
     except ValueError as exc:  # a setting the simulation refuses (as 'run' reports it)
         raise ViewerError(str(exc)) from None
+    if token is None:  # after the scene is known good: a refused one writes no file
+        token, note = user_token(new=new_token)
+        if note is not None:
+            warn(f"hybridfluid view: note: {note}")
     server = ViewerServer(runner, token=token, static_dir=static_dir, host=host)
     asyncio.run(_serve(server, port=port, open_browser=open_browser, say=say))
 
