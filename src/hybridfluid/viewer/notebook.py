@@ -77,6 +77,7 @@ class NotebookRunner(SimRunner):
         self._driven_at: float | None = None
         self._follow_lock = threading.Lock()
         self._params_seen = sim.params
+        self._stale = False  # a batch's frame was skipped (the rate): the thread publishes it
         self._unfollow = sim.follow(self._on_batch)
 
     # --- following (the notebook's thread) ---------------------------------------------------
@@ -109,7 +110,29 @@ class NotebookRunner(SimRunner):
                 self._running = True
             if back or now - self._published_at >= 1.0 / MAX_FPS:
                 self._published_at = now
+                self._set_stale(False)
                 self._publish()
+            else:
+                # too soon after the last frame: the runner's thread publishes this state
+                # once the interval is up, unless a newer batch does first (so the state a
+                # cell ends on is always shown)
+                self._set_stale(True)
+
+    def _set_stale(self, stale: bool) -> None:
+        with self._cond:
+            self._stale = stale
+            if stale:
+                self._cond.notify_all()
+
+    def _publish_stale(self) -> None:
+        """The runner's thread: publish the state whose frame the rate skipped."""
+        with self._follow_lock:  # the notebook's thread's order: this lock, then the sim's
+            with self._cond:
+                if not self._stale:
+                    return
+                self._stale = False
+            self._published_at = _time.perf_counter()
+            self._publish()
 
     def _emit_scene(self) -> None:
         self._emit(protocol.event("scene", **self.describe()))
@@ -161,15 +184,25 @@ class NotebookRunner(SimRunner):
         try:
             self._publish()
             while True:
+                stale = False
                 with self._cond:
                     while not (self._stopping or self._commands):
-                        self._cond.wait()
+                        if not self._stale:
+                            self._cond.wait()
+                            continue
+                        wait = self._published_at + 1.0 / MAX_FPS - _time.perf_counter()
+                        if wait <= 0:
+                            stale = True
+                            break
+                        self._cond.wait(wait)
                     if self._stopping:
                         break
                     commands = list(self._commands)
                     self._commands.clear()
                     self._queued_pushes.clear()
                     self._interrupt = False
+                if stale:
+                    self._publish_stale()
                 # each command takes the simulation's lock: it waits for the notebook's
                 # batch in progress to end, and acts before the next
                 self._apply_commands(commands)
