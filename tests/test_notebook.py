@@ -190,6 +190,11 @@ def test_the_notebook_drives_and_the_inline_view_follows(kernel, browser, host) 
             "window.hf && hf.state().connected && hf.state().frames > 0", timeout=WAIT_MS
         )
         assert inner.evaluate("hf.state().time") == 0
+        # what the notebook drives is not offered: the run buttons, the scene, the fit
+        assert inner.evaluate("hf.state().driver") == "notebook"
+        assert inner.locator("#panel button[data-action=toggle]").is_hidden()
+        assert inner.locator("#fit-button").is_hidden()
+        assert inner.locator("#panel [data-control=look]").is_visible()
         # the notebook steps; the view follows while the cell runs, with no click in the page
         kernel("sim.advance_to(0.1)")
         inner.wait_for_function("hf.state().time >= 0.0999", timeout=WAIT_MS)

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import html
+import json
 import threading
 import time as _time
 from pathlib import Path
@@ -230,6 +231,12 @@ class NotebookServer(ViewerServer):
     def url(self) -> str:
         # the token in the query too: the page's WebSocket URL takes it from there
         return f"{self.origin}/{self.token}/?token={self.token}"
+
+    def _welcome(self) -> str:
+        # the page hides what the notebook drives (its run controls, scene, count, fit)
+        event = json.loads(super()._welcome())
+        event["driver"] = "notebook"
+        return json.dumps(event)
 
     def _make_app(self) -> web.Application:
         app = super()._make_app()

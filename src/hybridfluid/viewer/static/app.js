@@ -5,6 +5,7 @@
 import { Connection } from './connection.js';
 import { cssGradient } from './colormap.js';
 import { FluidView } from './render.js';
+import { setCameraView } from './camera.js';
 import { Panel, formatNumber } from './panel.js';
 import { PointerForcing } from './pointer.js';
 import { COLOUR_UNITS, decodeFrameInto, readHeader } from './protocol.js';
@@ -117,7 +118,36 @@ const panel = new Panel({
   control: (action) => control(action),
   record: (action) => send({ type: 'record', action }, { withId: true }),
   particleSize: (f) => view?.setParticleSize(f),
+  camera: (name) => view && setCameraView(view, name),
+  look: (mode) => {
+    if (view?.setLook(mode)) updateStats();
+  },
+  looks: () => view?.looks ?? ['particles'],
+  currentLook: () => view?.look ?? 'particles',
 });
+
+// the look the view chose (surface, or particles on software WebGL) and why; a change the
+// view makes itself (its frame-rate check on hardware) reaches the panel and the page
+if (view) {
+  view.onLookChange = (look, reason) => {
+    panel.setLookOptions(view.looks, look);
+    if (reason) showMessage(reason, { level: 'info', ms: 8000 });
+    updateStats();
+  };
+}
+
+/** A page inside a notebook (`sim.show()`: the welcome's driver 'notebook'): the notebook
+ * steps the simulation, so the run controls, the scene, the count and the fit button are
+ * hidden (the count and the real-time factor stay). */
+function applyDriver() {
+  const driven = state.driver === 'notebook';
+  $('fit-button').hidden = driven;
+  $('help').textContent = driven
+    ? 'drag: orbit · wheel: zoom · right-drag: pan · move over the fluid: push · the notebook runs the simulation'
+    : HELP_TEXT;
+  panel.setDriven(driven);
+}
+const HELP_TEXT = $('help').textContent;
 
 /** A run control; what it leaves running or paused is known at once (the 4 Hz status
  * says it up to 250 ms later: a Space right after Step read 'running' and paused). */
@@ -241,8 +271,11 @@ function onEvent(msg) {
       state.params = msg.params || {};
       state.scenes = msg.scenes || [];
       state.running = !!msg.running;
+      state.driver = msg.driver ?? null;
       panel.build(msg);
       panel.setColourBy(state.colourBy);
+      if (view) panel.setLookOptions(view.looks, view.look);
+      applyDriver();
       // centre the picture in the part of the window the panel leaves free
       view?.setInset(panel.gui.domElement.getBoundingClientRect().width + 20);
       applyScene(msg.scene);
@@ -545,7 +578,8 @@ function updateStats() {
 
   const fc = state.frameColour;
   const legend = $('legend');
-  if (fc && fc.mode !== 'plain') {
+  // the surface look draws water, not colours: no legend then
+  if (fc && fc.mode !== 'plain' && view?.look !== 'surface') {
     legend.hidden = false;
     $('legend-bar').style.background = cssGradient(fc.mode);
     $('legend-title').textContent = `${fc.mode} (${COLOUR_UNITS[fc.mode]})`;
@@ -616,6 +650,9 @@ window.addEventListener('keydown', (e) => {
 
 window.hf = {
   state: () => ({
+    driver: state.driver ?? null,
+    look: view?.look ?? null,
+    lookReason: view?.lookReason ?? null,
     connected: state.connected,
     connState: state.connState,
     n: state.n,

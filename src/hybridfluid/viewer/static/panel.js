@@ -857,6 +857,18 @@ export class Panel {
     this.colourCtrl?.updateDisplay();
   }
 
+  /**
+   * A page whose simulation another program steps (a notebook's `sim.show()`): the run
+   * buttons, Record, the scene and the particle count are that program's, so they are hidden;
+   * the parameters and the view stay.
+   */
+  setDriven(driven) {
+    this.driven = !!driven;
+    const row = this.runButton?.parentElement;
+    if (row) row.style.display = this.driven ? 'none' : '';
+    for (const ctrl of [this.recordButton, this.sceneCtrl, this.countCtrl]) ctrl?.show(!this.driven);
+  }
+
   /** The look shown in the look choice (the page's current one), without sending it. */
   setLook(mode) {
     if (this.view.look === mode) return;
