@@ -197,6 +197,15 @@ def pause(page: Page, runner: SimRunner) -> None:
     page.wait_for_function("!hf.state().running", timeout=WAIT_MS)
 
 
+def open_advanced(page: Page) -> None:
+    """Open the panel's advanced level (closed at first; the solver's internals are there)."""
+    page.locator("#panel .hf-advanced > .lil-title").click()
+    page.wait_for_function(
+        "() => { const f = document.querySelector('#panel .hf-advanced');"
+        " return !f.classList.contains('lil-closed') && !f.classList.contains('lil-transition'); }"
+    )
+
+
 def pixels(page: Page, png: bytes, points) -> np.ndarray:
     """RGB of a screenshot at client points (decoded by the browser: no imaging library)."""
     return np.array(
@@ -284,7 +293,8 @@ def test_canvas_shows_the_particles(page: Page, viewer: ServerThread, tmp_path: 
     fluid = [screen(page, centroid)] + [screen(page, p) for p in sample]
     w, h = VIEWPORT["width"], VIEWPORT["height"]
     assert all(0 <= sx < w and 0 <= sy < h for sx, sy in fluid), fluid[:5]
-    corner = [(3 + i, 60 + j) for i in range(0, 20, 4) for j in range(0, 20, 4)]  # top left
+    # top left, under the status line and the fit box
+    corner = [(3 + i, 110 + j) for i in range(0, 20, 4) for j in range(0, 20, 4)]
     rgb = pixels(page, png, fluid + corner)
     fluid_rgb, corner_rgb = rgb[: len(fluid)], rgb[len(fluid) :]
     assert np.abs(corner_rgb - BACKGROUND).max() <= 3, corner_rgb  # the corner is background
@@ -330,6 +340,8 @@ def test_panel_slider_sets_the_simulation_parameter(page: Page, viewer: ServerTh
 def test_panel_shows_only_the_parameters_of_the_solver_in_use(
     page: Page, viewer: ServerThread
 ) -> None:
+    open_advanced(page)
+
     def visible(name: str) -> bool:
         return page.locator(f'[data-param="{name}"]').first.is_visible()
 
@@ -356,6 +368,8 @@ def test_panel_shows_only_the_parameters_of_the_solver_in_use(
 def test_switching_the_solver_live_keeps_the_particles_and_shows_its_parameters(
     page: Page, viewer: ServerThread
 ) -> None:
+    open_advanced(page)
+
     def visible(name: str) -> bool:
         return page.locator(f'[data-param="{name}"]').first.is_visible()
 
@@ -390,6 +404,7 @@ def test_switching_the_solver_live_keeps_the_particles_and_shows_its_parameters(
 def test_an_on_reset_parameter_waits_for_reset_which_reloads_the_scene_with_it(
     page: Page, viewer: ServerThread
 ) -> None:
+    open_advanced(page)
     runner = viewer.runner
     pause(page, runner)
     page.locator('[data-param="solver"] select').select_option("flip")
