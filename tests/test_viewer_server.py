@@ -200,6 +200,10 @@ def test_token_sets_cookie_and_redirects(static_dir: Path) -> None:
                 assert f"{server_module.cookie_name(v.port)}={TOKEN}" in cookie
                 for attribute in ("HttpOnly", "SameSite=Strict", "Path=/"):
                     assert attribute.lower() in cookie.lower(), cookie
+            # the page's other query parameters survive the login (?look=surface)
+            url = f"{v.base}/?look=surface&token={TOKEN}&x=1"
+            async with s.get(url, allow_redirects=False) as r:
+                assert r.status == 303 and r.headers["Location"] == "/?look=surface&x=1"
             # the cookie alone now opens the page and the files
             async with s.get(v.base + "/") as r:
                 assert r.status == 200

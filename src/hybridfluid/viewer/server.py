@@ -65,6 +65,7 @@ import webbrowser
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
+from urllib.parse import urlencode
 
 from aiohttp import WSMsgType, web
 from aiohttp.http_exceptions import HttpProcessingError
@@ -369,7 +370,11 @@ class ViewerServer:
             if not _same(query_token, self.token):
                 return _forbidden("wrong token")
             if request.path == "/":
-                response = web.Response(status=303, headers={"Location": "/"})
+                # logged in: the page without the token, its other query parameters kept
+                # (?look=surface)
+                rest = urlencode([(k, v) for k, v in request.query.items() if k != "token"])
+                location = f"/?{rest}" if rest else "/"
+                response = web.Response(status=303, headers={"Location": location})
                 response.set_cookie(
                     self.cookie_name, self.token, httponly=True, samesite="Strict", path="/"
                 )
