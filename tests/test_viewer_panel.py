@@ -303,6 +303,12 @@ def test_reset_keeps_the_values_set_and_scene_defaults_restores_the_scenes(
     assert runner.sim.params.xsph_c == 0.3, "Reset dropped the value set"
     page.wait_for_function("hf.state().params.xsph_c === 0.3", timeout=WAIT_MS)
     assert box.input_value() == "0.3"
+    # and a second Reset too (the scene's start values are still the scene's own)
+    button(page, "Step").click()
+    wait_until(lambda: runner.sim.steps > 0, "a step")
+    button(page, "Reset").click()
+    wait_until(lambda: runner.sim.steps == 0, "the second reset")
+    assert runner.sim.params.xsph_c == 0.3, "a second Reset dropped the value set"
     button(page, "Step").click()
     wait_until(lambda: runner.sim.steps > 0, "a step")
     button(page, "scene defaults").click()

@@ -1022,3 +1022,29 @@ def test_view_uses_the_kept_token_across_restarts(tmp_path: Path, monkeypatch) -
     for _ in range(2):
         server_module.serve("dam_break", overrides={"particles": 800}, open_browser=False)
     assert seen[0] == seen[1] == server_module.token_path().read_text().strip()
+
+
+def test_welcome_and_scene_events_carry_the_scenes_own_start_values(static_dir: Path) -> None:
+    """scene_params: what the panel's 'scene defaults' restores, and what its Reset compares
+    the values set against; not the values in force after a change or a Reset that kept it."""
+
+    async def scenario(v: Viewer) -> None:
+        async with session() as s:
+            ws = await connect(s, v)
+            start = ws.welcome["scene_params"]["xsph_c"]
+            assert ws.welcome["params"]["xsph_c"] == start
+            await acked(ws, "set_params", "a", params={"xsph_c": start + 0.1})
+            ws2 = await connect(s, v)
+            assert ws2.welcome["params"]["xsph_c"] == pytest.approx(start + 0.1)
+            assert ws2.welcome["scene_params"]["xsph_c"] == start
+            # a reload that keeps the value (the panel's Reset) still names the scene's own
+            await acked(
+                ws2, "load_scene", "b", scene="dam_break", particles=None,
+                params={"xsph_c": start + 0.1},
+            )  # fmt: skip
+            event = await next_event(ws2, "scene")
+            assert event["params"]["xsph_c"] == pytest.approx(start + 0.1)
+            assert event["scene_params"]["xsph_c"] == start
+
+    with viewer(static_dir) as v:
+        run(scenario(v))

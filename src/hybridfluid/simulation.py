@@ -98,6 +98,11 @@ class Simulation:
         return self._params
 
     @property
+    def scene_params(self) -> FluidParams:
+        """The parameters the scene starts with (what :meth:`reset` goes back to)."""
+        return self._initial_params
+
+    @property
     def state(self) -> ParticleState:
         """The particles: ``state.x`` (N,3), ``state.v`` (N,3), ``state.rho``, ``state.p``;
         NumPy views, in stable particle order, valid across steps. (With a device-resident

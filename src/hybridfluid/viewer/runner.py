@@ -67,7 +67,7 @@ from typing import Any
 import numpy as np
 
 from ..params import ParamError
-from ..scenes import Scene, SceneError, load_scene
+from ..scenes import Scene, SceneError, load_scene, resolve
 from ..session import RecordingError, SessionRecorder, scene_fields, state_digest
 from ..simulation import MAX_PENDING_PUSHES, BlowUpError, Simulation
 from . import protocol
@@ -766,6 +766,10 @@ class SimRunner:
         scene load then a set_params, as the replay repeats them."""
         scene = self.sim.scene.with_overrides(particles=particles)
         sim = Simulation(scene, backend=self._backend)
+        own = getattr(self, "_own_scene", None)
+        if own is not None:
+            self._own_scene = own.with_overrides(particles=particles)
+            self._own_params = resolve(self._own_scene).params
         edits = dict(self._live_edits)
         if edits:
             try:
@@ -1102,7 +1106,15 @@ class SimRunner:
             )
 
     def _describe(self) -> dict[str, Any]:
-        return {"scene": scene_info(self.sim), "params": self.sim.params.to_dict()}
+        sim = self.sim
+        # the scene's own start values (what the panel's "scene defaults" restores): a scene
+        # loaded with the page's values (its Reset keeps them) starts from those, not its own
+        own_params = getattr(self, "_own_params", None) or sim.scene_params
+        return {
+            "scene": scene_info(sim),
+            "params": sim.params.to_dict(),
+            "scene_params": own_params.to_dict(),
+        }
 
     # --- the commands' bodies (simulation thread) ---------------------------------------
 
@@ -1207,11 +1219,16 @@ class SimRunner:
         if particles is not None:
             overrides["particles"] = particles
         scene = load_scene(name, **overrides)
+        own = None
+        if params:
+            own = load_scene(name, **{k: v for k, v in overrides.items() if k not in params})
         self._end_fit(False, "another scene was loaded")
         self._live_edits = {}
         self._end_step(False)
         stamp = (self.sim.steps, self.sim.time)
         self.sim = Simulation(scene, backend=self._backend)
+        self._own_scene = own
+        self._own_params = None if own is None else resolve(own).params
         self._log("scene", stamp=stamp, **scene_fields(self.sim))
         self._recorder.new_run(self.sim)
         self._after_new_state()

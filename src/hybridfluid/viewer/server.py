@@ -545,6 +545,7 @@ class ViewerServer:
             version=protocol.PROTOCOL_VERSION,
             scene=info["scene"],
             params=info["params"],
+            scene_params=info.get("scene_params"),
             specs=self._specs,
             scenes=self._scene_names,
             running=runner.running,

@@ -288,7 +288,7 @@ function onEvent(msg) {
       state.params = msg.params || state.params;
       if (msg.running !== undefined) state.running = !!msg.running;
       applyScene(msg.scene);
-      panel.setScene(msg.scene, msg.params, msg.running);
+      panel.setScene(msg.scene, msg.params, msg.running, msg.scene_params);
       state.offerDismissed = false;
       hideBlowup();
       break;

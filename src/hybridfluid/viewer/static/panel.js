@@ -828,14 +828,15 @@ export class Panel {
     this.countCtrl?.updateDisplay();
   }
 
-  /** A scene event: new scene (or the same one reset), its parameters, the run state. */
-  setScene(scene, params, running) {
+  /** A scene event: new scene (or the same one reset), its parameters, the run state, and
+   *  the scene's own start values (scene_params; the parameters where the server sends none). */
+  setScene(scene, params, running, sceneParams) {
     this.showScene(scene);
     this.useScene(scene);
     if (scene) this.loadedScene = scene.name;
     for (const t of Object.values(this.throttles)) t.forget();
     this.editedAt = {};
-    if (params) this.sceneParams = structuredClone(params);
+    if (sceneParams ?? params) this.sceneParams = structuredClone(sceneParams ?? params);
     this.setParams(params, { force: true }); // showScene has dropped the "on Reset" edits
     if (running !== undefined) this.setRunning(running);
   }
