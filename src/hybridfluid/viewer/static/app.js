@@ -120,7 +120,12 @@ const panel = new Panel({
   particleSize: (f) => view?.setParticleSize(f),
   camera: (name) => view && setCameraView(view, name),
   look: (mode) => {
-    if (view?.setLook(mode)) updateStats();
+    lookByUser = true; // the user's own choice needs no note of why
+    try {
+      if (view?.setLook(mode)) updateStats();
+    } finally {
+      lookByUser = false;
+    }
   },
   looks: () => view?.looks ?? ['particles'],
   currentLook: () => view?.look ?? 'particles',
@@ -128,10 +133,23 @@ const panel = new Panel({
 
 // the look the view chose (surface, or particles on software WebGL) and why; a change the
 // view makes itself (its frame-rate check on hardware) reaches the panel and the page
+let lookByUser = false;
+let lookSaid = false;
+/** Which look the page chose and why: once in a note, and always in the look's tooltip. */
+function sayLook() {
+  if (!view?.lookReason) return;
+  const ctrl = panel.lookCtrl?.domElement;
+  if (ctrl) ctrl.title = `How the fluid is drawn: a water surface, or the particles. ${view.lookReason}`;
+  if (!lookSaid) {
+    lookSaid = true;
+    showMessage(view.lookReason, { level: 'info', ms: 8000 });
+  }
+}
 if (view) {
   view.onLookChange = (look, reason) => {
     panel.setLookOptions(view.looks, look);
-    if (reason) showMessage(reason, { level: 'info', ms: 8000 });
+    if (reason && !lookByUser) showMessage(reason, { level: 'info', ms: 8000 });
+    sayLook();
     updateStats();
   };
 }
@@ -274,7 +292,10 @@ function onEvent(msg) {
       state.driver = msg.driver ?? null;
       panel.build(msg);
       panel.setColourBy(state.colourBy);
-      if (view) panel.setLookOptions(view.looks, view.look);
+      if (view) {
+        panel.setLookOptions(view.looks, view.look);
+        sayLook();
+      }
       applyDriver();
       // centre the picture in the part of the window the panel leaves free
       view?.setInset(panel.gui.domElement.getBoundingClientRect().width + 20);
