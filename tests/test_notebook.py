@@ -1,5 +1,5 @@
-"""The live viewer inline in a notebook (``sim.show()``, hybridfluid.viewer.notebook): a real
-Jupyter kernel (ipykernel, driven by nbclient) runs the cells, and headless Chromium opens
+"""The live viewer inline in a notebook (``hybridfluid.viewer.show(sim)``, viewer/notebook.py):
+a real Jupyter kernel (ipykernel, driven by nbclient) runs the cells, and headless Chromium opens
 the cell's output, the ``<iframe>``, inside a page of another site (http://localhost, as a
 notebook server's page is), while the viewer listens on 127.0.0.1.
 
@@ -164,9 +164,9 @@ def _ws_scenario(url: str) -> dict:
 
 def test_the_notebook_drives_and_the_inline_view_follows(kernel, browser, host) -> None:
     out = kernel(
-        "import hybridfluid as hf\n"
+        "import hybridfluid as hf\nimport hybridfluid.viewer\n"
         "sim = hf.Simulation(hf.load_scene('dam_break', particles=2000, solver='pbf'))\n"
-        "view = sim.show(height=480)\n"
+        "view = hf.viewer.show(sim, height=480)\n"
         "print(view.url)\n"
     )
     html = _iframe(out)
@@ -219,7 +219,7 @@ def test_the_notebook_drives_and_the_inline_view_follows(kernel, browser, host) 
 
 
 def test_the_page_may_not_be_framed_by_a_foreign_site(kernel, browser, host) -> None:
-    out = kernel("view2 = sim.show(display=False); print(view2.url)")
+    out = kernel("view2 = hf.viewer.show(sim, display=False); print(view2.url)")
     url = _text(out).strip()
     # the same <iframe>, in a page of a site that is not this machine's loopback by name
     # (Chromium maps the name to 127.0.0.1): the frame must stay empty
@@ -245,7 +245,7 @@ def test_the_page_may_not_be_framed_by_a_foreign_site(kernel, browser, host) -> 
 
 
 def test_the_token_is_needed_in_the_path(kernel) -> None:
-    out = kernel("view3 = sim.show(display=False); print(view3.url)")
+    out = kernel("view3 = hf.viewer.show(sim, display=False); print(view3.url)")
     url = _text(out).strip()
     base, token = re.fullmatch(r"(http://127\.0\.0\.1:\d+)/([\w-]+)/\?token=.*", url).groups()
     import urllib.error

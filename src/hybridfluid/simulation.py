@@ -407,14 +407,6 @@ class Simulation:
         """Advance until simulated time ``t`` (or ``max_steps`` substeps)."""
         self._advance_followed(max_steps, float(t), None)
 
-    def show(self, **options: Any):
-        """The live viewer inline in a notebook's output (Jupyter, VS Code), following this
-        simulation as the notebook steps it: :func:`hybridfluid.viewer.notebook.show`
-        (``width``, ``height``, ``port``, ``display``). Returns its view; ``close()`` it."""
-        from .viewer.notebook import show
-
-        return show(self, **options)
-
     # --- followers (a view that shows the state while another thread steps) ----------------
 
     def follow(self, fn: Callable[[Simulation], None]) -> Callable[[], None]:
@@ -424,7 +416,7 @@ class Simulation:
         bit), and after :meth:`reset` and :meth:`restore`. ``fn`` runs in the stepping
         thread, between substeps, with nothing in flight: it may read the state (a view
         encodes a frame), and must be quick. Returns a function that ends the following.
-        (The notebook viewer, :func:`hybridfluid.viewer.notebook.show`, follows so.)"""
+        (The notebook viewer, ``hybridfluid.viewer.show(sim)``, follows so.)"""
         with self._lock:
             self._followers.append(fn)
 

@@ -1,4 +1,4 @@
-"""The live viewer inline in a notebook (Jupyter, VS Code): ``sim.show()``.
+"""The live viewer inline in a notebook (Jupyter, VS Code): ``hybridfluid.viewer.show(sim)``.
 
 The notebook keeps driving the simulation (``sim.step()``, ``sim.advance_to()``,
 ``sim.run()`` in its cells) while the view follows it. :func:`show` starts the viewer's

@@ -154,7 +154,7 @@ if (view) {
   };
 }
 
-/** A page inside a notebook (`sim.show()`: the welcome's driver 'notebook'): the notebook
+/** A page inside a notebook (`hybridfluid.viewer.show(sim)`: the welcome's driver 'notebook'): the notebook
  * steps the simulation, so the run controls, the scene, the count and the fit button are
  * hidden (the count and the real-time factor stay). */
 function applyDriver() {

@@ -859,7 +859,7 @@ export class Panel {
   }
 
   /**
-   * A page whose simulation another program steps (a notebook's `sim.show()`): the run
+   * A page whose simulation another program steps (a notebook's `hybridfluid.viewer.show(sim)`): the run
    * buttons, Record, the scene and the particle count are that program's, so they are hidden;
    * the parameters and the view stay.
    */
