@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import os
+import shutil
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -105,3 +108,37 @@ def assert_one_error_line(err: str) -> str:
     assert lines[0].startswith("hybridfluid: error: "), lines[0]
     assert "Traceback" not in err
     return lines[0]
+
+
+# --- the browser of the viewer's tests -----------------------------------------------------------
+
+
+def browser_unavailable(why: str) -> None:
+    """No browser here: a failure on CI (the browser tests must run there), else a skip."""
+    message = f"{why}; the viewer's browser tests need it (Debian: apt-get install chromium)"
+    if os.environ.get("CI"):
+        pytest.fail(message)
+    pytest.skip(message)
+
+
+@pytest.fixture(scope="module")
+def browser() -> Iterator:
+    """One headless Chromium for the module (Debian's, not a Playwright download), with the
+    render's flags (software WebGL)."""
+    try:
+        from playwright.sync_api import sync_playwright
+    except ImportError:
+        browser_unavailable("Playwright is not installed")
+    from hybridfluid.render import CHROMIUM_ARGS
+
+    executable = shutil.which("chromium") or "/usr/bin/chromium"
+    if not Path(executable).exists():
+        browser_unavailable(f"no Chromium at {executable}")
+    with sync_playwright() as p:
+        b = p.chromium.launch(
+            executable_path=executable, headless=True, args=["--no-sandbox", *CHROMIUM_ARGS]
+        )
+        try:
+            yield b
+        finally:
+            b.close()

@@ -15,7 +15,6 @@ from __future__ import annotations
 import json
 import os
 import re
-import shutil
 import threading
 from collections.abc import Iterator
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
@@ -25,12 +24,7 @@ import aiohttp
 import pytest
 
 from hybridfluid.viewer import protocol
-from test_viewer_browser import CHROMIUM_ARGS, WAIT_MS, in_thread
-
-try:
-    from playwright.sync_api import Browser, sync_playwright
-except ImportError:  # pragma: no cover - handled by the fixture
-    sync_playwright = None  # type: ignore[assignment]
+from test_viewer_browser import WAIT_MS, in_thread
 
 
 def _unavailable(why: str) -> None:
@@ -94,21 +88,6 @@ def kernel(warm_kernels: None) -> Iterator:
             return cell.outputs
 
         yield run
-
-
-@pytest.fixture(scope="module")
-def browser() -> Iterator[Browser]:
-    if sync_playwright is None:
-        _unavailable("Playwright is not installed")
-    executable = shutil.which("chromium") or "/usr/bin/chromium"
-    if not Path(executable).exists():
-        _unavailable(f"no Chromium at {executable}")
-    with sync_playwright() as p:
-        b = p.chromium.launch(executable_path=executable, headless=True, args=CHROMIUM_ARGS)
-        try:
-            yield b
-        finally:
-            b.close()
 
 
 @pytest.fixture(scope="module")

@@ -13,9 +13,7 @@ set: then they fail and say so.
 from __future__ import annotations
 
 import base64
-import shutil
 from collections.abc import Iterator
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -23,12 +21,10 @@ import pytest
 from hybridfluid.viewer.server import ServerThread
 from test_viewer_browser import (
     BACKGROUND,
-    CHROMIUM_ARGS,
     SCENE,
     VIEWPORT,
     WAIT_MS,
     WAIT_S,
-    _unavailable,
     open_page,
     start_server,
     url_of,
@@ -50,21 +46,6 @@ def viewer(warm_kernels: None, tmp_path_factory) -> Iterator[ServerThread]:
         yield v
     finally:
         v.stop()
-
-
-@pytest.fixture(scope="module")
-def browser() -> Iterator[Browser]:
-    if sync_playwright is None:
-        _unavailable("Playwright is not installed")
-    executable = shutil.which("chromium") or "/usr/bin/chromium"
-    if not Path(executable).exists():
-        _unavailable(f"no Chromium at {executable}")
-    with sync_playwright() as p:
-        b = p.chromium.launch(executable_path=executable, headless=True, args=CHROMIUM_ARGS)
-        try:
-            yield b
-        finally:
-            b.close()
 
 
 @pytest.fixture(scope="module")

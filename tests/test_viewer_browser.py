@@ -19,8 +19,6 @@ import concurrent.futures
 import contextlib
 import errno
 import json
-import os
-import shutil
 import socket
 import tempfile
 import time
@@ -54,14 +52,6 @@ WAIT_MS = 60_000  # per wait in the page: generous for 2 busy cores and cold ker
 WAIT_S = WAIT_MS / 1000
 CHROMIUM_ARGS = ["--no-sandbox", *RENDER_CHROMIUM_ARGS]  # software WebGL, as render uses
 BACKGROUND = (0x0D, 0x11, 0x17)  # render.js: renderer.setClearColor(0x0d1117)
-
-
-def _unavailable(why: str) -> None:
-    """No browser here: a failure on CI (the browser tests must run there), else a skip."""
-    message = f"{why}; the viewer's browser tests need it (Debian: apt-get install chromium)"
-    if os.environ.get("CI"):
-        pytest.fail(message)
-    pytest.skip(message)
 
 
 # --- the server in a thread ------------------------------------------------------------------
@@ -109,22 +99,6 @@ def viewer(warm_kernels: None, tmp_path_factory) -> Iterator[ServerThread]:
         yield v
     finally:
         v.stop()
-
-
-@pytest.fixture(scope="module")
-def browser() -> Iterator[Browser]:
-    """One headless Chromium for the module (Debian's, not a Playwright download)."""
-    if sync_playwright is None:
-        _unavailable("Playwright is not installed")
-    executable = shutil.which("chromium") or "/usr/bin/chromium"
-    if not Path(executable).exists():
-        _unavailable(f"no Chromium at {executable}")
-    with sync_playwright() as p:
-        b = p.chromium.launch(executable_path=executable, headless=True, args=CHROMIUM_ARGS)
-        try:
-            yield b
-        finally:
-            b.close()
 
 
 def open_page(browser: Browser, url: str) -> Page:

@@ -11,7 +11,6 @@ set: then they fail and say so.
 from __future__ import annotations
 
 import math
-import shutil
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -21,11 +20,9 @@ import pytest
 
 from hybridfluid.params import PARAM_SPECS
 from test_viewer_browser import (
-    CHROMIUM_ARGS,
     SCENE,
     WAIT_MS,
     WAIT_S,
-    _unavailable,
     button,
     open_page,
     start_server,
@@ -57,22 +54,6 @@ def viewer(warm_kernels: None, tmp_path_factory) -> Iterator[Any]:
         yield v
     finally:
         v.stop()
-
-
-@pytest.fixture(scope="module")
-def browser() -> Iterator[Browser]:
-    """One headless Chromium for the module (Debian's, not a Playwright download)."""
-    if sync_playwright is None:
-        _unavailable("Playwright is not installed")
-    executable = shutil.which("chromium") or "/usr/bin/chromium"
-    if not Path(executable).exists():
-        _unavailable(f"no Chromium at {executable}")
-    with sync_playwright() as p:
-        b = p.chromium.launch(executable_path=executable, headless=True, args=CHROMIUM_ARGS)
-        try:
-            yield b
-        finally:
-            b.close()
 
 
 @pytest.fixture
