@@ -15,21 +15,11 @@ import pytest
 
 from hybridfluid.viewer import runner as runner_module
 from hybridfluid.viewer.runner import SimRunner
+from test_viewer_browser import wait_until
 
 pytestmark = pytest.mark.usefixtures("warm_kernels")
 
 PARTICLES = 1500
-
-
-def _wait(predicate, what: str, timeout: float = 60.0):
-    deadline = time.monotonic() + timeout
-    while True:
-        value = predicate()
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            pytest.fail(f"timed out after {timeout:g} s waiting for {what}")
-        time.sleep(0.01)
 
 
 def test_a_frame_slower_than_the_window_still_gives_its_true_rate(monkeypatch) -> None:
@@ -40,7 +30,7 @@ def test_a_frame_slower_than_the_window_still_gives_its_true_rate(monkeypatch) -
     runner = SimRunner("dam_break", overrides={"particles": PARTICLES})
     try:
         runner.start().result(120)
-        _wait(lambda: runner.sim.steps > 0, "the first batch")
+        wait_until(lambda: runner.sim.steps > 0, "the first batch")
         steps0, sim0, wall0 = runner.sim.steps, runner.sim.time, time.perf_counter()
         seen = []
         while time.perf_counter() - wall0 < 1.5:
@@ -64,12 +54,12 @@ def test_rates_after_a_pause_do_not_span_it() -> None:
     runner = SimRunner("dam_break", overrides={"particles": PARTICLES})
     try:
         runner.start().result(120)
-        _wait(lambda: runner.sim.steps > 2, "the first batches")
+        wait_until(lambda: runner.sim.steps > 2, "the first batches")
         runner.pause().result(30)
         time.sleep(1.5)
         wall0, sim0 = time.perf_counter(), runner.sim.time
         runner.start().result(30)
-        _wait(lambda: runner.sim.time > sim0 and runner.stats()["rtf"] > 0, "a rate")
+        wait_until(lambda: runner.sim.time > sim0 and runner.stats()["rtf"] > 0, "a rate")
         first = runner.stats()["rtf"]
         true_rtf = (runner.sim.time - sim0) / (time.perf_counter() - wall0)
     finally:
@@ -193,7 +183,7 @@ def test_the_runner_warms_up_before_its_first_step_and_says_when_ready() -> None
     runner.attach(loop, on_event=lambda text: events.append(json.loads(text)))
     try:
         runner.start().result(120)
-        _wait(lambda: runner.sim.steps > 0, "the first batch")
+        wait_until(lambda: runner.sim.steps > 0, "the first batch")
         loop.run_until_complete(asyncio.sleep(0.05))
         status = runner.stats()
     finally:
@@ -223,7 +213,7 @@ def test_a_push_acts_over_the_time_the_mouse_moved_and_waits_while_paused() -> N
     runner._queue_push = counting  # type: ignore[method-assign]
     try:
         runner.start().result(120)
-        _wait(lambda: runner.sim.steps > 2, "the first batches")
+        wait_until(lambda: runner.sim.steps > 2, "the first batches")
         runner.push(**RAY).result(30)
         time.sleep(0.6)
         assert len(applied) == 1
@@ -263,9 +253,9 @@ def test_a_broken_set_up_is_warned_about_after_seconds_naming_the_parameter() ->
     runner.attach(loop, on_event=lambda text: events.append(json.loads(text)))
     try:
         runner.start().result(120)
-        _wait(lambda: runner.sim.steps > 0, "the first batch")
+        wait_until(lambda: runner.sim.steps > 0, "the first batch")
         assert runner.stats()["warnings"] == []  # not for the first frames
-        warned = _wait(lambda: runner.stats()["warnings"], "the warning", timeout=90)
+        warned = wait_until(lambda: runner.stats()["warnings"], "the warning", timeout=90)
         runner.set_params(time_stepping="cfl").result(30)
         time.sleep(0.5)
         after = runner.stats()["warnings"]

@@ -366,19 +366,7 @@ class SimRunner:
         """Pause (if running) and advance one frame's worth (``substeps``), in batches that
         publish their frames. Resolves to True once every substep is taken, False when a
         blow-up, a start, pause, reset, scene load or another Step ended it first."""
-        done: concurrent.futures.Future = concurrent.futures.Future()
-        done.set_running_or_notify_cancel()
-
-        def begin() -> None:
-            self._do_step_once(done)
-
-        def refused(fut: concurrent.futures.Future) -> None:
-            exc = fut.exception()
-            if exc is not None and not done.done():
-                done.set_exception(exc)
-
-        self._submit(begin).add_done_callback(refused)
-        return done
+        return self._submit_finished_later(self._do_step_once)
 
     def reset(self) -> concurrent.futures.Future:
         """Back to the scene's initial state and parameters (the command line's ``--set``
@@ -431,18 +419,26 @@ class SimRunner:
         try once more if it is still below :data:`FIT_TARGET_RTF`. ``fit`` events tell each
         phase. Resolves to the result: ``{n_from, n_to, rtf_from, rtf_to, ok, message}``;
         a pause, Step, reset or scene load in the meantime ends it (``ok`` False)."""
+        return self._submit_finished_later(
+            lambda done: self._begin_fit(done, grow=True, why="button")
+        )
+
+    def _submit_finished_later(
+        self, begin: Callable[[concurrent.futures.Future], None]
+    ) -> concurrent.futures.Future:
+        """A command that the simulation thread begins (``begin(done)``) and finishes later,
+        over batches, by resolving ``done`` (a Step, a fit); returns ``done``, which also
+        holds the exception when the command is refused before it begins (a stopped
+        runner)."""
         done: concurrent.futures.Future = concurrent.futures.Future()
         done.set_running_or_notify_cancel()
-
-        def begin() -> None:
-            self._begin_fit(done, grow=True, why="button")
 
         def refused(fut: concurrent.futures.Future) -> None:
             exc = fut.exception()
             if exc is not None and not done.done():
                 done.set_exception(exc)
 
-        self._submit(begin).add_done_callback(refused)
+        self._submit(lambda: begin(done)).add_done_callback(refused)
         return done
 
     def start_recording(self) -> concurrent.futures.Future:
