@@ -1045,6 +1045,8 @@ def test_welcome_and_scene_events_carry_the_scenes_own_start_values(static_dir: 
             event = await next_event(ws2, "scene")
             assert event["params"]["xsph_c"] == pytest.approx(start + 0.1)
             assert event["scene_params"]["xsph_c"] == start
+            # and what a plain reset of that scene restores: the kept value
+            assert event["start_params"]["xsph_c"] == pytest.approx(start + 0.1)
 
     with viewer(static_dir) as v:
         run(scenario(v))

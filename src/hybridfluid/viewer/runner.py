@@ -1110,6 +1110,8 @@ class SimRunner:
             "scene": scene_info(sim),
             "params": sim.params.to_dict(),
             "scene_params": own_params.to_dict(),
+            # what a plain reset restores (the scene as loaded, the page's kept values in it)
+            "start_params": sim.scene_params.to_dict(),
         }
 
     # --- the commands' bodies (simulation thread) ---------------------------------------

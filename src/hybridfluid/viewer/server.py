@@ -546,6 +546,7 @@ class ViewerServer:
             scene=info["scene"],
             params=info["params"],
             scene_params=info.get("scene_params"),
+            start_params=info.get("start_params"),
             specs=self._specs,
             scenes=self._scene_names,
             running=runner.running,

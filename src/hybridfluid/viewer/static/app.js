@@ -309,7 +309,7 @@ function onEvent(msg) {
       state.params = msg.params || state.params;
       if (msg.running !== undefined) state.running = !!msg.running;
       applyScene(msg.scene);
-      panel.setScene(msg.scene, msg.params, msg.running, msg.scene_params);
+      panel.setScene(msg.scene, msg.params, msg.running, msg.scene_params, msg.start_params);
       state.offerDismissed = false;
       hideBlowup();
       break;

@@ -446,6 +446,7 @@ export class Panel {
     } else if (!sameScene || !Object.keys(this.sceneParams).length) {
       this.sceneParams = structuredClone(welcome.params || {});
     }
+    this.startParams = structuredClone(welcome.start_params ?? this.sceneParams);
     this.running = !!welcome.running;
     this.recording = !!welcome.recording?.active;
     this.useScene(welcome.scene);
@@ -828,15 +829,17 @@ export class Panel {
     this.countCtrl?.updateDisplay();
   }
 
-  /** A scene event: new scene (or the same one reset), its parameters, the run state, and
-   *  the scene's own start values (scene_params; the parameters where the server sends none). */
-  setScene(scene, params, running, sceneParams) {
+  /** A scene event: new scene (or the same one reset), its parameters, the run state, the
+   *  scene's own start values (scene_params) and those a plain reset restores (start_params:
+   *  the scene as loaded, with the values a Reset kept; the parameters where not sent). */
+  setScene(scene, params, running, sceneParams, startParams) {
     this.showScene(scene);
     this.useScene(scene);
     if (scene) this.loadedScene = scene.name;
     for (const t of Object.values(this.throttles)) t.forget();
     this.editedAt = {};
     if (sceneParams ?? params) this.sceneParams = structuredClone(sceneParams ?? params);
+    if (startParams ?? params) this.startParams = structuredClone(startParams ?? params);
     this.setParams(params, { force: true }); // showScene has dropped the "on Reset" edits
     if (running !== undefined) this.setRunning(running);
   }
@@ -913,11 +916,16 @@ export class Panel {
     const count = this.view.particles;
     const countChanged = this.countEdited && count !== this.sceneParticles;
     const params = this.keptValues();
-    if (Object.keys(params).length) {
-      if (this.server.solver !== undefined) params.solver = this.server.solver;
-      this.actions.loadScene(this.view.scene, count, params);
-    } else if (countChanged) {
-      this.actions.loadScene(this.view.scene, count);
+    // a plain reset restores the scene as loaded (start_params): a reload only when a value
+    // differs from that, and then with every value that differs from the scene's own
+    const start = this.startParams ?? this.sceneParams;
+    const changed = [...this.resetEdited].some((n) => !sameValue(this.values[n], this.server[n]))
+      || this.specs.some((s) => s.live && s.name in this.server
+        && !sameValue(this.server[s.name], start[s.name]));
+    if (changed || countChanged) {
+      const kept = Object.keys(params).length > 0;
+      if (kept && this.server.solver !== undefined) params.solver = this.server.solver;
+      this.actions.loadScene(this.view.scene, count, kept ? params : null);
     } else {
       this.actions.control('reset');
     }
