@@ -25,6 +25,7 @@ from test_viewer_browser import (
     VIEWPORT,
     WAIT_MS,
     WAIT_S,
+    decode_png,
     open_page,
     start_server,
     url_of,
@@ -90,27 +91,7 @@ def picture(page: Page) -> np.ndarray:
     view(page, "view.tick(true)")
     # the panel, status line and legend change on their own (the frame rate): hidden
     page.add_style_tag(content="body > *:not(#stage) { visibility: hidden !important; }")
-    png = page.screenshot()
-    w, h, data = page.evaluate(
-        """async (b64) => {
-            const img = new Image();
-            img.src = 'data:image/png;base64,' + b64;
-            await img.decode();
-            const c = document.createElement('canvas');
-            c.width = img.width;
-            c.height = img.height;
-            const g = c.getContext('2d');
-            g.drawImage(img, 0, 0);
-            const d = g.getImageData(0, 0, c.width, c.height).data;
-            let s = '';
-            for (let i = 0; i < d.length; i += 8192) {
-                s += String.fromCharCode.apply(null, d.subarray(i, i + 8192));
-            }
-            return [c.width, c.height, btoa(s)];
-        }""",
-        base64.b64encode(png).decode("ascii"),
-    )
-    return np.frombuffer(base64.b64decode(data), np.uint8).reshape(h, w, 4)[..., :3].astype(int)
+    return decode_png(page, page.screenshot())
 
 
 def errors(page: Page) -> list[str]:

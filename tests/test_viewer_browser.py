@@ -19,6 +19,7 @@ import concurrent.futures
 import contextlib
 import errno
 import json
+import math
 import socket
 import tempfile
 import time
@@ -180,29 +181,35 @@ def open_advanced(page: Page) -> None:
     )
 
 
-def pixels(page: Page, png: bytes, points) -> np.ndarray:
-    """RGB of a screenshot at client points (decoded by the browser: no imaging library)."""
-    return np.array(
-        page.evaluate(
-            """async ([data, points]) => {
-                const img = new Image();
-                img.src = 'data:image/png;base64,' + data;
-                await img.decode();
-                const c = document.createElement('canvas');
-                c.width = img.width;
-                c.height = img.height;
-                const g = c.getContext('2d');
-                g.drawImage(img, 0, 0);
-                const d = g.getImageData(0, 0, c.width, c.height).data;
-                return points.map(([x, y]) => {
-                    const i = 4 * (Math.round(y) * c.width + Math.round(x));
-                    return [d[i], d[i + 1], d[i + 2]];
-                });
-            }""",
-            [base64.b64encode(png).decode("ascii"), [[float(x), float(y)] for x, y in points]],
-        ),
-        dtype=float,
+def decode_png(page: Page, png: bytes) -> np.ndarray:
+    """A screenshot's pixels (H, W, 3) as ints, decoded by the browser (no imaging library)."""
+    w, h, data = page.evaluate(
+        """async (b64) => {
+            const img = new Image();
+            img.src = 'data:image/png;base64,' + b64;
+            await img.decode();
+            const c = document.createElement('canvas');
+            c.width = img.width;
+            c.height = img.height;
+            const g = c.getContext('2d');
+            g.drawImage(img, 0, 0);
+            const d = g.getImageData(0, 0, c.width, c.height).data;
+            let s = '';
+            for (let i = 0; i < d.length; i += 8192) {
+                s += String.fromCharCode.apply(null, d.subarray(i, i + 8192));
+            }
+            return [c.width, c.height, btoa(s)];
+        }""",
+        base64.b64encode(png).decode("ascii"),
     )
+    return np.frombuffer(base64.b64decode(data), np.uint8).reshape(h, w, 4)[..., :3].astype(int)
+
+
+def pixels(page: Page, png: bytes, points) -> np.ndarray:
+    """RGB of a screenshot at client points (the nearest pixel, halves rounded up)."""
+    rgb = decode_png(page, png)
+    at = [(math.floor(float(y) + 0.5), math.floor(float(x) + 0.5)) for x, y in points]
+    return np.array([rgb[i, j] for i, j in at], dtype=float).reshape(-1, 3)
 
 
 @contextlib.contextmanager

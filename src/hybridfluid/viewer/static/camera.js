@@ -27,7 +27,7 @@ export function framedBox(view) {
 /**
  * Put the camera on the line from the box's centre along `dir` (any length), at the nearest
  * distance that shows every corner of the box in the free part of the window (as
- * view.frame does for its own direction).
+ * view.frame does for its own direction: FluidView.fitDistance).
  */
 export function lookFrom(view, dir) {
   const box = framedBox(view);
@@ -35,24 +35,9 @@ export function lookFrom(view, dir) {
   const { centre, size } = box;
   const camera = view.camera;
   const d = new THREE.Vector3(...dir).normalize();
-  const worldUp = Math.abs(d.y) > 0.99 ? new THREE.Vector3(0, 0, -1) : new THREE.Vector3(0, 1, 0);
-  const right = new THREE.Vector3().crossVectors(worldUp, d).normalize();
-  const up = new THREE.Vector3().crossVectors(d, right);
-  const vfov = THREE.MathUtils.degToRad(camera.fov);
-  const inset = view.viewInset ?? 0;
-  const freeAspect = (window.innerWidth - inset) / window.innerHeight;
-  const margin = 0.9; // of the half-angles
-  const tv = Math.tan(vfov / 2) * margin;
-  const th = tv * freeAspect;
-  let dist = 0;
-  for (let i = 0; i < 8; i++) {
-    const v = new THREE.Vector3(
-      (i & 1 ? 0.5 : -0.5) * size.x, (i & 2 ? 0.5 : -0.5) * size.y, (i & 4 ? 0.5 : -0.5) * size.z);
-    const cz = v.dot(d);
-    dist = Math.max(dist, cz + Math.abs(v.dot(right)) / th, cz + Math.abs(v.dot(up)) / tv);
-  }
+  // beyond every corner (view.fitDistance: cz + a positive term)
+  const dist = Math.max(view.fitDistance(size, d), 1e-6);
   const r = 0.5 * size.length();
-  dist = Math.max(dist, 1e-6); // beyond every corner: cz + a positive term
   camera.position.copy(centre).addScaledVector(d, dist);
   camera.near = Math.max(dist / 200, 1e-6);
   camera.far = dist * 30 + r * 4;

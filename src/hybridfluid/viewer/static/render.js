@@ -537,24 +537,9 @@ export class FluidView {
 
   /** Put the camera where the whole box fits the free part of the view, seen from the front. */
   frame(centre, size) {
-    const vfov = THREE.MathUtils.degToRad(this.camera.fov);
-    const freeAspect = (window.innerWidth - this.viewInset) / window.innerHeight;
-    const margin = 0.9; // of the half-angles
-    const tv = Math.tan(vfov / 2) * margin;
-    const th = Math.tan(vfov / 2) * freeAspect * margin;
     const dir = new THREE.Vector3(0.3, 0.45, 1.0).normalize(); // centre -> camera
-    const right = new THREE.Vector3().crossVectors(new THREE.Vector3(0, 1, 0), dir).normalize();
-    const up = new THREE.Vector3().crossVectors(dir, right);
-    // the nearest distance at which every corner is inside the frustum
-    let dist = 0;
-    for (let i = 0; i < 8; i++) {
-      const v = new THREE.Vector3(
-        (i & 1 ? 0.5 : -0.5) * size.x, (i & 2 ? 0.5 : -0.5) * size.y, (i & 4 ? 0.5 : -0.5) * size.z);
-      const cz = v.dot(dir);
-      dist = Math.max(dist, cz + Math.abs(v.dot(right)) / th, cz + Math.abs(v.dot(up)) / tv);
-    }
     const r = 0.5 * size.length();
-    dist = Math.max(dist, 1.2 * r);
+    const dist = Math.max(this.fitDistance(size, dir), 1.2 * r);
     this.camera.position.copy(centre).addScaledVector(dir, dist);
     this.camera.near = dist / 200;
     this.camera.far = dist * 30;
@@ -563,6 +548,33 @@ export class FluidView {
     this.controls.minDistance = 0.05 * r;
     this.controls.maxDistance = 15 * dist;
     this.controls.update();
+  }
+
+  /**
+   * The nearest distance from a box's centre along the unit vector `dir` (centre -> camera)
+   * at which every corner of a box of `size` lies inside the frustum's free part (the window
+   * less the panel's inset), with a margin of 0.9 of the half-angles. The view's own framing
+   * and camera.js's preset views both place the camera so.
+   */
+  fitDistance(size, dir) {
+    const vfov = THREE.MathUtils.degToRad(this.camera.fov);
+    const freeAspect = (window.innerWidth - (this.viewInset ?? 0)) / window.innerHeight;
+    const margin = 0.9; // of the half-angles
+    const tv = Math.tan(vfov / 2) * margin;
+    const th = Math.tan(vfov / 2) * freeAspect * margin;
+    // a view from (nearly) straight above keeps -z as the screen's up
+    const worldUp = Math.abs(dir.y) > 0.99
+      ? new THREE.Vector3(0, 0, -1) : new THREE.Vector3(0, 1, 0);
+    const right = new THREE.Vector3().crossVectors(worldUp, dir).normalize();
+    const up = new THREE.Vector3().crossVectors(dir, right);
+    let dist = 0;
+    for (let i = 0; i < 8; i++) {
+      const v = new THREE.Vector3(
+        (i & 1 ? 0.5 : -0.5) * size.x, (i & 2 ? 0.5 : -0.5) * size.y, (i & 4 ? 0.5 : -0.5) * size.z);
+      const cz = v.dot(dir);
+      dist = Math.max(dist, cz + Math.abs(v.dot(right)) / th, cz + Math.abs(v.dot(up)) / tv);
+    }
+    return dist;
   }
 
   /**
