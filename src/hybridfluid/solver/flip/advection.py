@@ -251,8 +251,21 @@ def _velocity(u, v, w, x, y, z, g):
 
 @njit(cache=True, nogil=True, inline="always")
 def _inside(x, lo, n, h):
+    """``x`` clamped into the box along one axis, CLAMP_MARGIN cells inside its walls (the
+    advection's, the volume correction's and, NaN-safe, the transfers' :func:`_into_box`)."""
     m = CLAMP_MARGIN * h
     return min(max(x, lo + m), lo + n * h - m)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _into_box(x, lo, n, h):
+    """:func:`_inside`, a NaN to the low side: the transfers' node indices of a position
+    outside the box (a state set from outside, or a NaN) would lie outside the arrays."""
+    m = CLAMP_MARGIN * h
+    low = lo + m
+    if not x >= low:
+        return low
+    return min(x, lo + n * h - m)
 
 
 @njit(cache=True, nogil=True, parallel=True)

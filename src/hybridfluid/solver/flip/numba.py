@@ -35,7 +35,7 @@ from __future__ import annotations
 import numpy as np
 from numba import get_num_threads, njit, prange, uintp
 
-from .advection import CLAMP_MARGIN
+from .advection import _into_box
 from .mac import PAD, MacGrid
 
 __all__ = ["g2p", "p2g", "p2g_all", "p2g_scatter", "sort_by_cell"]
@@ -459,17 +459,6 @@ def _p2g_slabs(pos, vel, aff, mass, g: MacGrid, u0, u1, u2, m0, m1, m2, slabs):
     # one slab a task, its three components together (the weights shared)
     for s in prange(s_n):
         _scatter_window3(pos, vel, aff, mass, g, u0, u1, u2, m0, m1, m2, slots[s], windows[s])
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _into_box(x, lo, n, h):
-    """``x`` clamped into the box as the advection clamps it (a NaN to the low side): the
-    transfers' node indices of a position outside the box would lie outside the arrays."""
-    m = CLAMP_MARGIN * h
-    low = lo + m
-    if not x >= low:
-        return low
-    return min(x, lo + n * h - m)
 
 
 @njit(cache=True, nogil=True, parallel=True)

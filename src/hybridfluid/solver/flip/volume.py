@@ -47,7 +47,7 @@ from __future__ import annotations
 import numpy as np
 from numba import get_num_threads, njit, prange, uintp
 
-from .advection import CLAMP_MARGIN, _trilinear, extrapolate, fill_ghosts, known_faces
+from .advection import _inside, _trilinear, extrapolate, fill_ghosts, known_faces
 from .mac import PAD, MacGrid
 from .numba import _weights
 from .projection import AIR, FLUID, SOLID, SolveReport, solve_poisson
@@ -71,12 +71,6 @@ def _fold(c, n):
     elif c >= n:
         c = 2 * n - 1 - c
     return min(max(c, 0), n - 1)
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _inside(x, lo, n, h):
-    m = CLAMP_MARGIN * h
-    return min(max(x, lo + m), lo + n * h - m)
 
 
 PARALLEL_MIN = 16384
