@@ -89,7 +89,7 @@ class Accurate(SolverDefaults):
     """The accurate WCSPH solver over the numba backend."""
 
     name = "accurate"
-    backends = ("numba",)
+    backends = ("numba", "warp")
     density_kernel = "wendland"
     h_over_spacing = 3.0
     obstacles = "particles"
