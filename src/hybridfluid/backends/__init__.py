@@ -77,8 +77,9 @@ def cuda_device_present() -> bool:
 def resolve_backend(name: str, *, precision: str | None = None, solver: str | None = None) -> str:
     """A backend name from a requested one: ``"auto"`` is ``"warp"`` where Warp is
     installed and a CUDA device is present, else ``"numba"`` (also for ``precision="f64"``,
-    which the warp backend does not run, and for a ``solver`` without Warp kernels, such as
-    'accurate'); the others are returned as they are (ValueError for an unknown name)."""
+    which the warp backend does not run, and for a ``solver`` without Warp kernels: one
+    whose class's ``backends`` lacks 'warp'); the others are returned as they are
+    (ValueError for an unknown name)."""
     if name == "auto":
         from ..solver import SOLVERS  # the solvers name the backends they have kernels for
 

@@ -137,8 +137,9 @@ def main(options: ViewOptions) -> int:
     # Imported here: aiohttp loads only when the viewer runs.
     from ..viewer import server
 
-    # the first scene's solver picks the backend with "auto" (accurate: numba only); a bad
-    # scene is refused here as the server would refuse it
+    # the first scene's solver and precision pick the backend with "auto" (warp on a GPU
+    # for f32 and a solver with Warp kernels, as every built-in one has); a bad scene is
+    # refused here as the server would refuse it
     solver = load_scene(options.scene, **overrides).params.get("solver")
     try:
         server.serve(
