@@ -14,10 +14,14 @@ they agree to float32 rounding, not bit for bit):
   (periodic axes by their minimum image), the top speed, and the blow-up and guard counts
   exactly;
 - runs: validate_obstacle at 800 particles, every particle after 10 substeps (positions,
-  velocities, density, pressure), later (t = 0.15 s, ~430 substeps, where single particles
-  have diverged by rounding grown in the flow) the centre of mass, the density errors and
-  the guard count; the periodic scene of the stage tests run from its lattice; a blow-up
-  detected by both, leaving the last good state;
+  velocities, density, pressure) and at t = 0.1 s (303 substeps, the flow past the sphere:
+  positions to 1e-4 m, the guard count to 1), later (t = 0.15 s, 460 substeps, single
+  particles diverged by rounding grown in the flow) the centre of mass, the density errors
+  and the guard count to 5 %, no particle in an obstacle; the periodic scene of the stage
+  tests and a box with the deck's wall force (boundary = 'walls': no boundary particles,
+  the wall penalty) for 20 substeps from their lattices; a blow-up (a particle past
+  max_speed) detected, the last good state kept;
+- the kernels' CUDA code compiled ahead of time for sm_90 (no GPU needed);
 - ``--backend auto`` gives the accurate solver warp where a GPU is present (f64: numba).
 """
 
@@ -60,17 +64,17 @@ FLOOR_SPHERE = {"shape": "sphere", "center": [0.18, 0.004, 0.03], "radius": 0.01
 """Cut by the floor: its guard's way out along the floor is part of what is compared."""
 
 
-def periodic_scene(particles: int = 1500, **params) -> hf.Scene:
+def periodic_scene() -> hf.Scene:
     """A column in a tank periodic in z (0.06 m deep: 2.9 h at 1,500 particles), boundary
     particles at the other walls, a box on the floor and two spheres."""
     return scene_from_dict(
         {
             "name": "periodic_obstacles",
-            "particles": particles,
+            "particles": 1500,
             "domain": {"hi": [0.2, 0.1, 0.06], "periodic": ["z"]},
             "fluid": [{"shape": "box", "lo": [0, 0, 0], "hi": [0.1, 0.08, 0.06]}],
             "obstacle": [BOX, SPHERE, FLOOR_SPHERE],
-            "params": {"solver": "accurate", **params},
+            "params": {"solver": "accurate"},
         }
     )
 
@@ -110,8 +114,8 @@ class Twins:
     """The accurate solver on a Numba and a Warp backend, on the same disordered state of
     :func:`periodic_scene`: the lattice jittered by 0.25 spacing, random velocities
     (0.5 m/s), 24 particles crowded into a clump (density far above rest), particles at rest
-    inside the obstacles (:data:`INSIDE`) and 4 just short of the periodic faces moving
-    across them."""
+    inside the obstacles (:data:`INSIDE`), 4 just short of the periodic faces moving across
+    them and 2 moving 1.5 box lengths along the periodic axis in a step."""
 
     def __init__(self, rng: np.random.Generator) -> None:
         sim = self.sim = hf.Simulation(periodic_scene(), backend="numba")
@@ -386,8 +390,9 @@ def test_the_deck_walls_run_as_on_numba():
 
 
 def test_blow_up_is_detected_and_leaves_the_last_good_state():
-    # the solver's guards keep even a fixed step 8x its acoustic limit bounded (measured:
-    # no blow-up in 0.24 s), so a particle is thrown past max_speed along the periodic axis
+    # the clamp and the guards keep even a fixed step 28 times the acoustic limit bounded
+    # (validate_obstacle at 0.01 s: no blow-up in 1 s, measured; its max_speed may not go
+    # below 23 m/s), so a particle is thrown past max_speed along the periodic axis
     sim = hf.Simulation(periodic_scene(), backend="warp")
     sim.step(3)
     sim.state.v[500] = [0.0, 0.0, 1.5 * sim.params.max_speed]
@@ -441,4 +446,5 @@ def test_on_cuda_the_same_checks_pass(monkeypatch, rng):
     test_blow_up_counts_match_numba(rng)
     test_the_obstacle_case_agrees_with_numba()
     test_the_periodic_scene_runs_as_on_numba()
+    test_the_deck_walls_run_as_on_numba()
     test_blow_up_is_detected_and_leaves_the_last_good_state()
