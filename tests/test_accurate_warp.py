@@ -18,8 +18,9 @@ they agree to float32 rounding, not bit for bit):
   positions to 1e-4 m, the guard count to 1), later (t = 0.15 s, 460 substeps, single
   particles diverged by rounding grown in the flow) the centre of mass, the density errors
   and the guard count to 5 %, no particle in an obstacle; the periodic scene of the stage
-  tests and a box with the deck's wall force (boundary = 'walls': no boundary particles,
-  the wall penalty) for 20 substeps from their lattices; a blow-up (a particle past
+  tests (20 substeps, then 10 after a live change of h: a new grid, the boundary particles
+  sorted again) and a box with the deck's wall force (boundary = 'walls': no boundary
+  particles, the wall penalty; 20 substeps) from their lattices; a blow-up (a particle past
   max_speed) detected, the last good state kept;
 - the kernels' CUDA code compiled ahead of time for sm_90 (no GPU needed);
 - ``--backend auto`` gives the accurate solver warp where a GPU is present (f64: numba).
@@ -354,16 +355,24 @@ def test_the_obstacle_case_agrees_with_numba():
 
 
 def test_the_periodic_scene_runs_as_on_numba():
-    # measured: 2.2e-8 m, 5e-6 m/s, 8e-4 kg/m^3 after 20 substeps
+    # measured: 2.2e-8 m, 5e-6 m/s, 8e-4 kg/m^3 after 20 substeps; 10 more after a live
+    # change of h (a new grid: the boundary particles sorted again): 6.7e-8 m, 4.6e-6 m/s,
+    # 1.5e-3 kg/m^3
     a, b = (hf.Simulation(periodic_scene(), backend=name) for name in ("numba", "warp"))
-    for sim in (a, b):
-        sim.step(20)
-    assert b.time == pytest.approx(a.time, rel=1e-6)
-    assert np.abs(min_image(a.state.x - b.state.x, a)).max() < 1e-6
-    assert np.abs(a.state.v - b.state.v).max() < 1e-4
-    assert np.abs(a.state.rho - b.state.rho).max() < TOL_DENSITY * a.params.rest_density
-    assert np.abs(a.state.p - b.state.p).max() < pressure_tol(a)
-    assert b.guarded == a.guarded
+    h = a.params.smoothing_length
+    cells = []
+    for h_scale, steps in ((1.0, 20), (1.1, 10)):
+        for sim in (a, b):
+            sim.set_params(smoothing_length=h_scale * h)
+            sim.step(steps)
+        cells.append(b._solver.stages._bnd.start.shape[0])
+        assert b.time == pytest.approx(a.time, rel=1e-6)
+        assert np.abs(min_image(a.state.x - b.state.x, a)).max() < 1e-6
+        assert np.abs(a.state.v - b.state.v).max() < 1e-4
+        assert np.abs(a.state.rho - b.state.rho).max() < TOL_DENSITY * a.params.rest_density
+        assert np.abs(a.state.p - b.state.p).max() < pressure_tol(a)
+        assert b.guarded == a.guarded
+    assert cells[1] < cells[0]  # the coarser grid
 
 
 def test_the_deck_walls_run_as_on_numba():
