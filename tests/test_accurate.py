@@ -11,7 +11,6 @@ import numpy as np
 import pytest
 
 import hybridfluid as hf
-from hybridfluid.backends import resolve_backend
 from hybridfluid.kernels import grad_w_wendland, lattice_kernel_sum, w_wendland
 from hybridfluid.params import ParamError
 from hybridfluid.scenes import SceneError, builtin_scene_names, resolve, scene_from_dict
@@ -184,12 +183,6 @@ def test_a_live_smoothing_length_the_periodic_axes_cannot_hold_is_refused():
         sim.set_params(smoothing_length=0.03)
     assert sim.params.smoothing_length == h  # nothing changed
     sim.set_params(smoothing_length=1.1 * h)
-
-
-def test_the_accurate_solver_runs_on_numba_only():
-    assert resolve_backend("auto", solver="accurate") == "numba"
-    with pytest.raises(ParamError, match="runs on the numba backend"):
-        hf.Simulation(box_scene(300), backend="warp")
 
 
 # --- dynamics ---------------------------------------------------------------------------------

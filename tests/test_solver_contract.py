@@ -53,8 +53,8 @@ def test_the_warp_backend_meets_the_resident_backend_contract():
 def test_a_solver_without_warp_kernels_is_refused_on_warp_by_name():
     pytest.importorskip("warp", reason="warp-lang is not installed")
     b = make_backend("warp", 10, np.float32, device="cpu")
-    with pytest.raises(hf.ParamError, match="solver 'accurate' runs on the numba backend"):
-        hs.SOLVERS["accurate"](b, None, None)
+    with pytest.raises(hf.ParamError, match="solver 'ballistic' runs on the numba backend"):
+        Ballistic(b, None, None)
 
 
 @pytest.fixture

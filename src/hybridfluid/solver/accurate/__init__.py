@@ -5,7 +5,7 @@ Phys. 231), artificial (Monaghan 1992), laminar (Morris, Fox & Zhu 1997) or the 
 viscosity, periodic axes, obstacles.
 
 ``solver.py``: the solver (the full account of the model is its docstring); ``consts.py``:
-its records; ``numba.py``: its kernels (Numba only).
+its records; ``numba.py`` and ``warp.py``: its kernels on each backend.
 """
 
 from __future__ import annotations

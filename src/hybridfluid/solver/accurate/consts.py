@@ -1,5 +1,5 @@
-"""The accurate solver's constant records, declared once (it runs on the Numba backend
-only): the physics of one substep, the domain, the integration's wall terms."""
+"""The accurate solver's constant records, declared once for both backends: the physics of
+one substep, the domain, the integration's wall terms."""
 
 from __future__ import annotations
 
@@ -24,11 +24,15 @@ VISC_LAPLACIAN = 2
 REACH = 2
 """Cells scanned on each side: the grid's cells are h / REACH wide, so the (2 REACH + 1)^3
 cells around a particle hold its support with fewer candidates than 27 cells of h (the
-scanned volume 15.6 h^3 instead of 27 h^3 for a support of 4.2 h^3)."""
+scanned volume 15.6 h^3 instead of 27 h^3 for a support of 4.2 h^3). Measured with the
+Numba windows (10k dam break, 1 thread, ms of density / boundary / forces): 4.4 / 3.1 / 8.4
+at REACH = 1, 3.6 / 2.9 / 6.8 at 2. (Numba's cache does not see a change here: the kernels
+keep the value they were compiled with until numba.py changes or the cache is cleared.)"""
 
 
 class AccurateConsts(NamedTuple):
-    """The physics of a substep (float64, whatever the state's precision)."""
+    """The physics of a substep, float64 (the Numba pair loops take what they need in the
+    state's own type: :class:`~.numba.PairConsts`)."""
 
     h: float
     """Support radius of the Wendland kernel, m."""

@@ -1,17 +1,41 @@
 """The accurate solver's kernels (Numba, CPU): Wendland C2 density, boundary particles of
 Adami, Hu & Adams 2012, three viscosity models, periodic axes, obstacle guards.
 
-Plain cell loops over the backend's sorted cells (not the sliding windows of
-:mod:`hybridfluid.backends.numba_kernels`, which are built for the deck's 2-spacing support
-and no wrap-around): this solver is for validation runs, where a larger support (3
-spacings, ~110 neighbours), boundary particles and periodic axes matter more than the last
-factor of speed. The grid's cells are h/2 wide (:data:`~.consts.REACH`) and it reaches h
-beyond every wall that is not periodic, so the boundary particles sit in their own cells.
+The pair loops are those of WCSPH (:mod:`hybridfluid.backends.numba_kernels` explains and
+measures each choice): float32 arithmetic in float32 runs (constants in the state's type,
+:class:`PairConsts`), dimensionless kernel variables, branch-free masked inner loops over a
+contiguous per-thread *window* of candidates, one long vector loop per particle. What is the
+accurate solver's own:
 
-Periodic axes: the grid's interior cells tile the box exactly (``make_grid``), so the cells
-left of the first interior cell are the last ones, seen shifted by -L (and those right of
-the last are the first, shifted by +L); an axis needs at least 2 REACH + 1 interior cells
-for the scanned cells to be distinct (checked by the solver).
+- **cells h/2 wide** (:data:`~.consts.REACH` = 2): the 5 x 5 x 5 cells around a particle
+  hold its support (4.2 h^3) in 15.6 h^3 of candidates, where 27 cells of h hold 27 h^3: 27 %
+  of the candidates are neighbours instead of 15 %. The grid reaches h beyond every wall
+  that is not periodic, so the boundary particles sit in their own cells.
+- **fluid and boundary particles in one set of rows** (:func:`merge_cells`, each substep):
+  each cell's fluid slots then its boundary slots, in rows x, y, z, vx, vy, vz and two
+  per-kernel rows (a boundary particle: its extrapolated p/rho^2, its mirrored velocity,
+  rho0 in the viscous terms), so a particle runs one loop over both. The cells are in
+  *column order* there (z fastest), so a block's 5 z-cells of each (x, y) column are one
+  slot range: 5 copies per block, not 25.
+- **the window slides along x**: block k is the 25 cells (k, iy + dy, iz + dz) of the row's
+  neighbourhood; the window of x-cell ix is blocks ix - 2 .. ix + 2, so the next cell copies
+  one new block, not five.
+- **periodic axes are shifts applied in the copy**: a cell across a periodic face is copied
+  with its particles' coordinates shifted by the box length, so the loop itself never
+  wraps. The grid's interior cells tile the box exactly (``make_grid``), so the cells left
+  of the first interior cell are the last ones, seen shifted by -L (and those right of the
+  last are the first, shifted by +L); an axis needs at least 2 REACH + 1 interior cells for
+  the scanned cells to be distinct (checked by the solver).
+- **boundary particles with no fluid within reach skip their window** (:func:`fluid_near`):
+  80 % of them in the 10k dam break.
+
+Measured (10k dam break, 1 thread, AVX2 Zen 3, ms per substep of density / boundary /
+forces): 8.0 / 6.7 / 29.1 with the plain cell loops in float64 this replaced, 3.6 / 2.9 /
+6.8 now. What is left is about half the pair loops and half the copies (windows and
+merge), e.g. forces: 3.8 pairs, 1.8 windows, 0.9 merge.
+
+Results do not depend on the thread count: a cell's window holds the same blocks in the
+same order whichever thread builds it, and each particle's sums run over it in order.
 """
 
 from __future__ import annotations
@@ -21,113 +45,467 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit, prange
 
-from ...backends.numba_kernels import FASTMATH
+from ...backends.numba_kernels import FASTMATH, N_BLOCKS, WINDOW_CAP, WINDOW_PAD
 from ...grid import GridSpec, counting_sort
 from .consts import REACH, VISC_ARTIFICIAL, VISC_LAMINAR, AccurateConsts, Domain, Integration
 
-__all__ = ["Stages", "boundary_state", "density", "forces", "integrate"]
+__all__ = ["PairConsts", "Stages", "boundary_state", "density", "forces", "integrate"]
+
+ROWS = (2 * REACH + 1) ** 2
+"""The (dy, dz) rows of a block: the cells of one x-column of a neighbourhood."""
+RANGES = 3 * (2 * REACH + 1)
+"""A block's slot ranges at most: per dy, the z-cells, cut in up to 3 by a periodic face."""
+
+
+class PairConsts(NamedTuple):
+    """The pair loops' constants in the state's float type (from :class:`AccurateConsts`;
+    a float64 constant would turn a float32 loop into a float64 one)."""
+
+    inv_h2: float
+    """1/h^2, 1/m^2."""
+    r_min2_m2: float
+    """1e-12 h^2, m^2: added to r^2, it keeps 1/r finite for the own term (x_ij = 0)."""
+    eta2: float
+    """0.01 (h/2)^2 / h^2: the viscosity terms' regularisation, in units of h^2."""
+    m_w: float
+    """m x the Wendland coefficient: rho = m_w sum W."""
+    m_f: float
+    """20 m_w / h^2: the pressure-gradient factor (grad W = -20 C (1 - q)^3 r / h^2)."""
+    k_art: float
+    """2 alpha c0 (h/2) / h^2: Monaghan's term in units of the pressure sum's."""
+    visc: float
+    """The physical viscosities' factor: -2 mu m_f (laminar), -mu m_w lap_c (laplacian)."""
+    rho_b: float
+    """A boundary particle's value of the window's last row: rho0 for the artificial
+    viscosity (it takes rho_j), 1/rho0 for the others (1/rho_j)."""
+    gx: float
+    gy: float
+    gz: float
+
+
+def pair_consts(c: AccurateConsts, dtype: np.dtype) -> PairConsts:
+    """:class:`PairConsts` of ``c`` in ``dtype``."""
+    f = np.dtype(dtype).type
+    h2 = c.h * c.h
+    m_f = 20.0 * c.m_w / h2
+    visc = -2.0 * c.mu * m_f if c.model == VISC_LAMINAR else -c.mu * c.m_w * c.lap_c
+    return PairConsts(
+        inv_h2=f(1.0 / h2),
+        r_min2_m2=f(1e-12 * h2),
+        eta2=f(0.01 * c.h_m * c.h_m / h2),
+        m_w=f(c.m_w),
+        m_f=f(m_f),
+        k_art=f(2.0 * c.alpha_c * c.h_m / h2),
+        visc=f(visc),
+        rho_b=f(c.rho0 if c.model == VISC_ARTIFICIAL else 1.0 / c.rho0),
+        gx=f(c.grav[0]),
+        gy=f(c.grav[1]),
+        gz=f(c.grav[2]),
+    )
+
+
+# --- the window --------------------------------------------------------------------------------
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _neighbour_axis(i, d, n, per, length):
-    """The neighbour cell along the y or z axis (``i`` + ``d``, padded numbering of ``n``
-    cells) and the shift to add to its particles' coordinate; -1 past the grid. Across a
-    periodic face: the far edge's cell, shifted by -+ the box length."""
-    j = i + d
+def _axis_cell(j, n, per, length):
+    """Cell ``j`` of an axis of ``n`` cells (padded numbering) as (cell, shift of its
+    particles' coordinate): across a periodic face the far edge's cell, shifted by -+ the
+    box length; cell -1 past the grid."""
+    zero = length - length
     if per:
         if j < 1:
             return j + n - 2, -length
         if j > n - 2:
             return j - n + 2, length
     elif j < 0 or j > n - 1:
-        return -1, 0.0
-    return j, 0.0
+        return -1, zero
+    return j, zero
+
+
+@njit(cache=True, nogil=True)
+def _block_rows(ci, g, per, size, rbase, rlen, rsy, rsz):
+    """The slot ranges of cell ``ci``'s blocks in the column order of :func:`merge_cells`:
+    per dy, the z-cells iz - REACH .. iz + REACH, cut where they cross a periodic face
+    (entry e: cells ``rbase[e]`` .. ``rbase[e] + rlen[e] - 1`` of every x-column, shifted by
+    ``rsy[e]``, ``rsz[e]``; ``rlen[e]`` = 0: no such range)."""
+    nx, ny, nz = g.nx, g.ny, g.nz
+    iy = (ci // nx) % ny
+    iz = ci // (nx * ny)
+    lz = size[2]
+    zero = lz - lz
+    rlen[:] = 0
+    e = 0
+    for dy in range(-REACH, REACH + 1):
+        jy, sy = _axis_cell(iy + dy, ny, per[1], size[1])
+        if jy < 0:
+            e += 3
+            continue
+        a = iz - REACH
+        b = iz + REACH
+        if not per[2]:
+            z0, z1 = max(a, 0), min(b, nz - 1)
+            rbase[e], rlen[e], rsy[e], rsz[e] = jy * nz + z0, z1 - z0 + 1, sy, zero
+        else:
+            n_int = nz - 2
+            if a < 1:
+                rbase[e], rlen[e], rsy[e], rsz[e] = jy * nz + a + n_int, 1 - a, sy, -lz
+            z0, z1 = max(a, 1), min(b, n_int)
+            rbase[e + 1], rlen[e + 1], rsy[e + 1], rsz[e + 1] = jy * nz + z0, z1 - z0 + 1, sy, zero
+            if b > n_int:
+                rbase[e + 2], rlen[e + 2], rsy[e + 2], rsz[e + 2] = jy * nz + 1, b - n_int, sy, lz
+        e += 3
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def merge_cells(start, bstart, fl, bd, rows, tstart, g):
+    """Rows ``rows[r]`` holding each cell's fluid slots then its boundary slots from the
+    fluid's ``fl[r]`` (sorted by ``start``) and the boundary's ``bd[r]`` (sorted by
+    ``bstart``), the cells in *column order*, z fastest then y then x (``tstart``: their
+    starts in that order: position (ix ny + iy) nz + iz). In that order the 5 z-cells of a block's
+    (x, y) column are one slot range, so a block is 5 copies where it was 25 in the grid's
+    x-fastest order, and 50 with the boundary slots apart (measured: copying was most of
+    each kernel's time)."""
+    nx, ny, nz = g.nx, g.ny, g.nz
+    part = np.zeros(nx + 1, dtype=np.int64)
+    for ix in prange(nx):  # column order: one x-slab after another
+        total = np.int64(0)
+        for iy in range(ny):
+            for iz in range(nz):
+                c = (iz * ny + iy) * nx + ix
+                total += np.int64(start[c + 1]) - np.int64(start[c])
+                total += np.int64(bstart[c + 1]) - np.int64(bstart[c])
+        part[ix + 1] = total
+    for ix in range(nx):
+        part[ix + 1] += part[ix]
+    for ix in prange(nx):
+        d = part[ix]
+        t = ix * ny * nz
+        for iy in range(ny):
+            for iz in range(nz):
+                c = (iz * ny + iy) * nx + ix
+                tstart[t] = d
+                t += 1
+                f0 = np.int64(start[c])
+                nf = np.int64(start[c + 1]) - f0
+                b0 = np.int64(bstart[c])
+                nb = np.int64(bstart[c + 1]) - b0
+                if nf + nb == 0:
+                    continue
+                for r in range(rows.shape[0]):
+                    src = fl[r]
+                    bsrc = bd[r]
+                    for k in range(nf):
+                        rows[r, d + k] = src[f0 + k]
+                    for k in range(nb):
+                        rows[r, d + nf + k] = bsrc[b0 + k]
+                d += nf + nb
+    tstart[nx * ny * nz] = part[nx]
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _x_segment(ix, seg, nx, per, length):
-    """Segment ``seg`` (0, 1, 2) of the x-cells ix - REACH .. ix + REACH, as (first, last,
-    shift): cells of a row are consecutive slots, so a segment is one slot range. Without
-    wrap-around there is one segment; a periodic axis adds the wrapped parts (empty segments
-    have last < first)."""
-    a = ix - REACH
-    b = ix + REACH
-    if not per:
-        if seg == 0:
-            return max(a, 0), min(b, nx - 1), 0.0
-        return 1, 0, 0.0
-    n_int = nx - 2
-    if seg == 0:
-        if a < 1:
-            return a + n_int, n_int, -length
-        return 1, 0, 0.0
-    if seg == 1:
-        return max(a, 1), min(b, n_int), 0.0
-    if b > n_int:
-        return 1, b - n_int, length
-    return 1, 0, 0.0
+def _put8(bf, d, sf, k, s):
+    """bf[d : d + 8] = sf[k : k + 8] + s: the eight loads, then the eight stores."""
+    u = np.uint64
+    v0 = sf[k] + s
+    v1 = sf[k + u(1)] + s
+    v2 = sf[k + u(2)] + s
+    v3 = sf[k + u(3)] + s
+    v4 = sf[k + u(4)] + s
+    v5 = sf[k + u(5)] + s
+    v6 = sf[k + u(6)] + s
+    v7 = sf[k + u(7)] + s
+    bf[d] = v0
+    bf[d + u(1)] = v1
+    bf[d + u(2)] = v2
+    bf[d + u(3)] = v3
+    bf[d + u(4)] = v4
+    bf[d + u(5)] = v5
+    bf[d + u(6)] = v6
+    bf[d + u(7)] = v7
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _cell_xyz(c, nx, ny):
-    return c % nx, (c // nx) % ny, c // (nx * ny)
+def _copy_slots(bf, cap, rows, m, lo, count, shift, sf, n):
+    """Copy slots [lo, lo + count) of the first ``rows`` (3 or 8) rows of ``sf`` (a flat
+    view of rows of ``n`` slots) to slots m.. of ``bf`` (a flat view of rows of ``cap``),
+    the coordinates shifted by ``shift`` (their periodic shifts); returns the new end. In
+    whole chunks of 8 slots where that reads nothing past the arrays (the overshoot is
+    overwritten by the next copy or the dummies), each row's eight loads before its eight
+    stores, flat 1-D arrays, unsigned indices, the rows written out: only so does LLVM's
+    SLP vectoriser make each one vector load and store (a loop over the rows was
+    vectorised across chunks instead, which a cell's 1-3 chunks never reach; see also
+    :func:`hybridfluid.backends.numba_kernels._append_block`)."""
+    u = np.uint64
+    mu = u(m)
+    count8 = (count + u(7)) & ~u(7)
+    if lo + count8 <= n:
+        zero = shift[0] - shift[0]
+        for t in range(u(0), count8, u(8)):
+            d = mu + t
+            k = lo + t
+            _put8(bf, d, sf, k, shift[0])
+            _put8(bf, cap + d, sf, n + k, shift[1])
+            _put8(bf, u(2) * cap + d, sf, u(2) * n + k, shift[2])
+            if rows == 8:
+                _put8(bf, u(3) * cap + d, sf, u(3) * n + k, zero)
+                _put8(bf, u(4) * cap + d, sf, u(4) * n + k, zero)
+                _put8(bf, u(5) * cap + d, sf, u(5) * n + k, zero)
+                _put8(bf, u(6) * cap + d, sf, u(6) * n + k, zero)
+                _put8(bf, u(7) * cap + d, sf, u(7) * n + k, zero)
+    else:
+        for r in range(rows):
+            s = shift[r] if r < 3 else shift[0] - shift[0]
+            dst = u(r) * cap + mu
+            src = u(r) * n + lo
+            for t in range(count):
+                bf[dst + t] = sf[src + t] + s
+    return np.int64(mu + count)
 
 
-@njit(cache=True, nogil=True, inline="always", fastmath=FASTMATH)
-def _wendland_sum(acc, pts, j0, j1, x, y, z, sx, sy, sz, inv_h2):
-    """``acc`` plus, over slots [j0, j1) of ``pts`` (seen shifted by (sx, sy, sz)),
-    (1 - q)^4 (1 + 4 q), q = |(x, y, z) - pts_j - s| / h."""
-    for j in range(j0, j1):
-        rx = x - pts[0, j] - sx
-        ry = y - pts[1, j] - sy
-        rz = z - pts[2, j] - sz
-        q2 = (rx * rx + ry * ry + rz * rz) * inv_h2
-        if q2 < 1.0:
-            q = np.sqrt(q2)
-            t = 1.0 - q
-            acc += t * t * t * t * (1.0 + 4.0 * q)
+@njit(cache=True, nogil=True)
+def _slide(buf, boff, state, rows, ci, g, per, size, start, src, far_x, block_need):
+    """Make ``buf[:, boff[ix] : boff[ix + 5]]`` the window of cell ``ci`` (x-cell ix;
+    ``boff[k + REACH]`` is where block k starts), followed by WINDOW_PAD dummies: the slots
+    of ``src`` (:func:`merge_cells`; ``start`` in column order) in the 125 cells around it.
+    Returns False if ``buf`` is too small: the caller grows it (:func:`_grown`) and calls
+    again. ``block_need``: room enough for one block, ROWS (largest cell) + RANGES 7 (a
+    bound, not each block's count: counting each block first cost as much as copying it).
+
+    ``state`` = [row of the loaded blocks, first loaded block, end block]; ``rows`` =
+    (rbase, rlen, rsy, rsz, shift): the loaded row's ranges (:func:`_block_rows`) and
+    scratch for a copy's shifts. Blocks still loaded are kept, the missing ones appended;
+    when the buffer is full the kept blocks move to its front. Dummies sit at x = ``far_x``
+    (1000 h away) with zeros in the other rows: every kernel term is exactly 0 there."""
+    rbase, rlen, rsy, rsz, shift = rows
+    nx = g.nx
+    ix = ci % nx
+    row = ci - ix
+    k_lo = ix - REACH
+    k_hi = ix + REACH + 1
+    if row != state[0]:
+        _block_rows(ci, g, per, size, rbase, rlen, rsy, rsz)
+    if row != state[0] or k_lo > state[2]:  # another row, or past the loaded blocks
+        state[0] = row
+        state[1] = k_lo
+        state[2] = k_lo
+        boff[k_lo + REACH] = 0
+    xb = state[2]
+    if k_hi <= xb:
+        return True
+    need = (k_hi - xb) * block_need + WINDOW_PAD
+    m = boff[xb + REACH]
+    if m + need > buf.shape[1]:
+        keep0 = boff[k_lo + REACH]
+        keep = m - keep0
+        if keep + need > buf.shape[1]:
+            return False
+        for a in range(buf.shape[0]):
+            for t in range(keep):  # forward copy: safe within the same buffer
+                buf[a, t] = buf[a, keep0 + t]
+        for k in range(k_lo, xb + 1):
+            boff[k + REACH] -= keep0
+        state[1] = k_lo
+        m = keep
+    nyz = g.ny * g.nz
+    n_rows = buf.shape[0]
+    cap = np.uint64(buf.shape[1])
+    n_src = np.uint64(src.shape[1])
+    bf = buf.reshape(buf.size)
+    sf = src.reshape(src.size)
+    for k in range(xb, k_hi):
+        kx, sx = _axis_cell(k, nx, per[0], size[0])
+        if kx >= 0:
+            shift[0] = sx
+            col = kx * nyz
+            for e in range(3 * (2 * REACH + 1)):
+                if rlen[e] == 0:
+                    continue
+                t0 = col + rbase[e]
+                lo = np.uint64(start[t0])
+                count = np.uint64(start[t0 + rlen[e]]) - lo
+                if count > 0:
+                    shift[1] = rsy[e]
+                    shift[2] = rsz[e]
+                    m = _copy_slots(bf, cap, n_rows, m, lo, count, shift, sf, n_src)
+        boff[k + 1 + REACH] = m
+    state[2] = k_hi
+    zero = buf.dtype.type(0)
+    for t in range(m, m + WINDOW_PAD):
+        buf[0, t] = far_x
+    for a in range(1, buf.shape[0]):
+        for t in range(m, m + WINDOW_PAD):
+            buf[a, t] = zero
+    return True
+
+
+@njit(cache=True, nogil=True)
+def _grown(buf, boff, state):
+    """A buffer twice as long holding the same loaded blocks."""
+    out = np.empty((buf.shape[0], 2 * buf.shape[1]), dtype=buf.dtype)
+    end = boff[state[2] + REACH]
+    out[:, :end] = buf[:, :end]
+    return out
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _window(boff, ci, nx):
+    """(first, end) slots of cell ``ci``'s window, the end rounded up to WINDOW_PAD."""
+    ix = ci % nx
+    w0 = boff[ix]
+    w1 = w0 + (boff[ix + 2 * REACH + 1] - w0 + WINDOW_PAD - 1) // WINDOW_PAD * WINDOW_PAD
+    return w0, w1
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _thread_window(rows, dtype):
+    """A thread's window buffer (``rows`` rows), its state and its row record (see
+    :func:`_slide`)."""
+    return (
+        np.empty((rows, WINDOW_CAP), dtype=dtype),
+        np.full(3, -1, dtype=np.int64),
+        (
+            np.zeros(RANGES, dtype=np.int64),
+            np.zeros(RANGES, dtype=np.int64),
+            np.zeros(RANGES, dtype=dtype),
+            np.zeros(RANGES, dtype=dtype),
+            np.zeros(3, dtype=dtype),
+        ),
+    )
+
+
+# --- the pair loops ------------------------------------------------------------------------------
+
+
+@njit(cache=True, nogil=True, fastmath=FASTMATH, error_model="numpy")
+def _wendland_window(b, w0, w1, xi, yi, zi, r_min2_m2, inv_h2):
+    """sum_j (1 - q)_+^4 (1 + 4 q), q = |x_i - x_j| / h, over window slots [w0, w1)."""
+    bx, by, bz = b[0], b[1], b[2]
+    zero = bx.dtype.type(0)
+    one = bx.dtype.type(1)
+    four = bx.dtype.type(4)
+    acc = zero
+    for j in range(np.uint64(w0), np.uint64(w1)):
+        x_ij = xi - bx[j]
+        y_ij = yi - by[j]
+        z_ij = zi - bz[j]
+        s2 = (x_ij * x_ij + r_min2_m2 + y_ij * y_ij + z_ij * z_ij) * inv_h2
+        inv_s = one / np.sqrt(s2)  # float32: rsqrtps + one Newton step (fastmath 'arcp')
+        q = s2 * inv_s
+        t = max(one - q, zero)
+        t2 = t * t
+        acc += t2 * t2 * (one + four * q)
     return acc
 
 
 @njit(cache=True, nogil=True, parallel=True, fastmath=FASTMATH)
-def density(pos, start, cell, g, bnd, dom, c, rho, inv_rho):
-    """rho_i = m sum_j W_wendland(|x_ij|, h) over fluid and boundary neighbours ``bnd``
-    (:class:`BoundaryParticles`; the own term included; boundary particles have the fluid's
-    mass); also 1/rho_i."""
-    bpos, bstart = bnd.pos, bnd.start
-    per, size = dom.per, dom.size
-    h, m_w = c.h, c.m_w
-    n = pos.shape[1]
+def density(pos, start, cell, g, src, mstart, need, per, size, c, rho, inv_rho):
+    """rho_i = m sum_j W_wendland(|x_ij|, h) over fluid and boundary neighbours (rows x, y,
+    z of :func:`merge_cells`, ``src``, ``mstart``; the own term included; boundary particles
+    have the fluid's mass); also 1/rho_i. ``size``: the box's lengths in the state's type."""
+    x, y, z = pos[0], pos[1], pos[2]
+    n = x.shape[0]
+    one = x.dtype.type(1)
+    far = x.dtype.type(1000) / np.sqrt(c.inv_h2)
+    for blk in prange(N_BLOCKS):
+        i = blk * n // N_BLOCKS
+        i_hi = (blk + 1) * n // N_BLOCKS
+        buf, state, rows = _thread_window(3, x.dtype)
+        boff = np.zeros(g.nx + 2 * REACH + 1, dtype=np.int64)
+        while i < i_hi:
+            ci = cell[i]
+            i_end = min(np.int64(start[ci + 1]), i_hi)
+            while not _slide(
+                buf, boff, state, rows, ci, g, per, size, mstart, src, x[i] + far, need
+            ):
+                buf = _grown(buf, boff, state)
+            w0, w1 = _window(boff, ci, g.nx)
+            for k in range(i, i_end):
+                s = _wendland_window(buf, w0, w1, x[k], y[k], z[k], c.r_min2_m2, c.inv_h2)
+                r = c.m_w * s
+                rho[k] = r
+                inv_rho[k] = one / r
+            i = i_end
+
+
+@njit(cache=True, nogil=True, fastmath=FASTMATH, error_model="numpy")
+def _boundary_window(b, w0, w1, xb, yb, zb, r_min2_m2, inv_h2):
+    """Over window slots [w0, w1) (rows x, y, z, vx, vy, vz, p, rho of fluid particles):
+    sum W, sum p W, sum rho W x_bf (3), sum v W (3), W the Wendland kernel without its
+    coefficient."""
+    bx, by, bz, bvx, bvy, bvz, bp, brho = b[0], b[1], b[2], b[3], b[4], b[5], b[6], b[7]
+    zero = bx.dtype.type(0)
+    one = bx.dtype.type(1)
+    four = bx.dtype.type(4)
+    sw = zero
+    spw = zero
+    srx = zero
+    sry = zero
+    srz = zero
+    svx = zero
+    svy = zero
+    svz = zero
+    for j in range(np.uint64(w0), np.uint64(w1)):
+        x_ij = xb - bx[j]
+        y_ij = yb - by[j]
+        z_ij = zb - bz[j]
+        s2 = (x_ij * x_ij + r_min2_m2 + y_ij * y_ij + z_ij * z_ij) * inv_h2
+        inv_s = one / np.sqrt(s2)
+        q = s2 * inv_s
+        t = max(one - q, zero)
+        t2 = t * t
+        w = t2 * t2 * (one + four * q)
+        sw += w
+        spw += bp[j] * w
+        rw = brho[j] * w
+        srx += rw * x_ij
+        sry += rw * y_ij
+        srz += rw * z_ij
+        svx += bvx[j] * w
+        svy += bvy[j] * w
+        svz += bvz[j] * w
+    return sw, spw, srx, sry, srz, svx, svy, svz
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def fluid_near(start, g, per, a, b, near):
+    """``near[c]`` = 1 where a fluid particle lies in the 5 x 5 x 5 cells around cell c
+    (across periodic faces too), else 0: the max filter of the cells' occupancy, one axis at
+    a time (``a``, ``b``: scratch of the grid's size). Most boundary particles have no fluid
+    within h (in the 10k dam break 80 %): they skip the window."""
     nx, ny, nz = g.nx, g.ny, g.nz
-    inv_h2 = 1.0 / (h * h)
-    for i in prange(n):
-        xi, yi, zi = pos[0, i], pos[1, i], pos[2, i]
-        ix, iy, iz = _cell_xyz(cell[i], nx, ny)
-        acc = 0.0
-        for dz in range(-REACH, REACH + 1):
-            jz, sz = _neighbour_axis(iz, dz, nz, per[2], size[2])
-            if jz < 0:
-                continue
-            for dy in range(-REACH, REACH + 1):
-                jy, sy = _neighbour_axis(iy, dy, ny, per[1], size[1])
-                if jy < 0:
-                    continue
-                row = (jz * ny + jy) * nx
-                for seg in range(3):
-                    x0, x1, sx = _x_segment(ix, seg, nx, per[0], size[0])
-                    if x1 < x0:
-                        continue
-                    j0, j1 = start[row + x0], start[row + x1 + 1]
-                    acc = _wendland_sum(acc, pos, j0, j1, xi, yi, zi, sx, sy, sz, inv_h2)
-                    j0, j1 = bstart[row + x0], bstart[row + x1 + 1]
-                    acc = _wendland_sum(acc, bpos, j0, j1, xi, yi, zi, sx, sy, sz, inv_h2)
-        r = m_w * acc
-        rho[i] = r
-        inv_rho[i] = 1.0 / r
+    for iz in prange(nz):
+        for iy in range(ny):
+            row = (iz * ny + iy) * nx
+            for ix in range(nx):
+                hit = 0
+                for d in range(-REACH, REACH + 1):
+                    jx, _ = _axis_cell(ix + d, nx, per[0], 1.0)
+                    if jx >= 0 and start[row + jx + 1] > start[row + jx]:
+                        hit = 1
+                a[row + ix] = hit
+    for iz in prange(nz):
+        for iy in range(ny):
+            for ix in range(nx):
+                hit = 0
+                for d in range(-REACH, REACH + 1):
+                    jy, _ = _axis_cell(iy + d, ny, per[1], 1.0)
+                    if jy >= 0 and a[(iz * ny + jy) * nx + ix] != 0:
+                        hit = 1
+                b[(iz * ny + iy) * nx + ix] = hit
+    for iz in prange(nz):
+        for iy in range(ny):
+            for ix in range(nx):
+                hit = 0
+                for d in range(-REACH, REACH + 1):
+                    jz, _ = _axis_cell(iz + d, nz, per[2], 1.0)
+                    if jz >= 0 and b[(jz * ny + iy) * nx + ix] != 0:
+                        hit = 1
+                near[(iz * ny + iy) * nx + ix] = hit
 
 
 @njit(cache=True, nogil=True, parallel=True, fastmath=FASTMATH)
-def boundary_state(bnd, pos, vel, rho, p, start, g, dom, c):
+def boundary_state(bnd, src, start, need, near, g, per, size, c, k):
     """Each boundary particle's pressure and velocity from the fluid around it (Adami et al.
     2012, eq. 27 and 23, static walls):
 
@@ -136,180 +514,170 @@ def boundary_state(bnd, pos, vel, rho, p, start, g, dom, c):
 
     and its density by the inverse equation of state, kept as p_b / rho_b^2 for the
     pressure force (into ``bnd.p``, ``bnd.p_rho2``, ``bnd.vel``). A boundary particle with no
-    fluid near it gets p = 0, v = 0."""
+    fluid near it gets p = 0, v = 0. ``src``: the fluid's rows x, y, z, vx, vy, vz, p, rho
+    sorted by ``start``; ``near``: :func:`fluid_near`; ``c``: the :class:`PairConsts`; ``k``: the
+    :class:`~.consts.AccurateConsts` (the equation of state, float64)."""
     bpos, bcell, bp, bp_rho2, bvel = bnd.pos, bnd.cell, bnd.p, bnd.p_rho2, bnd.vel
-    per, size = dom.per, dom.size
-    h, grav, eos_tait, rho0 = c.h, c.grav, c.eos_tait, c.rho0
-    stiffness, clamp = c.stiffness, c.clamp
+    grav, eos_tait, rho0, stiffness, clamp = k.grav, k.eos_tait, k.rho0, k.stiffness, k.clamp
     n = bpos.shape[1]
-    nx, ny, nz = g.nx, g.ny, g.nz
-    inv_h2 = 1.0 / (h * h)
-    for b in prange(n):
-        xb, yb, zb = bpos[0, b], bpos[1, b], bpos[2, b]
-        ix, iy, iz = _cell_xyz(bcell[b], nx, ny)
-        sw = 0.0
-        spw = 0.0
-        srx = 0.0
-        sry = 0.0
-        srz = 0.0
-        svx = 0.0
-        svy = 0.0
-        svz = 0.0
-        for dz in range(-REACH, REACH + 1):
-            jz, sz = _neighbour_axis(iz, dz, nz, per[2], size[2])
-            if jz < 0:
+    far = src.dtype.type(1000) / np.sqrt(c.inv_h2)
+    for blk in prange(N_BLOCKS):
+        b = blk * n // N_BLOCKS
+        b_hi = (blk + 1) * n // N_BLOCKS
+        buf, state, rows = _thread_window(8, src.dtype)
+        boff = np.zeros(g.nx + 2 * REACH + 1, dtype=np.int64)
+        while b < b_hi:
+            ci = bcell[b]
+            b_end = min(np.int64(bnd.start[ci + 1]), b_hi)
+            if near[ci] == 0:
+                for j in range(b, b_end):
+                    bp[j] = 0.0
+                    bp_rho2[j] = 0.0
+                    bvel[0, j] = 0.0
+                    bvel[1, j] = 0.0
+                    bvel[2, j] = 0.0
+                b = b_end
                 continue
-            for dy in range(-REACH, REACH + 1):
-                jy, sy = _neighbour_axis(iy, dy, ny, per[1], size[1])
-                if jy < 0:
-                    continue
-                row = (jz * ny + jy) * nx
-                for seg in range(3):
-                    x0, x1, sx = _x_segment(ix, seg, nx, per[0], size[0])
-                    if x1 < x0:
-                        continue
-                    for j in range(start[row + x0], start[row + x1 + 1]):
-                        rx = xb - pos[0, j] - sx
-                        ry = yb - pos[1, j] - sy
-                        rz = zb - pos[2, j] - sz
-                        q2 = (rx * rx + ry * ry + rz * rz) * inv_h2
-                        if q2 < 1.0:
-                            q = np.sqrt(q2)
-                            t = 1.0 - q
-                            w = t * t * t * t * (1.0 + 4.0 * q)
-                            sw += w
-                            spw += p[j] * w
-                            rw = rho[j] * w
-                            srx += rw * rx
-                            sry += rw * ry
-                            srz += rw * rz
-                            svx += vel[0, j] * w
-                            svy += vel[1, j] * w
-                            svz += vel[2, j] * w
-        if sw > 0.0:
-            pb = (spw + grav[0] * srx + grav[1] * sry + grav[2] * srz) / sw
-            if clamp:
-                pb = max(pb, 0.0)
-            if eos_tait:
-                ratio = max(1.0 + pb / stiffness, 1e-6)
-                rb = rho0 * ratio ** (1.0 / 7.0)
-            else:
-                rb = max(rho0 + pb / stiffness, 1e-6 * rho0)
-            bp[b] = pb
-            bp_rho2[b] = pb / (rb * rb)
-            bvel[0, b] = -svx / sw
-            bvel[1, b] = -svy / sw
-            bvel[2, b] = -svz / sw
-        else:
-            bp[b] = 0.0
-            bp_rho2[b] = 0.0
-            bvel[0, b] = 0.0
-            bvel[1, b] = 0.0
-            bvel[2, b] = 0.0
+            while not _slide(
+                buf, boff, state, rows, ci, g, per, size, start, src, bpos[0, b] + far, need
+            ):
+                buf = _grown(buf, boff, state)
+            w0, w1 = _window(boff, ci, g.nx)
+            for j in range(b, b_end):
+                sw, spw, srx, sry, srz, svx, svy, svz = _boundary_window(
+                    buf, w0, w1, bpos[0, j], bpos[1, j], bpos[2, j], c.r_min2_m2, c.inv_h2
+                )
+                if sw > 0.0:
+                    inv_sw = 1.0 / np.float64(sw)
+                    pb = (spw + grav[0] * srx + grav[1] * sry + grav[2] * srz) * inv_sw
+                    if clamp:
+                        pb = max(pb, 0.0)
+                    if eos_tait:
+                        ratio = max(1.0 + pb / stiffness, 1e-6)
+                        rb = rho0 * ratio ** (1.0 / 7.0)
+                    else:
+                        rb = max(rho0 + pb / stiffness, 1e-6 * rho0)
+                    bp[j] = pb
+                    bp_rho2[j] = pb / (rb * rb)
+                    bvel[0, j] = -svx * inv_sw
+                    bvel[1, j] = -svy * inv_sw
+                    bvel[2, j] = -svz * inv_sw
+                else:
+                    bp[j] = 0.0
+                    bp_rho2[j] = 0.0
+                    bvel[0, j] = 0.0
+                    bvel[1, j] = 0.0
+                    bvel[2, j] = 0.0
+            b = b_end
 
 
-@njit(cache=True, nogil=True, inline="always")
-def _pair(rx, ry, rz, vx, vy, vz, pri, prj, ir_i, ir_j, c):
-    """The acceleration of particle i by neighbour j over m (pressure + viscosity):
-    r = x_i - x_j, v = v_i - v_j, pri/prj = p/rho^2, ir = 1/rho; ``c`` the
-    :class:`~.consts.AccurateConsts`."""
-    inv_h, h_m, model, alpha_c, mu, lap_c = c.inv_h, c.h_m, c.model, c.alpha_c, c.mu, c.lap_c
-    r2 = rx * rx + ry * ry + rz * rz
-    # most candidates of the 27 cells lie outside the support (~85 %): no sqrt for them
-    if r2 * inv_h * inv_h >= 1.0 or r2 == 0.0:
-        return 0.0, 0.0, 0.0
-    q = np.sqrt(r2) * inv_h
-    t = 1.0 - q
-    # gradW = dwdr_over_r * r_vec, dW/dr / r = -20 C (1 - q)^3 / h^2 (C left to the caller)
-    f = -20.0 * t * t * t * inv_h * inv_h
-    s = -(pri + prj) * f
-    vr = vx * rx + vy * ry + vz * rz
-    eta2 = 0.01 * h_m * h_m
-    if model == VISC_ARTIFICIAL:
-        if vr < 0.0:
-            mu_ij = h_m * vr / (r2 + eta2)
-            # Pi_ij = -alpha c mu_ij / rho_bar; a_i -= m Pi_ij gradW
-            s += alpha_c * mu_ij * 2.0 / (1.0 / ir_i + 1.0 / ir_j) * f
-        return s * rx, s * ry, s * rz
-    if model == VISC_LAMINAR:
-        # Morris 1997: m (mu_i + mu_j)/(rho_i rho_j) (x_ij . gradW)/(r^2 + eta^2) v_ij
-        k = 2.0 * mu * ir_i * ir_j * (r2 * f) / (r2 + eta2)
-        return s * rx + k * vx, s * ry + k * vy, s * rz + k * vz
-    # the deck's: mu/rho_i m (v_j - v_i)/rho_j lapW_visc (the kernel with its own scale)
-    k = -mu * ir_i * ir_j * lap_c * (1.0 - q)
-    return s * rx + k * vx, s * ry + k * vy, s * rz + k * vz
+@njit(cache=True, nogil=True, fastmath=FASTMATH, error_model="numpy")
+def _artificial_window(b, w0, w1, xi, yi, zi, vxi, vyi, vzi, pri, rhoi, c):
+    """sum_j (p_i/rho_i^2 + p_j/rho_j^2 + Pi_ij) (1 - q)^3 x_ij over window slots [w0, w1)
+    (rows x, y, z, vx, vy, vz, p/rho^2, rho), Pi_ij Monaghan's artificial viscosity
+    -k_art min(v_ij . x_ij, 0) / ((q^2 + eta^2) (rho_i + rho_j)) in the same units."""
+    bx, by, bz, bvx, bvy, bvz, bp, brho = b[0], b[1], b[2], b[3], b[4], b[5], b[6], b[7]
+    zero = bx.dtype.type(0)
+    one = bx.dtype.type(1)
+    r_min2_m2, inv_h2, eta2, k_art = c.r_min2_m2, c.inv_h2, c.eta2, c.k_art
+    fx = zero
+    fy = zero
+    fz = zero
+    for j in range(np.uint64(w0), np.uint64(w1)):
+        x_ij = xi - bx[j]
+        y_ij = yi - by[j]
+        z_ij = zi - bz[j]
+        s2 = (x_ij * x_ij + r_min2_m2 + y_ij * y_ij + z_ij * z_ij) * inv_h2
+        inv_s = one / np.sqrt(s2)
+        t = max(one - s2 * inv_s, zero)
+        vr = (vxi - bvx[j]) * x_ij + (vyi - bvy[j]) * y_ij + (vzi - bvz[j]) * z_ij
+        pi = k_art * min(vr, zero) / ((s2 + eta2) * (rhoi + brho[j]))
+        s = (pri + bp[j] - pi) * (t * t * t)
+        fx += s * x_ij
+        fy += s * y_ij
+        fz += s * z_ij
+    return fx, fy, fz
+
+
+@njit(cache=True, nogil=True, fastmath=FASTMATH, error_model="numpy")
+def _physical_window(b, w0, w1, xi, yi, zi, vxi, vyi, vzi, pri, laminar, c):
+    """Over window slots [w0, w1) (rows x, y, z, vx, vy, vz, p/rho^2, 1/rho): the pressure
+    sum sum_j (p_i/rho_i^2 + p_j/rho_j^2) (1 - q)^3 x_ij and the viscous sum, Morris et al.
+    1997's sum_j (1 - q)^3 q^2 / (q^2 + eta^2) v_ij / rho_j (``laminar``) or the deck's
+    sum_j (1 - q) v_ij / rho_j."""
+    bx, by, bz, bvx, bvy, bvz, bp, bir = b[0], b[1], b[2], b[3], b[4], b[5], b[6], b[7]
+    zero = bx.dtype.type(0)
+    one = bx.dtype.type(1)
+    r_min2_m2, inv_h2, eta2 = c.r_min2_m2, c.inv_h2, c.eta2
+    fx = zero
+    fy = zero
+    fz = zero
+    gx = zero
+    gy = zero
+    gz = zero
+    for j in range(np.uint64(w0), np.uint64(w1)):
+        x_ij = xi - bx[j]
+        y_ij = yi - by[j]
+        z_ij = zi - bz[j]
+        s2 = (x_ij * x_ij + r_min2_m2 + y_ij * y_ij + z_ij * z_ij) * inv_h2
+        inv_s = one / np.sqrt(s2)
+        t = max(one - s2 * inv_s, zero)
+        t3 = t * t * t
+        s = (pri + bp[j]) * t3
+        fx += s * x_ij
+        fy += s * y_ij
+        fz += s * z_ij
+        k = bir[j] * t3 * s2 / (s2 + eta2) if laminar else bir[j] * t
+        gx += k * (vxi - bvx[j])
+        gy += k * (vyi - bvy[j])
+        gz += k * (vzi - bvz[j])
+    return fx, fy, fz, gx, gy, gz
 
 
 @njit(cache=True, nogil=True, parallel=True, fastmath=FASTMATH)
-def forces(pos, vel, inv_rho, p_rho2, start, cell, g, bnd, dom, c, acc):
+def forces(
+    pos, vel, inv_rho, rho, p_rho2, start, cell, g, src, mstart, need, per, size, c, model, acc
+):
     """a_i = -sum_j m (p_i/rho_i^2 + p_j/rho_j^2) gradW_ij + viscosity + g over fluid and
-    boundary neighbours (a boundary particle: its extrapolated p/rho^2 and mirrored velocity,
-    1/rho0 for its density in the viscous terms)."""
-    bpos, bvel, bp_rho2, bstart = bnd.pos, bnd.vel, bnd.p_rho2, bnd.start
-    per, size = dom.per, dom.size
-    m_c, grav = c.m_w, c.grav
-    n = pos.shape[1]
-    nx, ny, nz = g.nx, g.ny, g.nz
-    ir_b = 1.0 / c.rho0
-    for i in prange(n):
-        xi, yi, zi = pos[0, i], pos[1, i], pos[2, i]
-        vxi, vyi, vzi = vel[0, i], vel[1, i], vel[2, i]
-        pri = p_rho2[i]
-        iri = inv_rho[i]
-        ix, iy, iz = _cell_xyz(cell[i], nx, ny)
-        ax = 0.0
-        ay = 0.0
-        az = 0.0
-        for dz in range(-REACH, REACH + 1):
-            jz, sz = _neighbour_axis(iz, dz, nz, per[2], size[2])
-            if jz < 0:
-                continue
-            for dy in range(-REACH, REACH + 1):
-                jy, sy = _neighbour_axis(iy, dy, ny, per[1], size[1])
-                if jy < 0:
-                    continue
-                row = (jz * ny + jy) * nx
-                for seg in range(3):
-                    x0, x1, sx = _x_segment(ix, seg, nx, per[0], size[0])
-                    if x1 < x0:
-                        continue
-                    for j in range(start[row + x0], start[row + x1 + 1]):
-                        fx, fy, fz = _pair(
-                            xi - pos[0, j] - sx,
-                            yi - pos[1, j] - sy,
-                            zi - pos[2, j] - sz,
-                            vxi - vel[0, j],
-                            vyi - vel[1, j],
-                            vzi - vel[2, j],
-                            pri,
-                            p_rho2[j],
-                            iri,
-                            inv_rho[j],
-                            c,
-                        )
-                        ax += fx
-                        ay += fy
-                        az += fz
-                    for j in range(bstart[row + x0], bstart[row + x1 + 1]):
-                        fx, fy, fz = _pair(
-                            xi - bpos[0, j] - sx,
-                            yi - bpos[1, j] - sy,
-                            zi - bpos[2, j] - sz,
-                            vxi - bvel[0, j],
-                            vyi - bvel[1, j],
-                            vzi - bvel[2, j],
-                            pri,
-                            bp_rho2[j],
-                            iri,
-                            ir_b,
-                            c,
-                        )
-                        ax += fx
-                        ay += fy
-                        az += fz
-        acc[0, i] = m_c * ax + grav[0]
-        acc[1, i] = m_c * ay + grav[1]
-        acc[2, i] = m_c * az + grav[2]
+    boundary neighbours (rows x, y, z, vx, vy, vz, p/rho^2 and rho (artificial viscosity)
+    or 1/rho (the others) of :func:`merge_cells`, ``src``, ``mstart``; a boundary particle:
+    its extrapolated p/rho^2, its mirrored velocity, rho0 in the viscous terms). ``c``: the
+    :class:`PairConsts`; ``model``: VISC_ARTIFICIAL, VISC_LAMINAR or VISC_LAPLACIAN."""
+    x, y, z, vx, vy, vz = pos[0], pos[1], pos[2], vel[0], vel[1], vel[2]
+    artificial = model == VISC_ARTIFICIAL
+    laminar = model == VISC_LAMINAR
+    n = x.shape[0]
+    far = x.dtype.type(1000) / np.sqrt(c.inv_h2)
+    for blk in prange(N_BLOCKS):
+        i = blk * n // N_BLOCKS
+        i_hi = (blk + 1) * n // N_BLOCKS
+        buf, state, rows = _thread_window(8, x.dtype)
+        boff = np.zeros(g.nx + 2 * REACH + 1, dtype=np.int64)
+        while i < i_hi:
+            ci = cell[i]
+            i_end = min(np.int64(start[ci + 1]), i_hi)
+            while not _slide(
+                buf, boff, state, rows, ci, g, per, size, mstart, src, x[i] + far, need
+            ):
+                buf = _grown(buf, boff, state)
+            w0, w1 = _window(boff, ci, g.nx)
+            for k in range(i, i_end):
+                if artificial:
+                    fx, fy, fz = _artificial_window(
+                        buf, w0, w1, x[k], y[k], z[k], vx[k], vy[k], vz[k], p_rho2[k], rho[k], c
+                    )
+                    acc[0, k] = c.m_f * fx + c.gx
+                    acc[1, k] = c.m_f * fy + c.gy
+                    acc[2, k] = c.m_f * fz + c.gz
+                else:
+                    fx, fy, fz, gx, gy, gz = _physical_window(
+                        buf, w0, w1, x[k], y[k], z[k], vx[k], vy[k], vz[k], p_rho2[k], laminar, c
+                    )
+                    kv = c.visc * inv_rho[k]
+                    acc[0, k] = c.m_f * fx + kv * gx + c.gx
+                    acc[1, k] = c.m_f * fy + kv * gy + c.gy
+                    acc[2, k] = c.m_f * fz + kv * gz + c.gz
+            i = i_end
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -477,6 +845,8 @@ class BoundaryView(NamedTuple):
     p: np.ndarray
     p_rho2: np.ndarray
     vel: np.ndarray
+    visc: np.ndarray
+    """The viscous terms' rho_j or 1/rho_j (:attr:`PairConsts.rho_b`) of every one."""
 
 
 class _BoundaryParticles:
@@ -492,6 +862,7 @@ class _BoundaryParticles:
         self.p = np.zeros(m, dtype=dtype)
         self.p_rho2 = np.zeros(m, dtype=dtype)
         self.vel = np.zeros((3, m), dtype=dtype)
+        self.visc = np.zeros(m, dtype=dtype)
         self.grid_key: tuple | None = None
 
     def sort(self, grid: GridSpec) -> None:
@@ -507,7 +878,15 @@ class _BoundaryParticles:
         self.pos = np.ascontiguousarray(self.src[:, perm])
 
     def view(self) -> BoundaryView:
-        return BoundaryView(self.pos, self.cell, self.start, self.p, self.p_rho2, self.vel)
+        return BoundaryView(
+            self.pos, self.cell, self.start, self.p, self.p_rho2, self.vel, self.visc
+        )
+
+
+def _block_need(start: np.ndarray) -> int:
+    """Room for one block of a window over cells ``start``: ROWS cells of the largest count,
+    and each of its ranges' chunk overshoot (7)."""
+    return ROWS * int(np.diff(start).max()) + RANGES * 7
 
 
 class Stages:
@@ -516,32 +895,113 @@ class Stages:
 
     def __init__(self, backend, boundary: np.ndarray) -> None:
         self.b = backend
-        self._bnd = _BoundaryParticles(np.asarray(boundary, dtype=backend.dtype), backend.dtype)
+        dtype = backend.dtype
+        self._bnd = _BoundaryParticles(np.asarray(boundary, dtype=dtype), dtype)
+        total = backend.n + self._bnd.src.shape[1]
+        self._rows = np.zeros((8, total), dtype=dtype)
+        """Fluid and boundary rows cell by cell (:func:`merge_cells`)."""
+        self._fluid = np.zeros((8, backend.n), dtype=dtype)
+        """The boundary stage's fluid-only rows."""
+        self._mstart = np.zeros(1, dtype=np.uint32)
+        self._none = np.zeros(1, dtype=np.uint32)
+        """The starts of no boundary particles (for the fluid-only rows)."""
+        self._fstart = np.zeros(1, dtype=np.uint32)
+        self._near = np.zeros((3, 1), dtype=np.uint8)
+        """Scratch and result of :func:`fluid_near`."""
+        self._for: tuple = (None, None)
+        self._pair: PairConsts | None = None
+        self._size: np.ndarray | None = None
 
     def _boundary(self) -> BoundaryView:
         bnd, b = self._bnd, self.b
         if bnd.grid_key != b.grid_key:
             bnd.sort(b.grid)
             bnd.grid_key = b.grid_key
+            self._mstart = np.zeros_like(b.start)
+            self._none = np.zeros_like(b.start)
+            self._fstart = np.zeros_like(b.start)
+            self._near = np.zeros((3, b.grid.n_cells), dtype=np.uint8)
         return bnd.view()
+
+    def _consts(self, dom: Domain, c: AccurateConsts) -> tuple[PairConsts, np.ndarray]:
+        """The pair constants and the box lengths in the state's type (made once per
+        substep: the solver passes the same records to every stage)."""
+        if self._for[0] is not dom or self._for[1] is not c:
+            dtype = self.b.dtype
+            self._pair = pair_consts(c, dtype)
+            self._size = dom.size.astype(dtype)
+            self._for = (dom, c)
+            visc = self._bnd.visc
+            if visc.shape[0] and visc[0] != self._pair.rho_b:
+                visc.fill(self._pair.rho_b)
+        return self._pair, self._size
 
     def density(self, dom: Domain, c: AccurateConsts) -> None:
         """Wendland density of the sorted fluid over fluid and boundary neighbours."""
         b = self.b
+        pc, size = self._consts(dom, c)
         bnd = self._boundary()
-        density(b.cur.pos, b.start, b.cell, b.grid, bnd, dom, c, b.rho, b.inv_rho)
+        pos, bpos = b.cur.pos, bnd.pos
+        rows = self._rows[:3]
+        fl = (pos[0], pos[1], pos[2])
+        merge_cells(b.start, bnd.start, fl, (bpos[0], bpos[1], bpos[2]), rows, self._mstart, b.grid)
+        need = _block_need(self._mstart)
+        density(
+            pos,
+            b.start,
+            b.cell,
+            b.grid,
+            rows,
+            self._mstart,
+            need,
+            dom.per,
+            size,
+            pc,
+            b.rho,
+            b.inv_rho,
+        )
 
     def boundary(self, dom: Domain, c: AccurateConsts) -> None:
         """The boundary particles' pressure (p/rho^2) and no-slip velocity from the fluid."""
         b = self.b
-        boundary_state(self._boundary(), b.cur.pos, b.cur.vel, b.rho, b.p, b.start, b.grid, dom, c)
+        pc, size = self._consts(dom, c)
+        bnd = self._boundary()
+        pos, vel = b.cur.pos, b.cur.vel
+        fl = (pos[0], pos[1], pos[2], vel[0], vel[1], vel[2], b.p, b.rho)
+        merge_cells(b.start, self._none, fl, fl, self._fluid, self._fstart, b.grid)
+        near = self._near
+        fluid_near(b.start, b.grid, dom.per, near[0], near[1], near[2])
+        need = _block_need(self._fstart)
+        boundary_state(bnd, self._fluid, self._fstart, need, near[2], b.grid, dom.per, size, pc, c)
 
     def forces(self, dom: Domain, c: AccurateConsts) -> None:
         """Pressure, viscosity and gravity accelerations into the backend's ``acc``."""
         b = self.b
+        pc, size = self._consts(dom, c)
         bnd = self._boundary()
-        cur = b.cur
-        forces(cur.pos, cur.vel, b.inv_rho, b.p_rho2, b.start, b.cell, b.grid, bnd, dom, c, b.acc)
+        pos, vel, bpos, bvel = b.cur.pos, b.cur.vel, bnd.pos, bnd.vel
+        last = b.rho if c.model == VISC_ARTIFICIAL else b.inv_rho
+        fl = (pos[0], pos[1], pos[2], vel[0], vel[1], vel[2], b.p_rho2, last)
+        bd = (bpos[0], bpos[1], bpos[2], bvel[0], bvel[1], bvel[2], bnd.p_rho2, bnd.visc)
+        merge_cells(b.start, bnd.start, fl, bd, self._rows, self._mstart, b.grid)
+        forces(
+            pos,
+            vel,
+            b.inv_rho,
+            b.rho,
+            b.p_rho2,
+            b.start,
+            b.cell,
+            b.grid,
+            self._rows,
+            self._mstart,
+            _block_need(self._mstart),
+            dom.per,
+            size,
+            pc,
+            c.model,
+            b.acc,
+        )
 
     def integrate(self, dt: float, dom: Domain, w: Integration) -> tuple[float, int, int]:
         """Advance by dt (see :func:`integrate`); returns (largest |v|^2, count of bad

@@ -86,7 +86,7 @@ def accurate_step_limits(params: FluidParams, vmax: float, amax: float) -> StepL
 
 
 class Accurate(SolverDefaults):
-    """The accurate WCSPH solver over the numba backend."""
+    """The accurate WCSPH solver (Numba or Warp kernels)."""
 
     name = "accurate"
     backends = ("numba", "warp")
