@@ -2,14 +2,15 @@
 
 Usage (from the repository root, with the project's environment)::
 
-    python benchmarks/bench_gpu.py                      # 100k, 1M, 4M; WCSPH, PBF, FLIP
+    python benchmarks/bench_gpu.py                      # 100k, 1M, 4M; WCSPH, PBF, FLIP, accurate
     python benchmarks/bench_gpu.py --sizes 1M --solvers wcsph --stages
     python benchmarks/bench_gpu.py --json out.json      # the rows, also as JSON
     python benchmarks/bench_gpu.py --cpu                # a smoke run on Warp's CPU device
 
 Per solver and size: the built-in ``dam_break`` scene at that particle count (spacing and
 h = 2 x spacing derived as for any size; WCSPH with the Tait EOS, PBF with the scene's
-4 projections), built with ``backend="warp"``; ``--warmup`` substeps untimed (the first
+4 projections; the accurate solver at its own h = 3 spacings with its boundary particles),
+built with ``backend="warp"``; ``--warmup`` substeps untimed (the first
 call compiles the kernels for this GPU, or loads them from Warp's cache: its time is
 printed apart), then substeps in chunks until ``--seconds`` of wall time, with
 ``wp.synchronize_device`` before the clock starts and after each chunk. The rate is
@@ -123,7 +124,9 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--sizes", default=None, help="particle counts (default 100k,1M,4M)")
     ap.add_argument(
-        "--solvers", default="wcsph,pbf,flip", help="comma-separated (default all three)"
+        "--solvers",
+        default="wcsph,pbf,flip,accurate",
+        help="comma-separated (default all four)",
     )
     ap.add_argument("--seconds", type=float, default=2.0, help="timed wall seconds per case")
     ap.add_argument("--warmup", type=int, default=5, help="untimed substeps first")

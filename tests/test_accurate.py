@@ -215,6 +215,30 @@ def test_a_periodic_box_keeps_its_momentum_and_its_particles(rng):
     assert (moved > 0.05).any()  # some particle crossed a face and came back in on the other side
 
 
+@pytest.mark.parametrize("model", ["artificial", "laminar"])
+def test_runs_are_the_same_bits_on_one_thread_and_on_all(model):
+    # a cell's window holds the same blocks in the same order whichever thread builds it:
+    # the obstacle case (boundary particles, a box, a sphere) and a periodic axis
+    import numba
+
+    scene = hf.load_scene("validate_dam_break_n2", particles=3000, viscosity_model=model)
+    states = []
+    before = numba.get_num_threads()
+    try:
+        for threads in (1, numba.config.NUMBA_NUM_THREADS):
+            numba.set_num_threads(threads)
+            for s in (scene, hf.load_scene("validate_obstacle", particles=1500)):
+                sim = hf.Simulation(s)
+                sim.step(30)
+                states.append((sim.state.pos.copy(), sim.state.vel.copy(), sim.state.p.copy()))
+    finally:
+        numba.set_num_threads(before)
+    half = len(states) // 2
+    for one, every in zip(states[:half], states[half:], strict=True):
+        for a, b in zip(one, every, strict=True):
+            assert np.array_equal(a, b)
+
+
 @pytest.mark.parametrize("model", ["laminar", "laplacian"])
 def test_a_shear_wave_decays_at_the_rate_of_its_viscosity(model):
     # u_x = U sin(2 pi y / L) in a periodic box decays as exp(-nu k^2 t) (k = 2 pi / L):

@@ -19,6 +19,7 @@ from hybridfluid.scenes import builtin_scene_names, load_scene, resolve
 from hybridfluid.validation import (
     CASES,
     DEFAULT_RESOLUTION,
+    QUICK_FRACTION,
     CaseResult,
     Metric,
     Panel,
@@ -304,11 +305,12 @@ def test_cli_quick_end_to_end(capsys, tmp_path):
     data = json.loads((out / "results.json").read_text())
     assert data["quick"] is True and data["passed"] is None
     case = data["cases"][0]
-    assert case["settings"]["simulated time (s)"] == pytest.approx(0.2)
+    quick_end = QUICK_FRACTION * CASES["hydrostatic"].SETTLE_TIME
+    assert case["settings"]["simulated time (s)"] == pytest.approx(quick_end)
     assert case["settings"]["resolution R"] == 6
     assert (out / "hydrostatic" / "profile.png").read_bytes()[:8] == PNG_MAGIC
     settling = np.loadtxt(out / "hydrostatic" / "settling.csv", delimiter=",", skiprows=2)
-    assert settling[-1, 0] == pytest.approx(0.2) and np.isfinite(settling).all()
+    assert settling[-1, 0] == pytest.approx(quick_end) and np.isfinite(settling).all()
     md = (out / "report.md").read_text()
     assert "QUICK RUN" in md and "NOT checked" in md
 

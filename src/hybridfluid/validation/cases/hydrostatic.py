@@ -17,19 +17,26 @@ class HydrostaticCase(Case):
     name = "hydrostatic"
     scene_name = "validate_hydrostatic"
     title = "Hydrostatic tank: bottom pressure and density after settling"
-    SETTLE_TIME = 1.0
-    """Seconds the column settles from rest before it is measured."""
+    SETTLE_TIME = 3.0
+    """Seconds the column settles from rest. At 1 s (the first version of this case) it was
+    still ringing: at R = 20 the bottom pressure of one sample swung by +-0.5 % between
+    samples 0.01 s apart, and float64 arithmetic instead of float32 moved it from 0.77 % to
+    1.13 %; the mean of 2.5-3 s held within 0.03 % (standard deviation)."""
     duration = SETTLE_TIME
+    AVERAGE_TIME = 0.5
+    """The bottom pressure and the gradient are the means of the fits over the last
+    AVERAGE_TIME of the settling, one fit every SAMPLE_DT."""
     SAMPLE_DT = 0.01
     PRESSURE_TOLERANCE = 1.0  # %
     DENSITY_TOLERANCE = 1.0  # %
     description = (
         "A closed tank 0.05 x 0.12 x 0.05 m (no periodic axes) filled to H = 0.1 m settles "
-        "from rest for 1 s. The bottom pressure p_b, the linear fit of p(y) over the "
+        "from rest for 3 s. The bottom pressure p_b, the linear fit of p(y) over the "
         "particles of the central column (|x - 0.025| and |z - 0.025| < 0.0125 m) with y in "
-        "[2h, H - 2h], extrapolated to y = 0, is checked against the weight per floor area "
-        "W/A = N m g / A; the mean density error against 1 %. Reference: hydrostatics, "
-        "p = rho0 g (H0 - y), H0 = N m / (rho0 A)."
+        "[2h, H - 2h], extrapolated to y = 0 and averaged over the last 0.5 s (a fit every "
+        "0.01 s), is checked against the weight per floor area W/A = N m g / A; the mean "
+        "density error against 1 %. Reference: hydrostatics, p = rho0 g (H0 - y), "
+        "H0 = N m / (rho0 A)."
     )
 
     def characteristic_length(self, scene: Scene) -> float:
@@ -63,44 +70,73 @@ class HydrostaticCase(Case):
         weight_per_area, reference_text = self.reference_pressure(sim, n * m * g / area, area, H)
         H0 = weight_per_area / (p.rest_density * g)
         end = self.SETTLE_TIME * (QUICK_FRACTION if quick else 1.0)
-        ts, kes, dens = [], [], []
+        h = p.smoothing_length
+
+        def fit(st):
+            """(intercept, slope, fitted particles, what was fitted) of p(y) in the
+            central column; (None, None, ...) when no fit is possible."""
+            x = st.x.astype(np.float64)
+            pr = st.p.astype(np.float64)
+            y = x[:, 1] - lo[1]
+            cx, cz = 0.5 * (lo[0] + hi[0]), 0.5 * (lo[2] + hi[2])
+            half_x, half_z = 0.25 * (hi[0] - lo[0]), 0.25 * (hi[2] - lo[2])
+            central = (np.abs(x[:, 0] - cx) < half_x) & (np.abs(x[:, 2] - cz) < half_z)
+            band = central & (y >= 2 * h) & (y <= H - 2 * h)
+            text = f"y in [2h, H - 2h] = [{2 * h:.4g}, {H - 2 * h:.4g}] m"
+            if np.unique(np.round(y[band] / sim.spacing)).size < 2:
+                band = central
+                text = (
+                    f"every central particle: [2h, H - 2h] holds fewer than two layers at "
+                    f"h = {h:.3g} m (R too small for this fit)"
+                )
+            if np.unique(np.round(y[band] / sim.spacing)).size < 2 or not np.all(
+                np.isfinite(pr)
+            ):
+                return None, None, central, band, text
+            slope, intercept = np.polyfit(y[band], pr[band], 1)
+            return intercept, slope, central, band, text
+
+        ts, kes, dens, fits = [], [], [], []
+        average_from = end - self.AVERAGE_TIME * (QUICK_FRACTION if quick else 1.0)
         stepper = _Stepper(sim, tick)
         try:
             for t in np.linspace(0.0, end, int(round(end / self.SAMPLE_DT)) + 1):
                 stepper.to(float(t))
-                v = sim.read_state().v.astype(np.float64)
+                st = sim.read_state()
+                v = st.v.astype(np.float64)
                 ts.append(sim.time)
                 kes.append(0.5 * m * float((v * v).sum()) / (n * m * g * H))
                 dens.append(100.0 * sim.density_error()[0])
+                if t >= average_from - 1e-9:
+                    fits.append(fit(st)[:2])
         except _blow_up_types() as exc:
             result.error = str(exc)
         _finish_settings(settings, sim)
         settings["settle time (s)"] = self.SETTLE_TIME
+        settings["averaged over (s)"] = self.AVERAGE_TIME
         result.settings = settings
 
         st = sim.read_state()
         x = st.x.astype(np.float64)
         pr = st.p.astype(np.float64)
         y = x[:, 1] - lo[1]
-        cx, cz = 0.5 * (lo[0] + hi[0]), 0.5 * (lo[2] + hi[2])
-        half_x, half_z = 0.25 * (hi[0] - lo[0]), 0.25 * (hi[2] - lo[2])
-        central = (np.abs(x[:, 0] - cx) < half_x) & (np.abs(x[:, 2] - cz) < half_z)
-        h = p.smoothing_length
-        band = central & (y >= 2 * h) & (y <= H - 2 * h)
-        fit_text = f"y in [2h, H - 2h] = [{2 * h:.4g}, {H - 2 * h:.4g}] m"
-        if np.unique(np.round(y[band] / sim.spacing)).size < 2:
-            band = central
-            fit_text = (
-                f"every central particle: [2h, H - 2h] holds fewer than two layers at h = "
-                f"{h:.3g} m (R too small for this fit)"
-            )
+        last_b, last_slope, central, band, fit_text = fit(st)
+        if band is central:
             result.notes.append(f"The pressure fit used {fit_text}.")
-        p_b = slope = noise = None
-        if np.unique(np.round(y[band] / sim.spacing)).size >= 2 and np.all(np.isfinite(pr)):
-            slope, p_b = np.polyfit(y[band], pr[band], 1)
-            resid = pr[band] - (p_b + slope * y[band])
+        p_b = slope = noise = spread = None
+        good = [f for f in fits if f[0] is not None]
+        if last_b is not None and good and len(good) == len(fits):
+            p_b = float(np.mean([f[0] for f in good]))
+            slope = float(np.mean([f[1] for f in good]))
+            spread = 100.0 * float(np.std([f[0] for f in good])) / weight_per_area
+            resid = pr[band] - (last_b + last_slope * y[band])
             noise = 100.0 * float(np.sqrt(np.mean(resid**2))) / (p.rest_density * g * H0)
         rel = None if p_b is None else 100.0 * abs(p_b - weight_per_area) / weight_per_area
+        averaged = (
+            f"the mean of {len(fits)} fits over the last {self.AVERAGE_TIME:g} s"
+            if self.AVERAGE_TIME > 0
+            else "at the end"
+        )
         result.metrics += [
             Metric(
                 name="bottom pressure |p_b - W/A| / (W/A)",
@@ -109,7 +145,7 @@ class HydrostaticCase(Case):
                 tolerance=self.PRESSURE_TOLERANCE,
                 short="bottom pressure",
                 definition=f"p_b: linear fit of p(y) over the central column's particles, "
-                f"{fit_text}, at y = 0; {reference_text}",
+                f"{fit_text}, at y = 0, {averaged}; {reference_text}",
                 checked=not quick,
             ),
             Metric(
@@ -127,15 +163,22 @@ class HydrostaticCase(Case):
                 definition="sum m v^2 / 2 over N m g H: how far from rest it has settled",
             ),
             Metric(
+                name="bottom pressure spread over the average / (W/A)",
+                value=spread,
+                unit="%",
+                definition="standard deviation of the fits' p_b: has it settled?",
+            ),
+            Metric(
                 name="pressure noise: RMS(p - fit) / (rho0 g H0)",
                 value=noise,
                 unit="%",
-                definition="over the fitted particles; H0 = N m / (rho0 A)",
+                definition="over the fitted particles at the end, about that sample's fit; "
+                "H0 = N m / (rho0 A)",
             ),
             Metric(
                 name="pressure gradient -dp/dy / (rho0 g)",
                 value=None if slope is None else float(-slope / (p.rest_density * g)),
-                definition="the fit's slope; 1 for hydrostatics at rest density",
+                definition="the fits' mean slope; 1 for hydrostatics at rest density",
             ),
         ]
         result.notes.append(
@@ -192,6 +235,10 @@ class FlipHydrostaticCase(HydrostaticCase):
 
     name = "flip_hydrostatic"
     scene_name = "validate_flip_hydrostatic"
+    SETTLE_TIME = 1.0
+    """FLIP's incompressible column does not ring: measured at the end of 1 s."""
+    duration = SETTLE_TIME
+    AVERAGE_TIME = 0.0
     title = "Hydrostatic tank, FLIP/APIC: bottom pressure from the grid after settling"
     description = (
         "The tank of 'hydrostatic' (0.05 x 0.12 x 0.05 m, filled to H = 0.1 m, 1 s of "
