@@ -199,8 +199,7 @@ def main(argv: list[str] | None = None) -> int:
     with open("/proc/loadavg") as f:
         load = " ".join(f.read().split()[:3])
     print(
-        f"CPU target {cpu_target()}, {numba.config.NUMBA_NUM_THREADS} Numba threads "
-        f"({numba.threading_layer() if hasattr(numba, 'threading_layer') else '?'} layer), "
+        f"CPU target {cpu_target()}, {numba.config.NUMBA_NUM_THREADS} Numba threads, "
         f"load before {load}",
         flush=True,
     )
@@ -212,6 +211,9 @@ def main(argv: list[str] | None = None) -> int:
     for n in sizes:
         rows += bench_size(n, args.scene, solvers, args.seconds, say)
     print(format_table(rows))
+    with open("/proc/loadavg") as f:
+        load = " ".join(f.read().split()[:3])
+    print(f"threading layer {numba.threading_layer()}, load after {load}")
     print(
         "ns/pair: wall ns of one substep (every pass) per fluid neighbour pair; x wcsph: that "
         "over WCSPH's at the same size; fluid+bnd: the boundary neighbours counted too."

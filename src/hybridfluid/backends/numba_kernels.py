@@ -203,7 +203,7 @@ def _append_block(buf, m, cb, nx, nxy, start, x, y, z, vx, vy, vz, p_rho2, inv_r
     return np.int64(mu)
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def _slide_window(
     buf, boff, state, ci, nx, nxy, start, far_x, x, y, z, vx, vy, vz, p_rho2, inv_rho
 ):
@@ -266,7 +266,9 @@ def _slide_window(
 def _grown(buf, boff, state):
     """A buffer twice as long holding the same loaded blocks."""
     out = np.empty((buf.shape[0], 2 * buf.shape[1]), dtype=buf.dtype)
-    out[:, : boff[state[2]]] = buf[:, : boff[state[2]]]
+    for a in range(buf.shape[0]):  # loops, not a 2-D slice copy: that compiled for 4 s
+        for t in range(boff[state[2]]):
+            out[a, t] = buf[a, t]
     return out
 
 

@@ -158,14 +158,15 @@ def _block_rows(ci, g, per, size, rbase, rlen, rsy, rsz):
 
 
 @njit(cache=True, nogil=True, parallel=True)
-def merge_cells(start, bstart, fl, bd, rows, tstart, g):
+def merge_cells(start, bstart, near, fl, bd, rows, tstart, g):
     """Rows ``rows[r]`` holding each cell's fluid slots then its boundary slots from the
     fluid's ``fl[r]`` (sorted by ``start``) and the boundary's ``bd[r]`` (sorted by
     ``bstart``), the cells in *column order*, z fastest then y then x (``tstart``: their
     starts in that order: position (ix ny + iy) nz + iz). In that order the 5 z-cells of a block's
     (x, y) column are one slot range, so a block is 5 copies where it was 25 in the grid's
     x-fastest order, and 50 with the boundary slots apart (measured: copying was most of
-    each kernel's time)."""
+    each kernel's time). Only the boundary slots of cells with ``near[c]`` are taken
+    (:func:`fluid_near`): no fluid particle's window reaches the others."""
     nx, ny, nz = g.nx, g.ny, g.nz
     part = np.zeros(nx + 1, dtype=np.int64)
     for ix in prange(nx):  # column order: one x-slab after another
@@ -174,7 +175,8 @@ def merge_cells(start, bstart, fl, bd, rows, tstart, g):
             for iz in range(nz):
                 c = (iz * ny + iy) * nx + ix
                 total += np.int64(start[c + 1]) - np.int64(start[c])
-                total += np.int64(bstart[c + 1]) - np.int64(bstart[c])
+                if near[c]:
+                    total += np.int64(bstart[c + 1]) - np.int64(bstart[c])
         part[ix + 1] = total
     for ix in range(nx):
         part[ix + 1] += part[ix]
@@ -189,7 +191,7 @@ def merge_cells(start, bstart, fl, bd, rows, tstart, g):
                 f0 = np.int64(start[c])
                 nf = np.int64(start[c + 1]) - f0
                 b0 = np.int64(bstart[c])
-                nb = np.int64(bstart[c + 1]) - b0
+                nb = np.int64(bstart[c + 1]) - b0 if near[c] else 0
                 if nf + nb == 0:
                     continue
                 for r in range(rows.shape[0]):
@@ -344,7 +346,9 @@ def _grown(buf, boff, state):
     """A buffer twice as long holding the same loaded blocks."""
     out = np.empty((buf.shape[0], 2 * buf.shape[1]), dtype=buf.dtype)
     end = boff[state[2] + REACH]
-    out[:, :end] = buf[:, :end]
+    for a in range(buf.shape[0]):  # loops, not a 2-D slice copy: that compiled for 3.7 s
+        for t in range(end):
+            out[a, t] = buf[a, t]
     return out
 
 
@@ -943,8 +947,14 @@ class Stages:
         bnd = self._boundary()
         pos, bpos = b.cur.pos, bnd.pos
         rows = self._rows[:3]
-        fl = (pos[0], pos[1], pos[2])
-        merge_cells(b.start, bnd.start, fl, (bpos[0], bpos[1], bpos[2]), rows, self._mstart, b.grid)
+        # 8-tuples as the other stages pass (only the first 3 rows are read): one compile
+        fl = (pos[0], pos[1], pos[2]) + (pos[0],) * 5
+        bd = (bpos[0], bpos[1], bpos[2]) + (bpos[0],) * 5
+        # which cells have fluid within reach, for this substep's three stages (the density
+        # stage runs first in every substep; the fluid does not move before the integration)
+        near = self._near
+        fluid_near(b.start, b.grid, dom.per, near[0], near[1], near[2])
+        merge_cells(b.start, bnd.start, near[2], fl, bd, rows, self._mstart, b.grid)
         need = _block_need(self._mstart)
         density(
             pos,
@@ -968,9 +978,8 @@ class Stages:
         bnd = self._boundary()
         pos, vel = b.cur.pos, b.cur.vel
         fl = (pos[0], pos[1], pos[2], vel[0], vel[1], vel[2], b.p, b.rho)
-        merge_cells(b.start, self._none, fl, fl, self._fluid, self._fstart, b.grid)
         near = self._near
-        fluid_near(b.start, b.grid, dom.per, near[0], near[1], near[2])
+        merge_cells(b.start, self._none, near[2], fl, fl, self._fluid, self._fstart, b.grid)
         need = _block_need(self._fstart)
         boundary_state(bnd, self._fluid, self._fstart, need, near[2], b.grid, dom.per, size, pc, c)
 
@@ -983,7 +992,7 @@ class Stages:
         last = b.rho if c.model == VISC_ARTIFICIAL else b.inv_rho
         fl = (pos[0], pos[1], pos[2], vel[0], vel[1], vel[2], b.p_rho2, last)
         bd = (bpos[0], bpos[1], bpos[2], bvel[0], bvel[1], bvel[2], bnd.p_rho2, bnd.visc)
-        merge_cells(b.start, bnd.start, fl, bd, self._rows, self._mstart, b.grid)
+        merge_cells(b.start, bnd.start, self._near[2], fl, bd, self._rows, self._mstart, b.grid)
         forces(
             pos,
             vel,
