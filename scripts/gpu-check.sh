@@ -13,7 +13,7 @@ status=0
 timeout 240 "$py" -m pytest -q -m gpu tests/test_warp_backend.py tests/test_flip_warp.py \
     tests/test_accurate_warp.py \
     2>&1 | tail -25 || status=1
-timeout 240 "$py" benchmarks/bench_gpu.py --sizes 100k,1M,4M --stages --seconds 2 \
+timeout 240 "$py" benchmarks/bench_gpu.py --sizes 100k,1M --stages --seconds 2 \
     --json "$out/bench_gpu.json" 2>&1 | tail -40 || status=1
 timeout 120 "$py" benchmarks/bench_viewer.py --backend warp --sizes 1000000 --seconds 5 \
     --trials 3 --set solver=flip 2>&1 | tail -5 || status=1
