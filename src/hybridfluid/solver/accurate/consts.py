@@ -25,9 +25,12 @@ REACH = 2
 """Cells scanned on each side: the grid's cells are h / REACH wide, so the (2 REACH + 1)^3
 cells around a particle hold its support with fewer candidates than 27 cells of h (the
 scanned volume 15.6 h^3 instead of 27 h^3 for a support of 4.2 h^3). Measured with the
-Numba windows (10k dam break, 1 thread, ms of density / boundary / forces): 4.4 / 3.1 / 8.4
-at REACH = 1, 3.6 / 2.9 / 6.8 at 2. (Numba's cache does not see a change here: the kernels
-keep the value they were compiled with until numba.py changes or the cache is cleared.)"""
+first version of the Numba windows (fluid and boundary slots copied apart; 10k dam break,
+1 thread, ms of density / boundary / forces): 4.4 / 3.1 / 8.4 at REACH = 1 against 7.8 /
+6.3 / 9.9 at 2, where the copies cost more than the candidates saved; with the merged
+column-order rows of today's REACH = 2 is 3.9 / 2.5 / 6.5 (REACH = 1 not measured again).
+(Numba's cache does not see a change here: the kernels keep the value they were compiled
+with until numba.py changes or the cache is cleared.)"""
 
 
 class AccurateConsts(NamedTuple):

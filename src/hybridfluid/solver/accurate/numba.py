@@ -30,9 +30,11 @@ accurate solver's own:
   80 % of them in the 10k dam break.
 
 Measured (10k dam break, 1 thread, AVX2 Zen 3, ms per substep of density / boundary /
-forces): 8.0 / 6.7 / 29.1 with the plain cell loops in float64 this replaced, 3.6 / 2.9 /
-6.8 now. What is left is about half the pair loops and half the copies (windows and
-merge), e.g. forces: 3.8 pairs, 1.8 windows, 0.9 merge.
+forces): 8.0 / 6.7 / 29.1 with the plain cell loops in float64 this replaced, 3.9 / 2.5 /
+6.5 now. What is left is about half the pair loops and half the copies (windows and
+merge), e.g. forces: 3.8 pairs, 1.8 windows, 0.9 merge (before the merge dropped the
+boundary cells far from fluid). ``benchmarks/bench_pairs.py`` compares the cost per pair
+with WCSPH's: 1.2-1.3x.
 
 Results do not depend on the thread count: a cell's window holds the same blocks in the
 same order whichever thread builds it, and each particle's sums run over it in order.
