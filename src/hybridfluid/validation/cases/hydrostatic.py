@@ -89,9 +89,7 @@ class HydrostaticCase(Case):
                     f"every central particle: [2h, H - 2h] holds fewer than two layers at "
                     f"h = {h:.3g} m (R too small for this fit)"
                 )
-            if np.unique(np.round(y[band] / sim.spacing)).size < 2 or not np.all(
-                np.isfinite(pr)
-            ):
+            if np.unique(np.round(y[band] / sim.spacing)).size < 2 or not np.all(np.isfinite(pr)):
                 return None, None, central, band, text
             slope, intercept = np.polyfit(y[band], pr[band], 1)
             return intercept, slope, central, band, text
