@@ -301,3 +301,28 @@ def test_a_session_through_a_fit_and_held_pushes_replays_bit_for_bit(monkeypatch
     assert out.exact and out.verified is True, out.warnings
     assert (out.sim.steps, out.sim.time, out.sim.n) == (steps, t, result["n_to"])
     assert out.sim.state.x.tobytes() == x.tobytes()
+
+
+@pytest.mark.parametrize(
+    ("module", "given", "seen"),
+    [
+        ("hybridfluid.viewer", None, "PASSIVE"),
+        ("hybridfluid.viewer", "ACTIVE", "ACTIVE"),
+        ("hybridfluid", None, "unset"),
+    ],
+)
+def test_the_viewer_lets_waiting_openmp_threads_sleep(module, given, seen):
+    # set when the viewer loads, before Numba starts its threads (measured in
+    # hybridfluid/viewer/__init__.py: spinning threads halved the speed beside a busy core);
+    # a headless run keeps OpenMP's default, and the user's own choice is kept
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
+    if given is not None:
+        env["OMP_WAIT_POLICY"] = given
+    code = f"import os, {module}; print(os.environ.get('OMP_WAIT_POLICY', 'unset'))"
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == seen
