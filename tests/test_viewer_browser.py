@@ -491,9 +491,14 @@ def test_dragging_with_a_button_orbits_and_does_not_push(
         page.mouse.up()
         page.wait_for_timeout(500)  # any push would have reached the server by now
         assert (state(page)["pushes"], len(pushes)) == before
-        box_after = screen(page, corner)
-        moved = np.hypot(box_after[0] - box_before[0], box_after[1] - box_before[1])
-        assert moved > 5, f"the camera did not move (the box's corner moved {moved:.1f} px)"
+
+        def moved() -> float:
+            box_after = screen(page, corner)
+            return float(np.hypot(box_after[0] - box_before[0], box_after[1] - box_before[1]))
+
+        # the OrbitControls are damped: the rotation reaches the camera in the page's
+        # animation frames, which a loaded machine draws late (CI once saw none in 0.5 s)
+        wait_until(lambda: moved() > 5, "the camera to orbit (the box's corner to move 5 px)")
 
         # the same motion without a button does push (the counts above can change)
         cx, cy = screen(page, page.evaluate("hf.centroid()"))
