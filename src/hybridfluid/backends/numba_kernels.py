@@ -253,21 +253,28 @@ def _slide_window(
         m = _append_block(buf, m, row + k, nx, nxy, start, x, y, z, vx, vy, vz, p_rho2, inv_rho)
         boff[k + 1] = m
     state[2] = k_hi
+    _pad_window(buf, m, far_x)
+    return True
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _pad_window(buf, m, far_x):
+    """WINDOW_PAD dummies from slot ``m`` on: at x = ``far_x``, zero in every other row
+    (every kernel term is exactly 0 there)."""
     zero = buf.dtype.type(0)
     for t in range(m, m + WINDOW_PAD):
         buf[0, t] = far_x
     for a in range(1, buf.shape[0]):
         for t in range(m, m + WINDOW_PAD):
             buf[a, t] = zero
-    return True
 
 
 @njit(cache=True, nogil=True)
-def _grown(buf, boff, state):
-    """A buffer twice as long holding the same loaded blocks."""
+def _grown(buf, end):
+    """A buffer twice as long holding the same first ``end`` slots (the loaded blocks)."""
     out = np.empty((buf.shape[0], 2 * buf.shape[1]), dtype=buf.dtype)
     for a in range(buf.shape[0]):  # loops, not a 2-D slice copy: that compiled for 4 s
-        for t in range(boff[state[2]]):
+        for t in range(end):
             out[a, t] = buf[a, t]
     return out
 

@@ -47,7 +47,14 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit, prange
 
-from ...backends.numba_kernels import FASTMATH, N_BLOCKS, WINDOW_CAP, WINDOW_PAD
+from ...backends.numba_kernels import (
+    FASTMATH,
+    N_BLOCKS,
+    WINDOW_CAP,
+    WINDOW_PAD,
+    _grown,
+    _pad_window,
+)
 from ...grid import GridSpec, counting_sort
 from .consts import REACH, VISC_ARTIFICIAL, VISC_LAMINAR, AccurateConsts, Domain, Integration
 
@@ -334,24 +341,8 @@ def _slide(buf, boff, state, rows, ci, g, per, size, start, src, far_x, block_ne
                     m = _copy_slots(bf, cap, n_rows, m, lo, count, shift, sf, n_src)
         boff[k + 1 + REACH] = m
     state[2] = k_hi
-    zero = buf.dtype.type(0)
-    for t in range(m, m + WINDOW_PAD):
-        buf[0, t] = far_x
-    for a in range(1, buf.shape[0]):
-        for t in range(m, m + WINDOW_PAD):
-            buf[a, t] = zero
+    _pad_window(buf, m, far_x)
     return True
-
-
-@njit(cache=True, nogil=True)
-def _grown(buf, boff, state):
-    """A buffer twice as long holding the same loaded blocks."""
-    out = np.empty((buf.shape[0], 2 * buf.shape[1]), dtype=buf.dtype)
-    end = boff[state[2] + REACH]
-    for a in range(buf.shape[0]):  # loops, not a 2-D slice copy: that compiled for 3.7 s
-        for t in range(end):
-            out[a, t] = buf[a, t]
-    return out
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -424,7 +415,7 @@ def density(pos, start, cell, g, src, mstart, need, per, size, c, rho, inv_rho):
             while not _slide(
                 buf, boff, state, rows, ci, g, per, size, mstart, src, x[i] + far, need
             ):
-                buf = _grown(buf, boff, state)
+                buf = _grown(buf, boff[state[2] + REACH])
             w0, w1 = _window(boff, ci, g.nx)
             for k in range(i, i_end):
                 s = _wendland_window(buf, w0, w1, x[k], y[k], z[k], c.r_min2_m2, c.inv_h2)
@@ -547,7 +538,7 @@ def boundary_state(bnd, src, start, need, near, g, per, size, c, k):
             while not _slide(
                 buf, boff, state, rows, ci, g, per, size, start, src, bpos[0, b] + far, need
             ):
-                buf = _grown(buf, boff, state)
+                buf = _grown(buf, boff[state[2] + REACH])
             w0, w1 = _window(boff, ci, g.nx)
             for j in range(b, b_end):
                 sw, spw, srx, sry, srz, svx, svy, svz = _boundary_window(
@@ -665,7 +656,7 @@ def forces(
             while not _slide(
                 buf, boff, state, rows, ci, g, per, size, mstart, src, x[i] + far, need
             ):
-                buf = _grown(buf, boff, state)
+                buf = _grown(buf, boff[state[2] + REACH])
             w0, w1 = _window(boff, ci, g.nx)
             for k in range(i, i_end):
                 if artificial:

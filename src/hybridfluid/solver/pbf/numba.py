@@ -178,7 +178,7 @@ def pbf_lambda(xs, start, cell, g, c, walls, rho, inv_rho, lam, lam_sum, first):
             while not _slide_window(
                 buf, boff, state, ci, nx, nxy, start, x[i] + far, x, y, z, x, y, z, x, x
             ):
-                buf = _grown(buf, boff, state)
+                buf = _grown(buf, boff[state[2]])
             w0 = boff[ci % nx - 1]
             w1 = w0 + (boff[ci % nx + 2] - w0 + WINDOW_PAD - 1) // WINDOW_PAD * WINDOW_PAD
             for k in range(i, i_end):
@@ -261,7 +261,7 @@ def pbf_delta(xs, lam, start, cell, g, c, walls, xs_out, pos_old, vel, inv_dt, l
             while not _slide_window(
                 buf, boff, state, ci, nx, nxy, start, x[i] + far, x, y, z, lam, x, x, x, x
             ):
-                buf = _grown(buf, boff, state)
+                buf = _grown(buf, boff[state[2]])
             w0 = boff[ci % nx - 1]
             w1 = w0 + (boff[ci % nx + 2] - w0 + WINDOW_PAD - 1) // WINDOW_PAD * WINDOW_PAD
             for k in range(i, i_end):
@@ -437,7 +437,7 @@ def pbf_xsph(
                 inv_rho,
                 inv_rho,
             ):
-                buf = _grown(buf, boff, state)
+                buf = _grown(buf, boff[state[2]])
             w0 = boff[ci % nx - 1]
             w1 = w0 + (boff[ci % nx + 2] - w0 + WINDOW_PAD - 1) // WINDOW_PAD * WINDOW_PAD
             for k in range(i, i_end):
@@ -538,7 +538,7 @@ def pbf_vorticity(xs, omega, omega_mag, inv_rho, start, cell, g, c, dt_eps, vel)
                 omega_mag,
                 inv_rho,
             ):
-                buf = _grown(buf, boff, state)
+                buf = _grown(buf, boff[state[2]])
             w0 = boff[ci % nx - 1]
             w1 = w0 + (boff[ci % nx + 2] - w0 + WINDOW_PAD - 1) // WINDOW_PAD * WINDOW_PAD
             for k in range(i, i_end):

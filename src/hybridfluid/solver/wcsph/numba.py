@@ -70,7 +70,7 @@ def density_summation(pos, start, cell, g, c, rho, inv_rho):
             while not _slide_window(
                 buf, boff, state, ci, nx, nxy, start, x[i] + far, x, y, z, x, y, z, x, x
             ):
-                buf = _grown(buf, boff, state)
+                buf = _grown(buf, boff[state[2]])
             w0 = boff[ci % nx - 1]
             w1 = w0 + (boff[ci % nx + 2] - w0 + WINDOW_PAD - 1) // WINDOW_PAD * WINDOW_PAD
             for k in range(i, i_end):
@@ -169,7 +169,7 @@ def forces(pos, vel, inv_rho, p_rho2, start, cell, g, c, acc):
                 p_rho2,
                 inv_rho,
             ):
-                buf = _grown(buf, boff, state)
+                buf = _grown(buf, boff[state[2]])
             w0 = boff[ci % nx - 1]
             w1 = w0 + (boff[ci % nx + 2] - w0 + WINDOW_PAD - 1) // WINDOW_PAD * WINDOW_PAD
             for k in range(i, i_end):
